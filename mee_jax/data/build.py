@@ -1,0 +1,256 @@
+"""``python -m mee_jax.data.build``: generate a suite's demonstration dataset with the scripted experts.
+
+For every task it draws ``demos_per_task * attempts_factor`` initial states, rolls the noisy scripted expert
+out from them batch by batch in MJX, and keeps the first ``demos_per_task`` successful episodes in
+initial-state order (failures are dropped and counted). Optionally, no-op steps are dropped as in OpenVLA's
+LIBERO regeneration. Episodes are written as an RLDS dataset (``rlds.py``) with the normalisation statistics
+and tokenizer beside it. Every random draw derives from ``--seed``, so identical arguments give identical
+files.
+
+Use a ``--seed`` different from the one evaluation draws its initial states with, so that the evaluation
+layouts are not training layouts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import operator
+import pathlib
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+import tqdm
+
+from mee_jax.data.cache import cache_dir
+from mee_jax.data.loader import save_dataset_statistics
+from mee_jax.data.rlds import DatasetError, Episode, write_dataset
+
+NOOP_TRANSLATION_ROTATION_NORM = 1e-4
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildConfig:
+    suite: str
+    demos_per_task: int
+    image_size: int = 64
+    seed: int = 1  # evaluation draws its initial states with envs.core.EVALUATION_SEED (0)
+    expert_noise_scale: float = 0.0
+    expert_timing_jitter: int = 0  # steps
+    filter_noops: bool = False
+    attempts_factor: float = 2.0  # initial states drawn per task, as a multiple of demos_per_task
+    rollout_batch: int = 64
+
+    @property
+    def name(self) -> str:
+        return f"{self.suite}_{self.image_size}px"
+
+
+@dataclasses.dataclass
+class BuildCounts:
+    kept: int = 0
+    failed: int = 0
+    noop_steps_dropped: int = 0
+
+
+def noop_steps(actions: np.ndarray) -> np.ndarray:
+    """Bool ``(N,)``: steps whose translation and rotation are ~0 and whose gripper command repeats the
+    previous step's (OpenVLA's LIBERO no-op rule; the first step's "previous" gripper command is its own)."""
+    moving = np.linalg.norm(actions[:, :-1], axis=1) >= NOOP_TRANSLATION_ROTATION_NORM
+    previous_gripper = np.concatenate([actions[:1, -1], actions[:-1, -1]])
+    return ~moving & (actions[:, -1] == previous_gripper)
+
+
+def _rollout_seed(seed: int, task_id: int, batch_index: int) -> int:
+    """A distinct 63-bit seed per (build seed, task, rollout batch)."""
+    return int(
+        np.random.SeedSequence([seed, task_id, batch_index]).generate_state(1, np.uint64)[0] >> np.uint64(1)
+    )
+
+
+def _replay_state(initial_states: Any, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """qpos, qvel of state ``index`` of a batch (MJX ``Data`` under ``.data`` or ``.pipeline_state``)."""
+    data = getattr(initial_states, "data", None) or getattr(initial_states, "pipeline_state", None)
+    if data is None:
+        raise TypeError(
+            f"cannot find the MJX data (qpos, qvel) of initial states of type {type(initial_states)}"
+        )
+    return np.asarray(data.qpos[index], np.float64), np.asarray(data.qvel[index], np.float64)
+
+
+def _task_episodes(
+    env: Any,
+    rollout: Callable,
+    policy: Any,
+    task_id: int,
+    config: BuildConfig,
+    counts: BuildCounts,
+    progress: tqdm.tqdm,
+) -> Iterator[Episode]:
+    import jax  # only the generating side needs jax here
+
+    num_states = int(np.ceil(config.demos_per_task * config.attempts_factor))
+    initial = env.initial_states(task_id, num_states, config.seed)
+    instruction = env.instructions[task_id]
+    kept = 0
+    for batch_index, first in enumerate(range(0, num_states, config.rollout_batch)):
+        indices = np.arange(first, min(first + config.rollout_batch, num_states))
+        states = jax.tree.map(operator.itemgetter(indices), initial)
+        rollout_seed = _rollout_seed(config.seed, task_id, batch_index)
+        result = rollout(env, policy, states, env.max_steps, jax.random.key(rollout_seed), record=True)
+        success, length = np.asarray(result.success), np.asarray(result.length)
+        trajectory = {key: np.asarray(value) for key, value in result.trajectory.items()}
+        for row, index in enumerate(indices):
+            if not success[row]:
+                counts.failed += 1
+                progress.set_postfix(dropped=counts.failed)
+                continue
+            steps = np.arange(int(length[row]))
+            actions = trajectory["action"][row, steps].astype(np.float32)
+            if config.filter_noops:
+                noop = noop_steps(actions)
+                counts.noop_steps_dropped += int(noop.sum())
+                steps = steps[~noop]
+            qpos, qvel = _replay_state(initial, int(index))
+            reward = np.zeros(len(steps), np.float32)
+            reward[-1] = 1.0
+            kept += 1
+            counts.kept += 1
+            progress.update()
+            yield Episode(
+                image=trajectory["image"][row, steps].astype(np.uint8),
+                wrist_image=trajectory["wrist_image"][row, steps].astype(np.uint8),
+                state=trajectory["state"][row, steps].astype(np.float32),
+                action=trajectory["action"][row, steps].astype(np.float32),
+                reward=reward,
+                instruction=instruction,
+                task_id=task_id,
+                metadata={
+                    "episode_id": f"task{task_id:02d}_init{int(index):04d}",
+                    "suite": config.suite,
+                    "task_id": task_id,
+                    "instruction": instruction,
+                    "seed": config.seed,
+                    "num_initial_states": num_states,
+                    "initial_state_index": int(index),
+                    "initial_qpos": qpos,
+                    "initial_qvel": qvel,
+                    "image_size": config.image_size,
+                    "rollout_seed": rollout_seed,
+                    "expert_noise_scale": config.expert_noise_scale,
+                    "expert_timing_jitter": config.expert_timing_jitter,
+                    "kept_step_indices": steps.astype(np.int32),
+                },
+            )
+            if kept == config.demos_per_task:
+                return
+    raise DatasetError(
+        f"dataset {config.name!r}: task {task_id} ({instruction!r}) gave {kept} successful episodes out of "
+        f"{num_states} attempts, fewer than the {config.demos_per_task} asked for; raise --attempts-factor"
+    )
+
+
+def generate_episodes(
+    env: Any, expert_policy: Callable, rollout: Callable, config: BuildConfig, counts: BuildCounts
+) -> Iterator[Episode]:
+    """Successful expert episodes of every task of ``env``, task by task (``counts`` is updated as they come).
+
+    ``expert_policy(env, noise_scale, timing_jitter)`` and ``rollout(env, policy, initial_states, max_steps,
+    rng, record=True)`` are ``envs.experts.expert_policy`` and ``envs.rollout.rollout``; the rollout result
+    has ``success`` (B,), ``length`` (B,) and ``trajectory`` with ``image``, ``wrist_image`` (B, T, H, W, 3),
+    ``state`` (B, T, S) and ``action`` (B, T, D).
+    """
+    policy = expert_policy(env, config.expert_noise_scale, config.expert_timing_jitter)
+    num_tasks = len(env.instructions)
+    with tqdm.tqdm(
+        total=num_tasks * config.demos_per_task, desc=f"{config.name} demos", unit="ep"
+    ) as progress:
+        for task_id in range(num_tasks):
+            yield from _task_episodes(env, rollout, policy, task_id, config, counts, progress)
+
+
+def build_dataset(
+    config: BuildConfig,
+    out: pathlib.Path,
+    env: Any = None,
+    expert_policy: Callable | None = None,
+    rollout: Callable | None = None,
+) -> tuple[pathlib.Path, BuildCounts]:
+    """Generates, writes and summarises the dataset; returns its directory and the counts.
+
+    ``env``, ``expert_policy`` and ``rollout`` default to the ``envs`` package's (tests pass stand-ins).
+    """
+    if env is None or expert_policy is None or rollout is None:
+        import envs
+        import envs.experts
+        import envs.rollout
+
+        env = env if env is not None else envs.make(config.suite, image_size=config.image_size)
+        expert_policy = expert_policy or envs.experts.expert_policy
+        rollout = rollout or envs.rollout.rollout
+    counts = BuildCounts()
+    stored: list[Episode] = []
+
+    def keep_light(episodes: Iterator[Episode]) -> Iterator[Episode]:
+        """Passes episodes to the writer, keeping only what the statistics need (no images) in memory."""
+        for episode in episodes:
+            stored.append(
+                dataclasses.replace(episode, image=episode.image[:0], wrist_image=episode.wrist_image[:0])
+            )
+            yield episode
+
+    episodes = generate_episodes(env, expert_policy, rollout, config, counts)
+    dataset_dir = write_dataset(
+        keep_light(episodes), root=out, name=config.name, image_size=config.image_size
+    )
+    save_dataset_statistics(dataset_dir, stored)
+    return dataset_dir, counts
+
+
+def _directory_size(path: pathlib.Path) -> int:
+    return sum(file.stat().st_size for file in path.rglob("*") if file.is_file())
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--suite", required=True, help="task suite: spatial, object, goal or long")
+    parser.add_argument("--demos-per-task", type=int, default=50)
+    parser.add_argument(
+        "--out", type=pathlib.Path, default=cache_dir() / "datasets", help="dataset root directory"
+    )
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=1, help="must differ from envs.core.EVALUATION_SEED")
+    parser.add_argument("--expert-noise-scale", type=float, default=0.0)
+    parser.add_argument("--expert-timing-jitter", type=int, default=0, help="in control steps")
+    parser.add_argument(
+        "--filter-noops", action="store_true", help="drop no-op steps (OpenVLA's LIBERO rule)"
+    )
+    parser.add_argument("--attempts-factor", type=float, default=2.0, help="initial states per task / demos")
+    parser.add_argument("--rollout-batch", type=int, default=64, help="episodes rolled out at once")
+    args = parser.parse_args(argv)
+    config = BuildConfig(
+        suite=args.suite,
+        demos_per_task=args.demos_per_task,
+        image_size=args.image_size,
+        seed=args.seed,
+        expert_noise_scale=args.expert_noise_scale,
+        expert_timing_jitter=args.expert_timing_jitter,
+        filter_noops=args.filter_noops,
+        attempts_factor=args.attempts_factor,
+        rollout_batch=args.rollout_batch,
+    )
+    began = time.perf_counter()
+    dataset_dir, counts = build_dataset(config, args.out)
+    print(
+        f"{dataset_dir}: kept {counts.kept} successful episodes, dropped {counts.failed} failed ones"
+        + (f" and {counts.noop_steps_dropped} no-op steps" if config.filter_noops else "")
+        + f"; {_directory_size(dataset_dir) / 2**20:.1f} MiB in {time.perf_counter() - began:.0f} s"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,272 @@
+"""The training loader: windows of T history observations with K-step action chunks, shuffled and batched.
+
+Every step t of every episode is one sample. Its window holds the T observations ending at t and, for each of
+those T steps, the K actions starting there (see ``mee_jax/batch.py`` for the keys, dtypes and shapes).
+History steps before the episode start repeat the first observation and have ``obs_mask`` False; chunk steps
+past the episode end repeat the last action and have ``action_mask`` False (so do all chunk steps of padded
+history steps).
+
+The episodes are held in memory, concatenated step by step, already normalised, so a batch is a handful of
+NumPy gathers. (An LIBERO-sized suite at 128x128 is ~7 GB of images; a lazy reader is the way to go beyond
+RAM.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import pathlib
+import queue
+import threading
+from collections.abc import Iterator, Sequence
+
+import jax
+import numpy as np
+
+from mee_jax.batch import TOKEN_LENGTH
+from mee_jax.data.regimes import DataRegime, apply_regime
+from mee_jax.data.rlds import DatasetError, Episode, read_episodes
+from mee_jax.data.stats import (
+    STATS_FILENAME,
+    NormalizationStats,
+    compute_stats,
+    normalize_actions,
+    normalize_state,
+)
+from mee_jax.data.tokenizer import InstructionTokenizer
+
+TOKENIZER_FILENAME = "tokenizer.json"
+Batch = dict[str, np.ndarray]
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeStore:
+    """All steps of all episodes concatenated along axis 0 (N steps, E episodes), normalised."""
+
+    image: np.ndarray  # uint8 (N, H, W, 3)
+    wrist_image: np.ndarray  # uint8 (N, H, W, 3)
+    state: np.ndarray  # float32 (N, S), normalised
+    actions: np.ndarray  # float32 (N, D), normalised
+    step_episode: np.ndarray  # int64 (N,): the episode of each step
+    episode_start: np.ndarray  # int64 (E,): index of each episode's first step
+    episode_length: np.ndarray  # int64 (E,)
+    instruction_tokens: np.ndarray  # int32 (E, L)
+    task_id: np.ndarray  # int32 (E,)
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.actions)
+
+
+def build_store(
+    episodes: Sequence[Episode],
+    stats: NormalizationStats,
+    tokenizer: InstructionTokenizer,
+    *,
+    dataset: str = "?",
+) -> EpisodeStore:
+    """Normalises and concatenates ``episodes``; they must share image, state and action shapes."""
+    if not episodes:
+        raise DatasetError(f"dataset {dataset!r}: no episodes to load")
+    first = episodes[0]
+    for index, episode in enumerate(episodes):
+        for key, value, reference in (
+            ("observation/image", episode.image, first.image),
+            ("observation/wrist_image", episode.wrist_image, first.wrist_image),
+            ("observation/state", episode.state, first.state),
+            ("action", episode.action, first.action),
+        ):
+            if value.shape[1:] != reference.shape[1:]:
+                raise DatasetError(
+                    f"dataset {dataset!r}, episode {index} ({episode.episode_id!r}): key {key!r} has "
+                    f"per-step shape {value.shape[1:]}, episode 0 has {reference.shape[1:]}"
+                )
+    lengths = np.array([episode.num_steps for episode in episodes], np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    return EpisodeStore(
+        image=np.concatenate([episode.image for episode in episodes]),
+        wrist_image=np.concatenate([episode.wrist_image for episode in episodes]),
+        state=normalize_state(np.concatenate([episode.state for episode in episodes]), stats),
+        actions=normalize_actions(np.concatenate([episode.action for episode in episodes]), stats),
+        step_episode=np.repeat(np.arange(len(episodes)), lengths),
+        episode_start=starts,
+        episode_length=lengths,
+        instruction_tokens=tokenizer.encode([episode.instruction for episode in episodes], TOKEN_LENGTH),
+        task_id=np.array([episode.task_id for episode in episodes], np.int32),
+    )
+
+
+def gather_windows(store: EpisodeStore, steps: np.ndarray, history: int, chunk: int) -> Batch:
+    """The batch of windows ending at the flat step indices ``steps`` (B,), per the ``mee_jax.batch``
+    contract."""
+    episode = store.step_episode[steps]
+    start = store.episode_start[episode][:, None]  # (B, 1)
+    length = store.episode_length[episode][:, None, None]  # (B, 1, 1)
+    history_time = (steps[:, None] - start) + np.arange(
+        1 - history, 1
+    )  # (B, T), episode time, < 0 is padding
+    obs_mask = history_time >= 0
+    clamped_time = np.maximum(history_time, 0)
+    obs_index = start + clamped_time
+    chunk_time = clamped_time[:, :, None] + np.arange(chunk)  # (B, T, K)
+    action_mask = obs_mask[:, :, None] & (chunk_time < length)
+    action_index = start[:, :, None] + np.minimum(chunk_time, length - 1)
+    return {
+        "image": np.take(store.image, obs_index, axis=0),
+        "wrist_image": np.take(store.wrist_image, obs_index, axis=0),
+        "state": np.take(store.state, obs_index, axis=0),
+        "obs_mask": obs_mask,
+        "instruction_tokens": store.instruction_tokens[episode],
+        "task_id": store.task_id[episode],
+        "actions": np.take(store.actions, action_index, axis=0),
+        "action_mask": action_mask,
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchLoader:
+    """Shuffled batches of windows: epoch e visits every step once in the order of ``default_rng([seed, e])``.
+
+    ``drop_remainder`` drops the last incomplete batch of each epoch (fixed shapes for jit); otherwise it is
+    yielded smaller.
+    """
+
+    store: EpisodeStore
+    batch_size: int
+    history: int
+    chunk: int
+    seed: int = 0
+    drop_remainder: bool = True
+
+    def __post_init__(self):
+        if min(self.batch_size, self.history, self.chunk) < 1:
+            raise ValueError(
+                f"batch_size, history, chunk must be >= 1, got {self.batch_size, self.history, self.chunk}"
+            )
+        if self.drop_remainder and self.batches_per_epoch == 0:
+            raise DatasetError(
+                f"batch_size {self.batch_size} exceeds the {self.store.num_steps} samples of the dataset "
+                "and drop_remainder is set: no batch at all"
+            )
+
+    @property
+    def batches_per_epoch(self) -> int:
+        full, rest = divmod(self.store.num_steps, self.batch_size)
+        return full + (0 if self.drop_remainder or rest == 0 else 1)
+
+    def epoch(self, epoch: int) -> Iterator[Batch]:
+        """The batches of one epoch."""
+        order = np.random.default_rng([self.seed, epoch]).permutation(self.store.num_steps)
+        for index in range(self.batches_per_epoch):
+            steps = order[index * self.batch_size : (index + 1) * self.batch_size]
+            yield gather_windows(self.store, steps, self.history, self.chunk)
+
+    def __iter__(self) -> Iterator[Batch]:
+        """Batches forever, epoch after epoch."""
+        for epoch in itertools.count():
+            yield from self.epoch(epoch)
+
+
+def split_for_devices(batch: Batch, num_devices: int) -> Batch:
+    """Reshapes every array ``(B, ...)`` to ``(num_devices, B // num_devices, ...)`` for ``pmap``."""
+    size = len(batch["task_id"])
+    if size % num_devices:
+        raise ValueError(f"batch of {size} windows does not split evenly over {num_devices} devices")
+    return {
+        key: value.reshape(num_devices, size // num_devices, *value.shape[1:]) for key, value in batch.items()
+    }
+
+
+def prefetch_to_device(
+    batches: Iterator[Batch], size: int = 2, sharding: jax.sharding.Sharding | None = None
+) -> Iterator[dict[str, jax.Array]]:
+    """Produces and ``jax.device_put``s the next ``size`` batches on a background thread while the caller
+    trains.
+
+    ``sharding`` (e.g. ``NamedSharding(mesh, PartitionSpec('data'))``) splits each batch over devices; the
+    default puts it on the default device. An exception in the producer is re-raised in the consumer.
+    """
+    ready: queue.Queue = queue.Queue(maxsize=size)
+    stop = threading.Event()
+    done = object()
+
+    def offer(item) -> bool:
+        """Queues ``item`` unless the consumer has gone away; returns whether to keep producing."""
+        while not stop.is_set():
+            try:
+                ready.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce():
+        try:
+            for batch in batches:
+                if not offer(jax.device_put(batch, sharding)):
+                    return
+            offer(done)
+        except BaseException as error:  # handed to the consumer, which re-raises it
+            offer(error)
+
+    thread = threading.Thread(target=produce, name="mee_jax-prefetch", daemon=True)
+    thread.start()
+    try:
+        while (item := ready.get()) is not done:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+
+
+def dataset_statistics(episodes: Sequence[Episode]) -> tuple[NormalizationStats, InstructionTokenizer]:
+    """Normalisation statistics and tokenizer of a (full, clean) training dataset."""
+    stats = compute_stats([episode.state for episode in episodes], [episode.action for episode in episodes])
+    return stats, InstructionTokenizer.from_texts(episode.instruction for episode in episodes)
+
+
+def save_dataset_statistics(dataset_dir: str | pathlib.Path, episodes: Sequence[Episode]) -> None:
+    """Writes ``normalization.json`` and ``tokenizer.json`` next to the dataset."""
+    stats, tokenizer = dataset_statistics(episodes)
+    stats.save(pathlib.Path(dataset_dir) / STATS_FILENAME)
+    tokenizer.save(pathlib.Path(dataset_dir) / TOKENIZER_FILENAME)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingData:
+    """What a training run needs from its dataset (stats, tokenizer and regime go into config/checkpoints)."""
+
+    loader: BatchLoader
+    stats: NormalizationStats
+    tokenizer: InstructionTokenizer
+    regime_record: dict
+    dataset_dir: pathlib.Path
+
+
+def load_training_data(
+    dataset_dir: str | pathlib.Path,
+    *,
+    batch_size: int,
+    history: int,
+    chunk: int,
+    seed: int = 0,
+    regime: DataRegime | None = None,
+    drop_remainder: bool = True,
+) -> TrainingData:
+    """Reads the dataset, applies ``regime`` (default: the standard one); returns loader and statistics.
+
+    The statistics and tokenizer saved next to the dataset are used when present (our datasets); otherwise
+    (an external RLDS dataset) they are computed from all its episodes.
+    """
+    dataset_dir = pathlib.Path(dataset_dir)
+    episodes = read_episodes(dataset_dir)
+    if (dataset_dir / STATS_FILENAME).exists() and (dataset_dir / TOKENIZER_FILENAME).exists():
+        stats = NormalizationStats.load(dataset_dir / STATS_FILENAME)
+        tokenizer = InstructionTokenizer.load(dataset_dir / TOKENIZER_FILENAME)
+    else:
+        stats, tokenizer = dataset_statistics(episodes)
+    selected, record = apply_regime(episodes, regime or DataRegime(), dataset=str(dataset_dir))
+    store = build_store(selected, stats, tokenizer, dataset=str(dataset_dir))
+    loader = BatchLoader(store, batch_size, history, chunk, seed=seed, drop_remainder=drop_remainder)
+    return TrainingData(loader, stats, tokenizer, record, dataset_dir)

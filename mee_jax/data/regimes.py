@@ -1,0 +1,159 @@
+"""The paper's training-data regimes: few-shot, task imbalance, image noise and action noise.
+
+A regime is one frozen config (``DataRegime``), applied once to the episodes of a training dataset before the
+loader sees them: it selects demonstrations (few-shot or imbalance) and then corrupts the kept ones (image
+and/or action noise, the "noisy supervision" setting, so a corrupted frame is the same every epoch).
+Everything is deterministic given ``DataRegime.seed``; each part draws from its own stream, so e.g. adding
+action noise does not change which demonstrations a few-shot regime keeps. ``apply_regime`` returns a record
+of what it did (the config, the kept episodes, the per-task counts) for the run's config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+
+import numpy as np
+
+from mee_jax.data import noise
+from mee_jax.data.rlds import DatasetError, Episode
+
+# Independent random streams per purpose: np.random.default_rng([seed, stream, ...]).
+_FEW_SHOT, _IMBALANCE_TASKS, _IMBALANCE_DEMOS, _IMAGE_NOISE, _ACTION_NOISE = range(5)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataRegime:
+    """Which regime to train under; the default is the standard (full, clean) dataset.
+
+    few_shot_fraction: keep this fraction r of each task's demonstrations (``max(1, round(r * n))``, drawn
+      at random), e.g. the paper's 0.2.
+    imbalance_minority_demos: imbalance: ``imbalance_majority_tasks`` tasks (drawn at random) keep
+      ``imbalance_majority_demos`` demonstrations (the paper's 5 and 40), the others keep this many
+      (the paper's m in {10, 4, 1}: imbalance ratios 4, 10, 40). See ``DataRegime.imbalanced``.
+    image_noise: one of ``noise.IMAGE_NOISES`` applied to both cameras of every kept frame.
+    action_noise: one of ``noise.ACTION_NOISES`` applied to every kept action.
+    """
+
+    few_shot_fraction: float | None = None
+    imbalance_minority_demos: int | None = None
+    imbalance_majority_demos: int = 40
+    imbalance_majority_tasks: int = 5
+    image_noise: str | None = None
+    action_noise: str | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.few_shot_fraction is not None and not 0 < self.few_shot_fraction <= 1:
+            raise ValueError(f"few_shot_fraction must be in (0, 1], got {self.few_shot_fraction}")
+        if self.few_shot_fraction is not None and self.imbalance_minority_demos is not None:
+            raise ValueError("few-shot and imbalance regimes select demonstrations differently; choose one")
+        if self.imbalance_minority_demos is not None and not (
+            1 <= self.imbalance_minority_demos <= self.imbalance_majority_demos
+        ):
+            raise ValueError(
+                f"imbalance_minority_demos must be in [1, {self.imbalance_majority_demos}], "
+                f"got {self.imbalance_minority_demos}"
+            )
+        if self.image_noise is not None and self.image_noise not in noise.IMAGE_NOISES:
+            raise ValueError(
+                f"unknown image_noise {self.image_noise!r}; expected one of {noise.IMAGE_NOISES}"
+            )
+        if self.action_noise is not None and self.action_noise not in noise.ACTION_NOISES:
+            raise ValueError(
+                f"unknown action_noise {self.action_noise!r}; expected one of {noise.ACTION_NOISES}"
+            )
+
+    @classmethod
+    def imbalanced(cls, ratio: float, *, majority_demos: int = 40, seed: int = 0) -> DataRegime:
+        """The imbalance regime of a given ratio: ``ratio >= 1`` is majority/minority (the main text's 4, 10,
+        40 -> 10, 4, 1 demos); ``ratio < 1`` is minority/majority (the appendix's 0.25 -> 10 demos)."""
+        minority = majority_demos / ratio if ratio >= 1 else majority_demos * ratio
+        return cls(
+            imbalance_minority_demos=max(1, math.floor(minority + 0.5)),
+            imbalance_majority_demos=majority_demos,
+            seed=seed,
+        )
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _by_task(episodes: Sequence[Episode]) -> dict[int, list[int]]:
+    """Episode positions grouped by task id, in dataset order."""
+    groups: dict[int, list[int]] = defaultdict(list)
+    for position, episode in enumerate(episodes):
+        groups[episode.task_id].append(position)
+    return dict(sorted(groups.items()))
+
+
+def _draw(positions: list[int], count: int, rng: np.random.Generator) -> list[int]:
+    """``count`` of ``positions`` at random, returned in dataset order."""
+    return sorted(rng.choice(positions, size=count, replace=False).tolist())
+
+
+def _select(episodes: Sequence[Episode], regime: DataRegime, dataset: str) -> tuple[list[int], dict]:
+    groups = _by_task(episodes)
+    extra: dict = {}
+    if regime.few_shot_fraction is not None:
+        kept = []
+        for task, positions in groups.items():
+            count = max(1, math.floor(regime.few_shot_fraction * len(positions) + 0.5))
+            kept += _draw(positions, count, np.random.default_rng([regime.seed, _FEW_SHOT, task]))
+    elif regime.imbalance_minority_demos is not None:
+        tasks = list(groups)
+        if len(tasks) <= regime.imbalance_majority_tasks:
+            raise DatasetError(
+                f"dataset {dataset!r}: imbalance needs more than {regime.imbalance_majority_tasks} tasks, "
+                f"it has {len(tasks)}"
+            )
+        task_rng = np.random.default_rng([regime.seed, _IMBALANCE_TASKS])
+        majority = sorted(
+            task_rng.choice(tasks, size=regime.imbalance_majority_tasks, replace=False).tolist()
+        )
+        kept = []
+        for task, positions in groups.items():
+            count = regime.imbalance_majority_demos if task in majority else regime.imbalance_minority_demos
+            if len(positions) < count:
+                raise DatasetError(
+                    f"dataset {dataset!r}: imbalance wants {count} demonstrations of task {task}, "
+                    f"it has {len(positions)}"
+                )
+            kept += _draw(positions, count, np.random.default_rng([regime.seed, _IMBALANCE_DEMOS, task]))
+        extra["majority_tasks"] = majority
+    else:
+        kept = list(range(len(episodes)))
+    return sorted(kept), extra
+
+
+def apply_regime(
+    episodes: Sequence[Episode], regime: DataRegime, *, dataset: str = "?"
+) -> tuple[list[Episode], dict]:
+    """The episodes a run under ``regime`` trains on, and the record of the regime for the run's config."""
+    if not episodes:
+        raise DatasetError(f"dataset {dataset!r}: no episodes to apply the regime to")
+    kept, extra = _select(episodes, regime, dataset)
+    selected = [episodes[position] for position in kept]
+    corrupted = []
+    for position, episode in zip(kept, selected):
+        changes = {}
+        if regime.image_noise is not None:
+            rng = np.random.default_rng([regime.seed, _IMAGE_NOISE, position])
+            changes["image"] = noise.corrupt_images(regime.image_noise, episode.image, rng)
+            changes["wrist_image"] = noise.corrupt_images(regime.image_noise, episode.wrist_image, rng)
+        if regime.action_noise is not None:
+            rng = np.random.default_rng([regime.seed, _ACTION_NOISE, position])
+            changes["action"] = noise.corrupt_actions(regime.action_noise, episode.action, rng)
+        corrupted.append(dataclasses.replace(episode, **changes) if changes else episode)
+    counts: dict[int, int] = defaultdict(int)
+    for episode in corrupted:
+        counts[episode.task_id] += 1
+    record = {
+        **regime.to_dict(),
+        **extra,
+        "demos_per_task": {str(task): count for task, count in sorted(counts.items())},
+        "kept_episode_ids": [episode.episode_id for episode in corrupted],
+    }
+    return corrupted, record

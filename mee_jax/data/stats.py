@@ -1,0 +1,109 @@
+"""Normalisation statistics of proprioception and actions, computed once over a training dataset.
+
+* State: z-score per dimension, ``(s - mean) / max(std, std_floor)`` (the floor keeps a dimension that is
+  constant in the demonstrations, e.g. a fixed orientation, from blowing up small deviations at evaluation).
+* Actions: OpenVLA's ``BOUNDS_Q99`` scheme: the per-dimension 1st and 99th percentiles map to -1 and 1. Unlike
+  OpenVLA the result is *not clipped* to [-1, 1]: the map stays exactly invertible (``unnormalize_actions``
+  is what evaluation uses), and the outliers of the noisy-action regimes stay the outliers the experiment is
+  about instead of being capped at the percentile bounds. A dimension whose values are all exactly -1 or +1
+  (the gripper command) is passed through unchanged, and a near-constant dimension gets a floored half-range
+  so it maps to about 0 instead of dividing by ~0.
+
+Statistics are computed on the full clean training dataset and shared by every data regime of it, so runs that
+differ in regime see the same normalisation. They are saved as JSON next to the dataset and into checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from collections.abc import Sequence
+
+import numpy as np
+
+STATS_FILENAME = "normalization.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class NormalizationStats:
+    """Per-dimension statistics; every array is float32 of shape ``(S,)`` (state) or ``(D,)`` (actions)."""
+
+    state_mean: np.ndarray
+    state_std: np.ndarray  # already floored
+    action_center: np.ndarray  # (q01 + q99) / 2, or 0 for passthrough dimensions
+    action_half_range: np.ndarray  # (q99 - q01) / 2 floored, or 1 for passthrough dimensions
+    action_q01: np.ndarray
+    action_q99: np.ndarray
+    action_passthrough: np.ndarray  # bool (D,): dimensions already in {-1, +1}, left unchanged
+
+    def to_dict(self) -> dict:
+        return {field.name: getattr(self, field.name).tolist() for field in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> NormalizationStats:
+        missing = [field.name for field in dataclasses.fields(cls) if field.name not in data]
+        if missing:
+            raise ValueError(f"normalisation statistics lack the keys {missing}")
+        return cls(
+            **{
+                field.name: np.asarray(
+                    data[field.name], bool if field.name == "action_passthrough" else np.float32
+                )
+                for field in dataclasses.fields(cls)
+            }
+        )
+
+    def save(self, path: str | pathlib.Path) -> None:
+        pathlib.Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path) -> NormalizationStats:
+        return cls.from_dict(json.loads(pathlib.Path(path).read_text()))
+
+
+def compute_stats(
+    states: Sequence[np.ndarray],
+    actions: Sequence[np.ndarray],
+    *,
+    state_std_floor: float = 1e-2,
+    action_half_range_floor: float = 1e-3,
+) -> NormalizationStats:
+    """Statistics over all steps of all episodes: ``states[i]`` is ``(N_i, S)``, ``actions[i]`` is ``(N_i,
+    D)``."""
+    all_states = np.concatenate(states).astype(np.float64)
+    all_actions = np.concatenate(actions).astype(np.float64)
+    if len(all_actions) == 0:
+        raise ValueError("cannot compute normalisation statistics of an empty dataset")
+    q01, q99 = np.quantile(all_actions, [0.01, 0.99], axis=0)
+    passthrough = np.all(np.abs(all_actions) == 1.0, axis=0)
+    center = np.where(passthrough, 0.0, (q01 + q99) / 2)
+    half_range = np.where(passthrough, 1.0, np.maximum((q99 - q01) / 2, action_half_range_floor))
+    return NormalizationStats(
+        state_mean=all_states.mean(0).astype(np.float32),
+        state_std=np.maximum(all_states.std(0), state_std_floor).astype(np.float32),
+        action_center=center.astype(np.float32),
+        action_half_range=half_range.astype(np.float32),
+        action_q01=q01.astype(np.float32),
+        action_q99=q99.astype(np.float32),
+        action_passthrough=passthrough,
+    )
+
+
+def normalize_state(state: np.ndarray, stats: NormalizationStats) -> np.ndarray:
+    """``(..., S)`` raw proprioception -> z-scores, float32."""
+    return ((state - stats.state_mean) / stats.state_std).astype(np.float32)
+
+
+def normalize_actions(actions: np.ndarray, stats: NormalizationStats) -> np.ndarray:
+    """``(..., D)`` env actions -> normalised targets (q01 -> -1, q99 -> +1; not clipped), float32."""
+    return ((actions - stats.action_center) / stats.action_half_range).astype(np.float32)
+
+
+def unnormalize_actions(actions, stats: NormalizationStats):
+    """Inverse of ``normalize_actions``: ``(..., D)`` policy outputs -> env actions.
+
+    Works on NumPy and JAX arrays (it is only arithmetic), so it can sit inside a jitted rollout. Clipping to
+    the env's action bounds is the env's business, not this function's.
+    """
+    return actions * stats.action_half_range + stats.action_center

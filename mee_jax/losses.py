@@ -1,0 +1,289 @@
+"""Trajectory-level Minimum-Error-Entropy losses (T-MEE, Cw-TMEE, Ew-TMEE), MSE, and the training objective.
+
+All functions are pure and jit-compiled. ``errors`` has shape ``(..., D)``: every leading axis is a sample axis
+(batch B, history T, chunk K, diffusion repeats, ...), flattened into N samples e_i ∈ R^D. ``where`` (the leading
+shape) keeps samples; N counts the kept ones, and a dropped sample has no influence on the value or the
+gradient, whatever it holds (NaN included).
+
+With ``axis_name`` (inside ``pmap``/``shard_map``) the errors of all devices are gathered and each device
+computes the loss of the *global* batch; the gradient a device gets for its own errors is that of the global
+loss (see :mod:`mee_jax._collectives`: combine per-device parameter gradients with ``psum``).
+
+References:
+  "Reshaping Action Error Distributions for Reliable Vision-Language-Action Models", Eqs. (t-mee), (mee-obj),
+  (total_loss) and the appendix's two-phase schedule.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+from mee_jax import _collectives, _pairwise
+from mee_jax._pairwise import Method
+
+LossName = Literal["mse", "tmee", "cw_tmee", "ew_tmee"]
+Granularity = Literal["step", "chunk"]
+
+_STATIC = ("axis_name", "method", "block_rows")
+
+
+def _flatten(errors: jax.Array, where: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+    """(..., D) errors and (...) mask → (N, D) errors and (N,) bool mask."""
+    errors = jnp.asarray(errors)
+    if errors.ndim < 1:
+        raise ValueError(f"errors must have shape (..., D), got a scalar of shape {errors.shape}")
+    if where is None:
+        mask = jnp.ones(errors.shape[:-1], bool)
+    else:
+        where = jnp.asarray(where)
+        if where.shape != errors.shape[:-1]:
+            raise ValueError(
+                f"where must have the leading shape of errors {errors.shape[:-1]}, got {where.shape}"
+            )
+        mask = where.astype(bool)
+    if not jnp.issubdtype(errors.dtype, jnp.floating):
+        errors = errors.astype(jnp.float32)
+    return errors.reshape(-1, errors.shape[-1]), mask.reshape(-1)
+
+
+def _kept_samples(errors, where, axis_name):
+    """Flattened, globally gathered samples with dropped ones zeroed: (N, D) errors, (N,) mask, count."""
+    samples, mask = _flatten(errors, where)
+    if axis_name is not None:
+        samples = _collectives.gather_replicated(samples, axis_name)
+        mask = _collectives.gather_mask(mask, axis_name)
+    samples = jnp.where(mask[:, None], samples, 0.0)
+    return samples, mask, jnp.sum(mask)
+
+
+def _log_keep(mask, dtype):
+    return jnp.where(mask, jnp.zeros((), dtype), -jnp.inf)
+
+
+def _log_importance_weights(samples, mask, sigma_w):
+    """log w_i, w = softmax over kept samples of −‖e_i‖²/2σ_w² (the paper's reliability weights)."""
+    logits = jnp.where(mask, -jnp.sum(jnp.square(samples), axis=-1) / (2.0 * sigma_w**2), -jnp.inf)
+    return logits - _pairwise.safe_logsumexp(logits)
+
+
+def _empty_to_zero(value, count):
+    """The entropy of an empty error set is undefined: report 0 (and a zero gradient) instead of NaN."""
+    return jnp.where(count > 0, value, 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("axis_name",))
+def mse(
+    predictions: jax.Array,
+    targets: jax.Array,
+    *,
+    where: jax.Array | None = None,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """Mean squared error over kept samples and all D dimensions (PyTorch's ``MSELoss`` on kept samples).
+
+    Args:
+      predictions, targets: (..., D).
+      where: (...) bool, samples to keep; default all.
+      axis_name: mean over the global batch of a ``pmap``/``shard_map`` axis.
+
+    Returns:
+      Scalar; 0 when no sample is kept.
+    """
+    errors, mask = _flatten(jnp.asarray(predictions) - jnp.asarray(targets), where)
+    squared = jnp.sum(jnp.where(mask[:, None], jnp.square(errors), 0.0))
+    count = jnp.sum(mask) * errors.shape[-1]
+    if axis_name is not None:
+        squared = _collectives.sum_replicated(squared, axis_name)
+        count = jax.lax.psum(count, axis_name)
+    return squared / jnp.maximum(count, 1)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def tmee(
+    errors: jax.Array,
+    *,
+    sigma: float | jax.Array = 0.5,
+    where: jax.Array | None = None,
+    axis_name: str | None = None,
+    method: Method = "auto",
+    block_rows: int | None = None,
+) -> jax.Array:
+    """Trajectory-level MEE: the quadratic Rényi entropy of the error set with a Gaussian kernel (Eq. t-mee).
+
+        T-MEE = −log( 1/N² Σ_ij exp(−‖e_i − e_j‖² / 2σ²) ),   0 ≤ T-MEE ≤ log N.
+
+    Args:
+      errors: (..., D) action errors; leading axes are samples.
+      sigma: kernel bandwidth σ (the paper uses 0.5 on normalised actions).
+      where: (...) bool, samples to keep; default all.
+      axis_name: compute the loss of the global batch over this ``pmap``/``shard_map`` axis.
+      method: "dense" (N×N logits, plain autodiff), "blockwise" (O(N·block) memory, custom VJP) or "auto".
+      block_rows: rows per block for the blockwise form.
+
+    Returns:
+      Scalar; 0 when no sample is kept.
+    """
+    samples, mask, count = _kept_samples(errors, where, axis_name)
+    log_keep = _log_keep(mask, samples.dtype)
+    log_sum = _pairwise.log_kernel_sum(samples, samples, log_keep, log_keep, sigma, method=method, block_rows=block_rows)
+    return _empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def cw_tmee(
+    errors: jax.Array,
+    *,
+    sigma: float | jax.Array = 0.5,
+    sigma_w: float | jax.Array = 0.5,
+    where: jax.Array | None = None,
+    axis_name: str | None = None,
+    method: Method = "auto",
+    block_rows: int | None = None,
+) -> jax.Array:
+    """Chunk-weighted T-MEE (Eq. mee-obj with ω_ij = w_i / N²).
+
+        Cw-TMEE = −log Σ_ij (w_i / N²) exp(−‖e_i − e_j‖² / 2σ²),   w = softmax_i(−‖e_i‖² / 2σ_w²).
+
+    The weights emphasise small ("reliable") errors as the anchor of each pair. As the paper defines it,
+    Σ_ij ω_ij = 1/N, so the value is ≥ log N (a constant offset; the gradient is unaffected).
+
+    Args: as :func:`tmee`, plus ``sigma_w``, the bandwidth of the reliability weights (paper: 0.5).
+    """
+    samples, mask, count = _kept_samples(errors, where, axis_name)
+    log_weights = _log_importance_weights(samples, mask, sigma_w)
+    log_keep = _log_keep(mask, samples.dtype)
+    log_sum = _pairwise.log_kernel_sum(
+        samples, samples, log_weights, log_keep, sigma, method=method, block_rows=block_rows
+    )
+    return _empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def ew_tmee(
+    errors: jax.Array,
+    *,
+    sigma: float | jax.Array = 0.5,
+    sigma_w: float | jax.Array = 0.5,
+    where: jax.Array | None = None,
+    axis_name: str | None = None,
+    method: Method = "auto",
+    block_rows: int | None = None,
+) -> jax.Array:
+    """Element-weighted T-MEE (Eq. mee-obj with ω_ij = w_i w_j): a weighted Rényi entropy, Σ ω = 1.
+
+        Ew-TMEE = −log Σ_ij w_i w_j exp(−‖e_i − e_j‖² / 2σ²),   w = softmax_i(−‖e_i‖² / 2σ_w²).
+
+    Args: as :func:`cw_tmee`.
+    """
+    samples, mask, count = _kept_samples(errors, where, axis_name)
+    log_weights = _log_importance_weights(samples, mask, sigma_w)
+    log_sum = _pairwise.log_kernel_sum(
+        samples, samples, log_weights, log_weights, sigma, method=method, block_rows=block_rows
+    )
+    return _empty_to_zero(-log_sum, count)
+
+
+MEE_LOSSES = {"tmee": tmee, "cw_tmee": cw_tmee, "ew_tmee": ew_tmee}
+
+
+def error_samples(
+    errors: jax.Array, where: jax.Array | None = None, *, granularity: Granularity = "step"
+) -> tuple[jax.Array, jax.Array]:
+    """Forms the MEE error samples from action-chunk errors.
+
+    Args:
+      errors: (..., K, D) errors of K-step action chunks.
+      where: (..., K) bool mask of valid chunk steps; default all.
+      granularity: "step" — one sample per chunk step, vectors in R^D (the paper's Eq. t-mee);
+        "chunk" — one sample per chunk, vectors in R^{K·D} (the authors' small-model code). A chunk is kept if
+        any of its steps is valid; its padded steps count as zero error.
+
+    Returns:
+      (samples, mask): (..., K, D) and (..., K) for "step"; (..., K·D) and (...) for "chunk".
+    """
+    errors = jnp.asarray(errors)
+    mask = jnp.ones(errors.shape[:-1], bool) if where is None else jnp.asarray(where, bool)
+    if mask.shape != errors.shape[:-1]:
+        raise ValueError(f"where must have shape {errors.shape[:-1]}, got {mask.shape}")
+    if granularity == "step":
+        return errors, mask
+    if granularity == "chunk":
+        zeroed = jnp.where(mask[..., None], errors, 0.0)
+        return zeroed.reshape(*errors.shape[:-2], -1), jnp.any(mask, axis=-1)
+    raise ValueError(f"granularity must be 'step' or 'chunk', got {granularity!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """The training objective of Eq. (total_loss) with the paper's two-phase schedule.
+
+    L = MSE + α(step) · MEE, where α(step) = 0 for the first ``warmup_fraction`` of training (MSE alone
+    "stabilises the action error distribution") and ``alpha`` afterwards.
+
+    Attributes:
+      loss: "mse" (α ≡ 0), "tmee", "cw_tmee" or "ew_tmee".
+      alpha: MEE weight after warm-up (paper: 0.01, 0.1 or 1.0).
+      sigma: kernel bandwidth (paper: 0.5).
+      sigma_w: bandwidth of the reliability weights of the weighted variants (paper: 0.5).
+      warmup_fraction: share of training steps with MSE only (paper: 1/3).
+      granularity: "step" or "chunk", see :func:`error_samples`.
+    """
+
+    loss: LossName = "tmee"
+    alpha: float = 0.1
+    sigma: float = 0.5
+    sigma_w: float = 0.5
+    warmup_fraction: float = 1.0 / 3.0
+    granularity: Granularity = "step"
+
+    def __post_init__(self):
+        if self.loss not in ("mse", *MEE_LOSSES):
+            raise ValueError(f"loss must be one of mse, {', '.join(MEE_LOSSES)}; got {self.loss!r}")
+        if not 0.0 <= self.warmup_fraction <= 1.0:
+            raise ValueError(f"warmup_fraction must be in [0, 1], got {self.warmup_fraction}")
+        if self.sigma <= 0 or self.sigma_w <= 0:
+            raise ValueError(f"sigma and sigma_w must be > 0, got {self.sigma}, {self.sigma_w}")
+
+    def mee_weight(self, step: jax.Array | int, total_steps: int) -> jax.Array:
+        """α at ``step`` of ``total_steps``: 0 before ⌈warmup_fraction · total_steps⌉, ``alpha`` from then on."""
+        if self.loss == "mse":
+            return jnp.zeros((), jnp.float32)
+        switch_step = math.ceil(self.warmup_fraction * total_steps)
+        return jnp.where(jnp.asarray(step) >= switch_step, self.alpha, 0.0).astype(jnp.float32)
+
+    def mee(self, errors: jax.Array, where: jax.Array | None, axis_name: str | None = None) -> jax.Array:
+        """The configured MEE term of (..., K, D) chunk errors (for "mse", T-MEE, as a diagnostic)."""
+        samples, mask = error_samples(errors, where, granularity=self.granularity)
+        if self.loss in ("mse", "tmee"):
+            return tmee(samples, sigma=self.sigma, where=mask, axis_name=axis_name)
+        return MEE_LOSSES[self.loss](
+            samples, sigma=self.sigma, sigma_w=self.sigma_w, where=mask, axis_name=axis_name
+        )
+
+    def __call__(
+        self,
+        errors: jax.Array,
+        where: jax.Array | None,
+        *,
+        step: jax.Array | int,
+        total_steps: int,
+        axis_name: str | None = None,
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """Total loss and its terms for (..., K, D) chunk errors with (..., K) mask at training ``step``.
+
+        The MEE term is always evaluated (it is the training curve the paper plots); before the switch its
+        weight is 0, and so is its gradient. For ``loss="mse"`` it is reported without a gradient.
+        """
+        squared = mse(errors, jnp.zeros_like(errors), where=where, axis_name=axis_name)
+        weight = self.mee_weight(step, total_steps)
+        mee_term = self.mee(errors, where, axis_name)
+        if self.loss == "mse":
+            mee_term = jax.lax.stop_gradient(mee_term)
+        total = squared + weight * mee_term
+        return total, {"loss": total, "mse": squared, "mee": mee_term, "mee_weight": weight}

@@ -1,0 +1,139 @@
+"""The builder on a stand-in env with the planned ``envs`` API (the MJX suites are tested in their own
+files)."""
+
+import hashlib
+import types
+from typing import NamedTuple
+
+import jax
+import numpy as np
+import pytest
+
+from mee_jax.data import build, rlds
+from mee_jax.data.loader import TOKENIZER_FILENAME
+from mee_jax.data.stats import STATS_FILENAME
+
+
+class _Data(NamedTuple):
+    qpos: np.ndarray
+    qvel: np.ndarray
+
+
+class _State(NamedTuple):
+    data: _Data
+
+
+class _FakeEnv:
+    instructions = ("pick up the cup", "open the drawer")
+    max_steps = 6
+
+    def initial_states(self, task_id, num, seed):
+        """qpos = (success marker, initial-state index, random); success iff the marker > 0.3."""
+        index = np.arange(num)
+        rng = np.random.default_rng([seed, task_id])
+        qpos = np.stack([(7 * index + 3 * task_id + seed) % 10 / 10, index, rng.uniform(size=num)], axis=1)
+        return _State(_Data(qpos, rng.uniform(size=(num, 2))))
+
+
+def _fake_rollout(env, policy, states, max_steps, rng, record=True):
+    """Succeeds when qpos[0] > 0.3; 3 + index % 4 steps, the second a no-op; noise from ``rng``."""
+    qpos = np.asarray(states.data.qpos)
+    batch = len(qpos)
+    length = 3 + qpos[:, 1].astype(int) % 4
+    noise = np.asarray(jax.random.uniform(rng, (batch, max_steps, 7)))
+    action = 0.1 + 0.1 * noise + qpos[:, :1, None]
+    action[:, :, -1] = 1.0
+    action[:, 1, :-1] = 0.0  # a no-op: no motion, gripper repeated
+    image = (np.arange(max_steps)[None, :, None, None, None] + 10 * qpos[:, None, None, None, :1]).astype(
+        np.uint8
+    )
+    image = np.broadcast_to(image, (batch, max_steps, 8, 8, 3))
+    return types.SimpleNamespace(
+        success=qpos[:, 0] > 0.3,
+        length=length,
+        trajectory={
+            "image": image,
+            "wrist_image": 255 - image,
+            "state": noise[..., :1].repeat(8, -1),
+            "action": action,
+        },
+    )
+
+
+def _expert(env, noise_scale, timing_jitter):
+    return (noise_scale, timing_jitter)
+
+
+def _build(out, **changes):
+    settings = {
+        "suite": "fake",
+        "demos_per_task": 3,
+        "image_size": 8,
+        "rollout_batch": 2,
+        "seed": 0,
+        **changes,
+    }
+    config = build.BuildConfig(**settings)
+    return build.build_dataset(config, out, env=_FakeEnv(), expert_policy=_expert, rollout=_fake_rollout)
+
+
+def _expected_successes(task_id, num=6, seed=0):
+    qpos = _FakeEnv().initial_states(task_id, num, seed).data.qpos
+    return [index for index in range(num) if qpos[index, 0] > 0.3]
+
+
+def test_keeps_the_first_successes_and_counts_the_failures(tmp_path):
+    dataset_dir, counts = _build(tmp_path)
+    episodes = rlds.read_episodes(dataset_dir)
+    expected = [(task, index) for task in (0, 1) for index in _expected_successes(task)[:3]]
+    assert [(e.task_id, int(e.metadata["initial_state_index"])) for e in episodes] == expected
+    assert counts.kept == 6
+    # task 0 succeeds from initial states 1, 2, 4 (0, 3 fail); task 1 from 2, 3, 5 (0, 1, 4 fail)
+    assert expected == [(0, 1), (0, 2), (0, 4), (1, 2), (1, 3), (1, 5)]
+    assert counts.failed == 5
+    first = episodes[0]
+    assert first.instruction == "pick up the cup" and first.metadata["suite"] == "fake"
+    assert first.num_steps == 3 + first.metadata["initial_state_index"] % 4
+    assert first.reward.tolist() == [0.0] * (first.num_steps - 1) + [1.0]
+    qpos = _FakeEnv().initial_states(0, 6, 0).data.qpos[first.metadata["initial_state_index"]]
+    np.testing.assert_array_equal(first.metadata["initial_qpos"], qpos)
+    assert (dataset_dir / STATS_FILENAME).exists() and (dataset_dir / TOKENIZER_FILENAME).exists()
+
+
+def test_noop_filter_drops_the_noop_step_and_records_kept_steps(tmp_path):
+    dataset_dir, counts = _build(tmp_path, filter_noops=True)
+    episodes = rlds.read_episodes(dataset_dir)
+    assert counts.noop_steps_dropped == 6
+    for episode in episodes:
+        n = 3 + episode.metadata["initial_state_index"] % 4
+        kept = [0] + list(range(2, n))
+        np.testing.assert_array_equal(episode.metadata["kept_step_indices"], kept)
+        np.testing.assert_array_equal(episode.image[:, 0, 0, 0] - episode.image[0, 0, 0, 0], kept)
+
+
+def test_noop_rule():
+    actions = np.zeros((4, 7), np.float32)
+    actions[:, -1] = [-1, -1, 1, 1]
+    actions[3, 0] = 0.5
+    np.testing.assert_array_equal(build.noop_steps(actions), [True, True, False, False])
+
+
+def test_identical_arguments_give_identical_files(tmp_path):
+    first, _ = _build(tmp_path / "a")
+    second, _ = _build(tmp_path / "b")
+    digests = [
+        {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.iterdir())}
+        for d in (first, second)
+    ]
+    assert digests[0] == digests[1]
+    assert set(digests[0]) >= {"dataset_info.json", "features.json", STATS_FILENAME, TOKENIZER_FILENAME}
+    third, _ = _build(tmp_path / "c", seed=1)
+    assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(third.iterdir())} != digests[0]
+
+
+def test_too_few_successes_is_an_error(tmp_path):
+    with pytest.raises(
+        rlds.DatasetError,
+        match=r"dataset 'fake_8px': task \d \('.*'\) gave \d successful episodes out of 4 attempts",
+    ):
+        _build(tmp_path, attempts_factor=4 / 3)

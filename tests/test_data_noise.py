@@ -1,0 +1,109 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mee_jax.data import noise
+
+
+def _images(seed=0, shape=(3, 12, 16, 3)):
+    return np.random.default_rng(seed).integers(0, 256, shape, dtype=np.uint8)
+
+
+def test_motion_blur_against_a_loop_reference():
+    images = _images()
+    blurred = noise.motion_blur(images)
+    width = images.shape[2]
+    reference = np.zeros(images.shape)
+    for x in range(width):
+        for offset in range(-2, 3):
+            source = x + offset
+            source = -source if source < 0 else (2 * (width - 1) - source if source >= width else source)
+            reference[:, :, x] += images[:, :, source] / 5
+    np.testing.assert_array_equal(blurred, np.rint(reference).astype(np.uint8))
+    # a constant image is unchanged, a vertical edge is spread over 5 columns
+    edge = np.zeros((1, 2, 10, 3), np.uint8)
+    edge[:, :, 5:] = 250
+    np.testing.assert_array_equal(
+        noise.motion_blur(edge)[0, 0, :, 0], [0, 0, 0, 50, 100, 150, 200, 250, 250, 250]
+    )
+
+
+def test_motion_blur_jax_matches_numpy_under_jit():
+    images = _images(1)
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(noise.motion_blur_jax)(jnp.asarray(images))), noise.motion_blur(images)
+    )
+
+
+def _salt_pepper_fractions(noisy, clean):
+    changed_white = np.all(noisy == 255, axis=-1) & ~np.all(clean == 255, axis=-1)
+    changed_black = np.all(noisy == 0, axis=-1) & ~np.all(clean == 0, axis=-1)
+    return changed_white.mean(), changed_black.mean()
+
+
+@pytest.mark.parametrize("backend", ["numpy", "jax"])
+def test_salt_and_pepper_fraction(backend):
+    clean = np.full((8, 64, 64, 3), 128, np.uint8)
+    if backend == "numpy":
+        noisy = noise.salt_and_pepper(clean, np.random.default_rng(0))
+    else:
+        noisy = np.asarray(jax.jit(noise.salt_and_pepper_jax)(jnp.asarray(clean), jax.random.key(0)))
+    salt, pepper = _salt_pepper_fractions(noisy, clean)
+    # 32768 pixels: binomial standard error of each fraction ~0.0017
+    assert abs(salt - 0.1) < 0.01 and abs(pepper - 0.1) < 0.01
+    untouched = np.all(noisy == 128, axis=-1)
+    assert abs(untouched.mean() - 0.8) < 0.01
+    assert np.all(untouched | np.all(noisy == 255, axis=-1) | np.all(noisy == 0, axis=-1))  # whole pixels
+
+
+@pytest.mark.parametrize("backend", ["numpy", "jax"])
+def test_gaussian_noise_sigma(backend):
+    clean = np.full((4, 64, 64, 3), 100, np.uint8)
+    if backend == "numpy":
+        noisy = noise.gaussian_noise(clean, np.random.default_rng(0))
+    else:
+        noisy = np.asarray(noise.gaussian_noise_jax(jnp.asarray(clean), jax.random.key(0)))
+    difference = noisy.astype(np.float64) - 100
+    assert noisy.dtype == np.uint8
+    assert abs(difference.mean()) < 0.2
+    assert abs(difference.std() - np.sqrt(10.0**2 + 1 / 12)) < 0.15  # rounding adds 1/12 of variance
+
+
+def test_gaussian_noise_clips_to_the_byte_range():
+    noisy = noise.gaussian_noise(
+        np.array([[[[0, 255, 0]]]], np.uint8).repeat(1000, 1), np.random.default_rng(1)
+    )
+    assert noisy[..., 0].min() == 0 and noisy[..., 1].max() == 255
+
+
+def test_corrupt_images_dispatch_and_unknown_kind():
+    images = _images(2)
+    np.testing.assert_array_equal(
+        noise.corrupt_images("motion_blur", images, np.random.default_rng(0)), noise.motion_blur(images)
+    )
+    with pytest.raises(ValueError, match="unknown image noise 'fog'"):
+        noise.corrupt_images("fog", images, np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"expected uint8 images \(..., H, W, 3\), got float32"):
+        noise.motion_blur(images.astype(np.float32))
+
+
+def test_cauchy_noise_median_absolute_deviation():
+    actions = np.zeros((20000, 7), np.float32)
+    noisy = noise.cauchy_noise(actions, np.random.default_rng(0))
+    # the median of |Cauchy(0, gamma)| is gamma
+    assert abs(np.median(np.abs(noisy)) - 0.02) < 0.001
+    assert noisy.min() >= -1 and noisy.max() <= 1
+    assert np.mean(np.abs(noisy) == 1) > 0  # the heavy tail reaches the bounds (P(|e| > 1) ~ 1.3 %)
+    assert noisy.dtype == np.float32
+
+
+def test_impulse_noise_probability_and_spread():
+    actions = np.full((20000, 7), 0.1, np.float32)
+    noisy = noise.impulse_noise(actions, np.random.default_rng(0))
+    hit = np.any(noisy != actions, axis=1)
+    assert abs(hit.mean() - 0.05) < 0.005  # standard error ~0.0015
+    offsets = (noisy - actions)[hit]
+    inside = np.abs(actions[hit] + offsets) < 0.99  # not clipped
+    assert abs(offsets[inside].std() - 0.5) < 0.1
+    assert noisy.min() >= -1 and noisy.max() <= 1
