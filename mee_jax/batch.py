@@ -47,7 +47,8 @@ def synthetic_batch(
 ) -> dict[str, np.ndarray]:
     """A random batch that follows the contract, for tests and benchmarks of models and train steps.
 
-    The last history step of the last window is padded (masked) so that code paths for padding are exercised.
+    The first history step of the last window is padded (masked), as at an episode start, so that code paths
+    for padding are exercised.
     """
     rng = np.random.default_rng(seed)
     b, t, k = batch_size, history, chunk

@@ -5,6 +5,7 @@
 """
 
 import os
+import tempfile
 
 _FLAGS = (
     "--xla_force_host_platform_device_count=4",
@@ -12,3 +13,7 @@ _FLAGS = (
 )
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *_FLAGS]).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+# Identical programs compiled again (each train() run, the killed-and-resumed subprocess) load from this cache.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="mee_jax_test_jax_cache_"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")

@@ -135,6 +135,16 @@ def test_drop_remainder_and_infinite_iteration():
         loader.BatchLoader(store, batch_size=16, history=2, chunk=2)
 
 
+def test_stream_resumes_mid_epoch_with_the_same_batches():
+    store, _ = _store(_labelled_episodes((5, 6, 4)))
+    batches = loader.BatchLoader(store, batch_size=4, history=2, chunk=2, seed=5)  # 3 batches per epoch
+    stream = iter(batches)
+    uninterrupted = [next(stream)["actions"] for _ in range(8)]
+    resumed = batches.from_batch(4)
+    for expected in uninterrupted[4:]:
+        np.testing.assert_array_equal(next(resumed)["actions"], expected)
+
+
 def test_split_for_devices():
     batch = contract.synthetic_batch(0, batch_size=8)
     split = loader.split_for_devices(batch, 4)

@@ -154,17 +154,24 @@ class BatchLoader:
         full, rest = divmod(self.store.num_steps, self.batch_size)
         return full + (0 if self.drop_remainder or rest == 0 else 1)
 
-    def epoch(self, epoch: int) -> Iterator[Batch]:
-        """The batches of one epoch."""
+    def epoch(self, epoch: int, start: int = 0) -> Iterator[Batch]:
+        """The batches of one epoch, from its ``start``-th batch on."""
         order = np.random.default_rng([self.seed, epoch]).permutation(self.store.num_steps)
-        for index in range(self.batches_per_epoch):
+        for index in range(start, self.batches_per_epoch):
             steps = order[index * self.batch_size : (index + 1) * self.batch_size]
             yield gather_windows(self.store, steps, self.history, self.chunk)
 
+    def from_batch(self, batch_index: int) -> Iterator[Batch]:
+        """Batches forever, starting with the ``batch_index``-th of the infinite stream (counting from 0), so a
+        resumed run sees exactly the batches an uninterrupted one would."""
+        first_epoch, start = divmod(batch_index, self.batches_per_epoch)
+        yield from self.epoch(first_epoch, start)
+        for epoch in itertools.count(first_epoch + 1):
+            yield from self.epoch(epoch)
+
     def __iter__(self) -> Iterator[Batch]:
         """Batches forever, epoch after epoch."""
-        for epoch in itertools.count():
-            yield from self.epoch(epoch)
+        return self.from_batch(0)
 
 
 def split_for_devices(batch: Batch, num_devices: int) -> Batch:

@@ -1,0 +1,1 @@
+"""Evaluation: trained checkpoints as environment policies, and success-rate reports."""

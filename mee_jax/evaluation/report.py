@@ -1,0 +1,94 @@
+"""Success-rate evaluation of a trained run on the MJX suites, with 95% intervals, in the paper's table format.
+
+The JSON report is that of ``envs.evaluate.evaluate_suites`` — ``{"suites": {suite: {"success_rate",
+"ci95", "tasks": [{"instruction", "successes", "trials", "success_rate", "ci95"}]}}, "average"}`` — where
+``ci95`` is the Wilson score interval [low, high] of the binomial success rate.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+
+import jax
+import numpy as np
+
+from mee_jax.evaluation.policy import CheckpointPolicy, load_run
+
+SUITE_ORDER = ("spatial", "object", "goal", "long")
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> list[float]:
+    """The Wilson score interval of a binomial proportion (95% by default); [0, 1] for zero trials."""
+    if trials == 0:
+        return [0.0, 1.0]
+    rate = successes / trials
+    denominator = 1 + z**2 / trials
+    center = (rate + z**2 / (2 * trials)) / denominator
+    half = z * math.sqrt(rate * (1 - rate) / trials + z**2 / (4 * trials**2)) / denominator
+    return [max(0.0, center - half), min(1.0, center + half)]
+
+
+def add_intervals(report: dict) -> dict:
+    """Adds ``ci95`` to every task and suite of an ``envs.evaluate`` report (in place; returns it)."""
+    for suite in report["suites"].values():
+        for task in suite["tasks"]:
+            task["ci95"] = wilson_interval(task["successes"], task["trials"])
+        successes = sum(task["successes"] for task in suite["tasks"])
+        suite["ci95"] = wilson_interval(successes, sum(task["trials"] for task in suite["tasks"]))
+    return report
+
+
+def evaluate_run(
+    run_dir: str | pathlib.Path,
+    *,
+    suites: list[str],
+    trials: int = 50,
+    seed: int | None = None,
+    image_noise: str | None = None,
+    rng_seed: int = 0,
+) -> dict:
+    """Rolls out a run's latest checkpoint on ``suites`` × tasks × ``trials`` fixed initial states."""
+    import envs
+    from envs import evaluate
+    from envs.core import EVALUATION_SEED
+
+    run = load_run(run_dir)
+    report = {}
+    for name in suites:
+        env = envs.make(name, image_size=run.config.image_size)
+        policy = CheckpointPolicy(
+            run.policy, run.stats, run.tokenizer.encode(env.instructions), run.config.image_size, image_noise
+        )
+        carry = policy.initial_carry(jax.device_put(run.params), env.num_tasks * trials)
+        report[name] = evaluate.evaluate_suite(
+            env, policy, trials, EVALUATION_SEED if seed is None else seed, rng_seed, policy_carry=carry
+        )
+    average = float(np.mean([suite["success_rate"] for suite in report.values()]))
+    return add_intervals({"suites": report, "average": average})
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """The paper's table: one row per method, success rates (%) per suite and their average."""
+    present = [s for s in SUITE_ORDER if any(s in r["suites"] for r in results.values())]
+    extra = sorted({s for r in results.values() for s in r["suites"]} - set(SUITE_ORDER))
+    columns = present + extra
+    width = max(12, *(len(label) for label in results))
+    header = f"{'Method':<{width}} " + " ".join(f"{c.capitalize():>9}" for c in columns) + f" {'Avg':>9}"
+    lines = [header, "-" * len(header)]
+    for label, report in results.items():
+        cells = [
+            f"{100 * report['suites'][c]['success_rate']:>9.1f}" if c in report["suites"] else f"{'–':>9}"
+            for c in columns
+        ]
+        lines.append(f"{label:<{width}} " + " ".join(cells) + f" {100 * report['average']:>9.1f}")
+    for label, report in results.items():
+        for name, suite in report["suites"].items():
+            low, high = suite.get("ci95", wilson_interval(0, 0))
+            lines.append(f"\n{label} — {name}: {100 * suite['success_rate']:.1f}% (95% CI {100 * low:.1f}–{100 * high:.1f})")
+            for task_id, task in enumerate(suite["tasks"]):
+                lines.append(
+                    f"  {task_id:2d} {task['successes']:3d}/{task['trials']:<3d} {100 * task['success_rate']:5.1f}%  "
+                    f"{task['instruction']}"
+                )
+    return "\n".join(lines)

@@ -1,0 +1,50 @@
+"""Flax policies for the paper's small-scale experiments and a flow-matching action head.
+
+``make_policy(name, preset, **overrides)`` builds one; every policy follows the contract of ``policy.Policy``:
+``init(rng, batch)``, ``errors(params, batch, rng) -> (errors, mask)`` for the loss, ``act(params,
+observation, rng) -> (B, K, D)`` for inference. ``python -m mee_jax.models.count`` prints their parameter
+counts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from mee_jax.models import bc_diffusion, bc_rnn, bc_transformer, flow_matching
+from mee_jax.models.policy import Policy, PolicyConfig, example_batch, parameter_count
+
+_MODULES = {
+    "bc_rnn": bc_rnn,
+    "bc_transformer": bc_transformer,
+    "bc_diffusion": bc_diffusion,
+    "flow_matching": flow_matching,
+}
+POLICY_NAMES = tuple(_MODULES)
+PRESET_NAMES = ("paper", "tiny")
+
+
+def make_policy(name: str, preset: str = "tiny", **overrides) -> Policy:
+    """The policy ``name`` with the preset's config, fields replaced by ``overrides``.
+
+    Args:
+        name: one of ``POLICY_NAMES``. preset: ``"paper"`` (the appendix's sizes) or ``"tiny"`` (CPU tests and
+        demos).
+        **overrides: config fields to replace, e.g. ``vocab_size=...``, ``error_kind="action"``.
+    """
+    if name not in _MODULES:
+        raise ValueError(f"unknown policy {name!r}; expected one of {POLICY_NAMES}")
+    module = _MODULES[name]
+    if preset not in module.PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {tuple(module.PRESETS)}")
+    return module.build(dataclasses.replace(module.PRESETS[preset], **overrides))
+
+
+__all__ = [
+    "POLICY_NAMES",
+    "PRESET_NAMES",
+    "Policy",
+    "PolicyConfig",
+    "example_batch",
+    "make_policy",
+    "parameter_count",
+]

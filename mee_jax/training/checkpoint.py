@@ -1,0 +1,56 @@
+"""Orbax checkpoints of a run: the train state plus what evaluation needs to rebuild the policy.
+
+A checkpoint holds ``state`` (step, params, optimizer state) and ``meta`` (JSON: the resolved config, the
+normalisation statistics, the tokenizer, the data regime record). Orbax writes each checkpoint into a
+temporary directory and renames it when complete, so a run killed at any moment (SIGKILL included) leaves
+only whole checkpoints behind; ``keep`` bounds how many are kept.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+CHECKPOINT_DIR = "checkpoints"
+
+
+def manager(run_dir: str | pathlib.Path, keep: int = 3) -> ocp.CheckpointManager:
+    directory = pathlib.Path(run_dir).absolute() / CHECKPOINT_DIR
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(directory, options=options)
+
+
+def save(checkpoints: ocp.CheckpointManager, step: int, state: Any, meta: dict) -> None:
+    """Saves ``state`` (a host or single-device pytree) and ``meta`` as checkpoint ``step``."""
+    host_state = jax.tree.map(np.asarray, jax.device_get(state))
+    checkpoints.save(
+        step, args=ocp.args.Composite(state=ocp.args.StandardSave(host_state), meta=ocp.args.JsonSave(meta))
+    )
+    checkpoints.wait_until_finished()
+
+
+def restore(checkpoints: ocp.CheckpointManager, like_state: Any, step: int | None = None) -> tuple[Any, dict]:
+    """The state and meta of checkpoint ``step`` (default: the latest), as host arrays structured like
+    ``like_state`` (arrays or ``jax.ShapeDtypeStruct``s, e.g. from ``jax.eval_shape``)."""
+    step = checkpoints.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {checkpoints.directory}")
+    abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_state)
+    restored = checkpoints.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
+    )
+    return restored["state"], restored["meta"]
+
+
+def restore_meta(run_dir: str | pathlib.Path, step: int | None = None) -> tuple[int, dict]:
+    """Only the JSON meta of a run's checkpoint (latest by default) and its step."""
+    checkpoints = manager(run_dir)
+    step = checkpoints.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint under {checkpoints.directory}")
+    restored = checkpoints.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+    return step, restored["meta"]

@@ -1,0 +1,181 @@
+"""The one typed config of a training run, its presets, and the command line built from it.
+
+Every field of :class:`TrainConfig` is a flag of ``train.py`` (``--field-name value``); ``--preset`` picks the
+defaults the flags override. The resolved config is written as ``config.json`` next to the run's checkpoints,
+and :meth:`TrainConfig.from_dict` reads it back (eval.py does).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import types
+import typing
+from typing import Any
+
+from mee_jax.data.regimes import DataRegime
+from mee_jax.losses import Objective
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """What to train, on what data, with which objective, for how long.
+
+    Data: the dataset of ``suite`` with ``demos_per_task`` expert demonstrations per task at ``image_size``
+    pixels, built under the cache directory on first use (or read from ``dataset_dir``), shaped by the regime
+    fields (``few_shot_fraction``, ``imbalance_minority_demos``, ``image_noise``, ``action_noise``).
+
+    Objective: ``loss`` ∈ {mse, tmee, cw_tmee, ew_tmee}, MSE + ``alpha``·MEE after ``warmup_fraction`` of the
+    steps, with bandwidths ``sigma``/``sigma_w`` and error ``granularity`` (see :class:`mee_jax.Objective`).
+
+    Optimisation: AdamW (``learning_rate``, ``b1``, ``b2``, ``weight_decay``), ``batch_size`` windows per step
+    (global, split over all local devices), ``epochs`` over the dataset (or ``steps`` if set),
+    ``grad_clip`` on the global norm (0 disables it).
+    """
+
+    # data
+    suite: str = "spatial"
+    demos_per_task: int = 50
+    image_size: int = 128
+    dataset_dir: str | None = None
+    few_shot_fraction: float | None = None
+    imbalance_minority_demos: int | None = None
+    image_noise: str | None = None
+    action_noise: str | None = None
+    data_seed: int = 0
+    # policy
+    policy: str = "bc_transformer"
+    model_preset: str = "paper"
+    # objective
+    loss: str = "tmee"
+    alpha: float = 0.1
+    sigma: float = 0.5
+    sigma_w: float = 0.5
+    warmup_fraction: float = 1.0 / 3.0
+    granularity: str = "step"
+    # optimisation
+    batch_size: int = 128
+    epochs: int = 50
+    steps: int | None = None
+    learning_rate: float = 1e-4
+    b1: float = 0.9
+    b2: float = 0.999
+    weight_decay: float = 1e-4
+    grad_clip: float = 0.0
+    seed: int = 0
+    # bookkeeping
+    log_every: int = 50
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 3
+    # evaluation after training (0 trials: none)
+    eval_trials: int = 50
+
+    def objective(self) -> Objective:
+        return Objective(
+            loss=self.loss,
+            alpha=self.alpha,
+            sigma=self.sigma,
+            sigma_w=self.sigma_w,
+            warmup_fraction=self.warmup_fraction,
+            granularity=self.granularity,
+        )
+
+    def regime(self) -> DataRegime:
+        return DataRegime(
+            few_shot_fraction=self.few_shot_fraction,
+            imbalance_minority_demos=self.imbalance_minority_demos,
+            image_noise=self.image_noise,
+            action_noise=self.action_noise,
+            seed=self.data_seed,
+        )
+
+    def __post_init__(self):
+        self.objective()  # validates the objective fields
+        self.regime()  # validates the regime fields
+        for name in ("batch_size", "epochs", "log_every", "checkpoint_every", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "config") -> TrainConfig:
+        known = {field.name for field in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown config keys {unknown}")
+        return cls(**values)
+
+    def save(self, path: str | pathlib.Path) -> None:
+        pathlib.Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path) -> TrainConfig:
+        return cls.from_dict(json.loads(pathlib.Path(path).read_text()), source=str(path))
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # The appendix's small-model protocol (BC-Transformer; α per suite: 1.0 spatial/goal/long, 0.1 object).
+    "paper-small": TrainConfig(),
+    # CPU, minutes: a small Spatial dataset, a tiny BC-Transformer, T-MEE from one third of training.
+    "demo": TrainConfig(
+        suite="spatial",
+        demos_per_task=6,
+        image_size=32,
+        model_preset="tiny",
+        alpha=0.1,
+        batch_size=32,
+        epochs=1,
+        steps=400,
+        learning_rate=1e-3,
+        weight_decay=1e-4,
+        grad_clip=1.0,
+        log_every=20,
+        checkpoint_every=100,
+        eval_trials=5,
+    ),
+}
+
+
+def _field_type(field: dataclasses.Field) -> tuple[type, bool]:
+    """(base type, optional?) of a field annotation such as ``int | None``."""
+    hint = typing.get_type_hints(TrainConfig)[field.name]
+    args = typing.get_args(hint)
+    if isinstance(hint, types.UnionType) and type(None) in args:
+        return next(a for a in args if a is not type(None)), True
+    return hint, False
+
+
+def _parse_value(base: type, optional: bool, name: str):
+    def parse(text: str):
+        if optional and text.lower() in ("none", ""):
+            return None
+        try:
+            return base(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"--{name}: expected {base.__name__}, got {text!r}") from None
+
+    return parse
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Namespace]:
+    """The config of ``train.py``'s flags: ``--preset`` (default ``demo``) overridden by ``--field value``."""
+    parser = argparse.ArgumentParser(description="Train a policy with MSE + MEE and evaluate it.")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="demo")
+    parser.add_argument("--workdir", default=None, help="run directory (default: under the cache directory)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --workdir from its last checkpoint")
+    parser.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize()")
+    for field in dataclasses.fields(TrainConfig):
+        base, optional = _field_type(field)
+        flag = "--" + field.name.replace("_", "-")
+        parser.add_argument(flag, dest=field.name, type=_parse_value(base, optional, field.name), default=None)
+    args = parser.parse_args(argv)
+    overrides = {
+        field.name: getattr(args, field.name)
+        for field in dataclasses.fields(TrainConfig)
+        if getattr(args, field.name) is not None
+    }
+    return dataclasses.replace(PRESETS[args.preset], **overrides), args

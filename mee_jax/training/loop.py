@@ -1,0 +1,163 @@
+"""``train(config, workdir)``: dataset → policy → data-parallel training with checkpoints and logs.
+
+The loop is resumable to the bit: the batch stream is a pure function of the step (``BatchLoader.from_batch``),
+the step key is ``fold_in(seed key, step)``, and the checkpoint holds the whole train state. A run killed at any
+point (SIGKILL included) and restarted with ``--resume`` continues from its last checkpoint and reproduces the
+losses an uninterrupted run logs from there on. SIGINT/SIGTERM save a checkpoint before exiting.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import signal
+import time
+
+import jax
+import optax
+import tqdm
+from flax import jax_utils
+
+from mee_jax.data import cache
+from mee_jax.data.loader import load_training_data, split_for_devices
+from mee_jax.data.tokenizer import InstructionTokenizer
+from mee_jax.evaluation.policy import policy_for
+from mee_jax.training import checkpoint
+from mee_jax.training.config import TrainConfig
+from mee_jax.training.metrics import MetricsWriter
+from mee_jax.training.step import init_state, make_train_step, optimizer_for
+
+CONFIG_FILE = "config.json"
+
+
+def default_workdir(config: TrainConfig) -> pathlib.Path:
+    return cache.cache_dir() / "runs" / f"{config.suite}_{config.policy}_{config.loss}_seed{config.seed}"
+
+
+def dataset_dir_for(config: TrainConfig) -> pathlib.Path:
+    """The dataset a config trains on: ``config.dataset_dir``, or the cached expert dataset, built on first use."""
+    if config.dataset_dir is not None:
+        return pathlib.Path(config.dataset_dir)
+    from mee_jax.data.build import BuildConfig, build_dataset
+
+    root = cache.cache_dir() / "datasets" / f"{config.demos_per_task}_demos"
+    build = BuildConfig(suite=config.suite, demos_per_task=config.demos_per_task, image_size=config.image_size)
+    existing = sorted((root / build.name).glob("*/tokenizer.json"))
+    if existing:
+        return existing[-1].parent
+    print(f"building the {build.name} dataset ({config.demos_per_task} expert demos per task) under {root}")
+    dataset_dir, counts = build_dataset(build, root)
+    print(f"kept {counts.kept} successful episodes, dropped {counts.failed} failed ones")
+    return dataset_dir
+
+
+def _first_replica(tree):
+    """Device 0's copy of a pmapped (replicated) pytree."""
+    return jax.tree.map(lambda x: x[0], tree)
+
+
+class _StopRequested(Exception):
+    pass
+
+
+def _raise_stop(signum, frame):
+    raise _StopRequested(signal.Signals(signum).name)
+
+
+def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
+    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl)."""
+    run_dir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
+    config_path = run_dir / CONFIG_FILE
+    if resume:
+        if not config_path.exists():
+            raise FileNotFoundError(f"--resume: {config_path} does not exist (nothing to resume)")
+        saved = TrainConfig.load(config_path)
+        if saved != config:
+            changed = {k: (v, getattr(config, k)) for k, v in saved.to_dict().items() if getattr(config, k) != v}
+            raise ValueError(f"--resume: {config_path} differs from the given config: {changed}")
+    elif (run_dir / checkpoint.CHECKPOINT_DIR).exists():
+        raise FileExistsError(f"{run_dir} already holds a run: pass --resume, or choose another --workdir")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config.save(config_path)
+
+    dataset_dir = dataset_dir_for(config)
+    tokenizer = InstructionTokenizer.load(dataset_dir / "tokenizer.json")
+    policy = policy_for(config, tokenizer)
+    data = load_training_data(
+        dataset_dir,
+        batch_size=config.batch_size,
+        history=policy.history,
+        chunk=policy.chunk,
+        seed=config.seed,
+        regime=config.regime(),
+    )
+    total_steps = config.steps or config.epochs * data.loader.batches_per_epoch
+    devices = jax.local_devices()
+    if config.batch_size % len(devices):
+        raise ValueError(f"batch_size {config.batch_size} does not split over {len(devices)} devices")
+
+    optimizer = optimizer_for(config)
+    base_key = jax.random.key(config.seed)
+    first_batch = next(data.loader.from_batch(0))
+    state = init_state(policy, optimizer, base_key, {k: v[:1] for k, v in first_batch.items()})
+    meta = {
+        "config": config.to_dict(),
+        "stats": data.stats.to_dict(),
+        "tokenizer": data.tokenizer.to_dict(),
+        "regime": data.regime_record,
+        "dataset_dir": str(dataset_dir),
+        "total_steps": total_steps,
+    }
+    checkpoints = checkpoint.manager(run_dir, keep=config.keep_checkpoints)
+    start_step = 0
+    if resume and checkpoints.latest_step() is not None:
+        state, _ = checkpoint.restore(checkpoints, state)
+        start_step = int(state.step)
+        print(f"resuming {run_dir} at step {start_step}")
+
+    train_step = make_train_step(
+        policy,
+        optimizer,
+        config.objective(),
+        total_steps,
+        optax.constant_schedule(config.learning_rate),
+        entropy_every=config.log_every,
+        devices=devices,
+    )
+    replicated = jax_utils.replicate(state, devices)
+    writer = MetricsWriter(run_dir, resume_step=start_step)
+    stream = data.loader.from_batch(start_step)
+    previous_handlers = {sig: signal.signal(sig, _raise_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    progress = tqdm.tqdm(total=total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
+    step, logged = start_step, {}
+    window_start, window_steps = time.perf_counter(), 0
+    try:
+        while step < total_steps:
+            batch = split_for_devices(next(stream), len(devices))
+            step_key = jax_utils.replicate(jax.random.fold_in(base_key, step), devices)
+            replicated, metrics = train_step(replicated, batch, step_key)
+            step += 1
+            window_steps += 1
+            progress.update(1)
+            if step % config.log_every == 0 or step == total_steps:
+                logged = {key: float(value[0]) for key, value in jax.device_get(metrics).items()}
+                elapsed = time.perf_counter() - window_start
+                logged["examples_per_s"] = window_steps * config.batch_size / elapsed
+                writer.write(step - 1, logged)
+                progress.set_postfix(loss=f"{logged['loss']:.4f}", mse=f"{logged['mse']:.4f}",
+                                     ex_s=f"{logged['examples_per_s']:.0f}")
+                window_start, window_steps = time.perf_counter(), 0
+            if step % config.checkpoint_every == 0 or step == total_steps:
+                checkpoint.save(checkpoints, step, _first_replica(replicated), meta)
+    except _StopRequested as stop:
+        progress.write(f"{stop}: saving a checkpoint at step {step} before exiting")
+        checkpoint.save(checkpoints, step, _first_replica(replicated), meta)
+        raise SystemExit(130) from None
+    finally:
+        progress.close()
+        writer.close()
+        for sig, handler in previous_handlers.items():
+            signal.signal(sig, handler)
+    (run_dir / "summary.json").write_text(json.dumps({"steps": total_steps, "final": logged}, indent=2) + "\n")
+    return run_dir
+

@@ -1,0 +1,114 @@
+"""The data-parallel train step: (train state, batch, rng) → (train state, metrics), pmapped over devices.
+
+Each device holds a replica of the state and a 1/n slice of the global batch. Every loss term is a statistic of
+the *global* batch (MSE through ``psum``, MEE through an all-gather of the errors: :mod:`mee_jax.losses` with
+``axis_name``), computed identically on every device; a device's parameter gradient is then its addend of the
+chain rule, and ``psum`` over devices gives the exact gradient of the global loss. One device and n devices
+therefore take the same step on the same global batch (up to float reassociation).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from mee_jax import diagnostics
+from mee_jax.losses import Objective, error_samples
+from mee_jax.models import Policy
+
+AXIS = "batch"
+
+Batch = dict[str, jax.Array]
+Metrics = dict[str, jax.Array]
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Step counter, parameters and optimizer state (a pytree; replicated over devices under pmap)."""
+
+    step: jax.Array
+    params: flax.core.FrozenDict | dict
+    opt_state: optax.OptState
+
+
+def make_optimizer(
+    learning_rate: float | optax.Schedule, *, b1: float, b2: float, weight_decay: float, grad_clip: float
+) -> optax.GradientTransformation:
+    """AdamW, after clipping the global gradient norm when ``grad_clip > 0``."""
+    adamw = optax.adamw(learning_rate, b1=b1, b2=b2, weight_decay=weight_decay)
+    return optax.chain(optax.clip_by_global_norm(grad_clip), adamw) if grad_clip > 0 else adamw
+
+
+def optimizer_for(config) -> optax.GradientTransformation:
+    """The optimizer of a :class:`~mee_jax.training.config.TrainConfig` (constant learning rate)."""
+    return make_optimizer(
+        config.learning_rate, b1=config.b1, b2=config.b2, weight_decay=config.weight_decay, grad_clip=config.grad_clip
+    )
+
+
+def init_state(policy: Policy, optimizer: optax.GradientTransformation, rng: jax.Array, batch: Batch) -> TrainState:
+    params = policy.init(rng, batch)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params))
+
+
+def train_step_fn(
+    policy: Policy,
+    optimizer: optax.GradientTransformation,
+    objective: Objective,
+    total_steps: int,
+    learning_rate: optax.Schedule,
+    entropy_every: int,
+    axis_name: str = AXIS,
+) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
+    """The per-device step (to be ``pmap``ped with ``axis_name``; see :func:`make_train_step`).
+
+    ``rng`` is the step's key, identical on every device; each device folds in its index for its own noise
+    draws (generative heads). The error entropy (``diagnostics.renyi_entropy`` of the global errors, the
+    paper's entropy curve) costs one more pairwise pass, so it is computed every ``entropy_every`` steps
+    and NaN in between.
+    """
+
+    def step(state: TrainState, batch: Batch, rng: jax.Array) -> tuple[TrainState, Metrics]:
+        device_rng = jax.random.fold_in(rng, jax.lax.axis_index(axis_name))
+
+        def loss_fn(params):
+            errors, mask = policy.errors(params, batch, device_rng)
+            total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name)
+            return total, (terms, errors, mask)
+
+        (_, (terms, errors, mask)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        grads = jax.lax.psum(grads, axis_name)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+
+        def entropy(_):
+            samples, sample_mask = error_samples(errors, mask, granularity=objective.granularity)
+            flat = jax.lax.all_gather(samples.reshape(-1, samples.shape[-1]), axis_name, tiled=True)
+            flat_mask = jax.lax.all_gather(sample_mask.reshape(-1), axis_name, tiled=True)
+            return diagnostics.renyi_entropy(flat, sigma=objective.sigma, where=flat_mask)
+
+        metrics = {
+            **terms,
+            "grad_norm": optax.tree.norm(grads),
+            "learning_rate": jnp.asarray(learning_rate(state.step), jnp.float32),
+            "error_entropy": jax.lax.cond(
+                state.step % entropy_every == 0, entropy, lambda _: jnp.float32(jnp.nan), None
+            ),
+        }
+        return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    return step
+
+
+def make_train_step(*args, devices=None, **kwargs):
+    """The train step ``pmap``ped over ``devices`` (default: all local devices), with the state donated.
+
+    Inputs carry a leading device axis: the replicated state (``flax.jax_utils.replicate``), the batch split
+    with ``mee_jax.data.loader.split_for_devices``, and the step key replicated.
+    """
+    step = train_step_fn(*args, **kwargs)
+    return jax.pmap(step, axis_name=kwargs.get("axis_name", AXIS), devices=devices, donate_argnums=(0,))

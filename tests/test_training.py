@@ -1,0 +1,150 @@
+"""The train step, config, checkpoints and the resumable loop, on a synthetic dataset and a tiny policy."""
+
+import dataclasses
+import json
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import optax
+import pytest
+from flax import jax_utils
+
+from mee_jax.batch import synthetic_batch
+from mee_jax.data.loader import save_dataset_statistics, split_for_devices
+from mee_jax.data.rlds import write_dataset
+from mee_jax.data.synthetic import synthetic_episode
+from mee_jax.losses import Objective
+from mee_jax.models import make_policy
+from mee_jax.training import checkpoint
+from mee_jax.training.config import PRESETS, TrainConfig, parse_args
+from mee_jax.training.loop import train
+from mee_jax.training.metrics import plot_curves, read_metrics
+from mee_jax.training.step import init_state, make_train_step
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("datasets")
+    episodes = [synthetic_episode(seed, num_steps=12, image_size=16, task_id=seed % 3) for seed in range(6)]
+    directory = write_dataset(episodes, root=root, name="synthetic_16px", image_size=16)
+    save_dataset_statistics(directory, episodes)
+    return directory
+
+
+def tiny_config(dataset_dir, **changes) -> TrainConfig:
+    base = dataclasses.replace(
+        PRESETS["demo"],
+        dataset_dir=str(dataset_dir),
+        image_size=16,
+        batch_size=8,
+        steps=9,
+        log_every=1,
+        checkpoint_every=3,
+        eval_trials=0,
+    )
+    return dataclasses.replace(base, **changes)
+
+
+def test_one_device_and_four_devices_take_the_same_step():
+    policy = make_policy("bc_transformer", "tiny", image_size=16)
+    batch = synthetic_batch(0, batch_size=8, history=policy.history, chunk=policy.chunk, image_size=16)
+    # Plain SGD: the update is linear in the gradient, so float reassociation across devices stays at 1e-7
+    # (Adam's normalisation would blow up differences of near-zero gradients).
+    optimizer = optax.sgd(0.1)
+    state = init_state(policy, optimizer, jax.random.key(0), batch)
+    objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
+    results = []
+    for devices in (jax.local_devices()[:1], jax.local_devices()[:4]):
+        step = make_train_step(policy, optimizer, objective, 10, lambda s: 1e-3, entropy_every=1, devices=devices)
+        replicated = jax_utils.replicate(state, devices)
+        key = jax_utils.replicate(jax.random.key(1), devices)
+        for _ in range(2):
+            replicated, metrics = step(replicated, split_for_devices(batch, len(devices)), key)
+        results.append((jax.tree.map(lambda x: x[0], replicated.params), jax.device_get(metrics)))
+    (params_1, metrics_1), (params_4, metrics_4) = results
+    for key in ("loss", "mse", "mee", "grad_norm", "error_entropy"):
+        np.testing.assert_allclose(metrics_4[key], np.full(4, metrics_1[key][0]), rtol=2e-5, err_msg=key)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), params_1, params_4)
+
+
+def test_config_round_trip_and_flags(tmp_path):
+    config, _ = parse_args(["--preset", "paper-small", "--loss", "cw_tmee", "--alpha", "1.0", "--steps", "none"])
+    assert config.loss == "cw_tmee" and config.alpha == 1.0 and config.steps is None
+    assert config.learning_rate == 1e-4 and config.batch_size == 128 and config.epochs == 50
+    path = tmp_path / "config.json"
+    config.save(path)
+    assert TrainConfig.load(path) == config
+    assert parse_args([])[0] == PRESETS["demo"]
+    with pytest.raises(ValueError, match="unknown config keys"):
+        TrainConfig.from_dict({**config.to_dict(), "lr": 1.0})
+    with pytest.raises(ValueError, match="loss must be"):
+        TrainConfig(loss="huber")
+    with pytest.raises(SystemExit):
+        parse_args(["--batch-size", "many"])
+
+
+def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
+    run_dir = train(tiny_config(dataset_dir), tmp_path / "run")
+    assert TrainConfig.load(run_dir / "config.json") == tiny_config(dataset_dir)
+    rows = read_metrics(run_dir / "metrics.jsonl")
+    assert [row["step"] for row in rows] == list(range(9))
+    for key in ("loss", "mse", "mee", "error_entropy", "grad_norm", "learning_rate", "examples_per_s"):
+        assert all(np.isfinite(row[key]) for row in rows), key
+    # The paper's schedule: MEE off for the first third of the 9 steps, on afterwards.
+    assert [row["mee_weight"] for row in rows] == [0.0] * 3 + [pytest.approx(0.1)] * 6
+    assert sorted(checkpoint.manager(run_dir).all_steps()) == [3, 6, 9]
+    step, meta = checkpoint.restore_meta(run_dir)
+    assert step == 9 and meta["config"] == tiny_config(dataset_dir).to_dict()
+    assert set(meta["stats"]) >= {"state_mean", "state_std"} and meta["tokenizer"]
+    assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+    png = plot_curves(run_dir, tmp_path / "curves.png")
+    assert png.stat().st_size > 10_000
+
+
+def test_refuses_to_overwrite_a_run(dataset_dir, tmp_path):
+    train(tiny_config(dataset_dir, steps=3), tmp_path / "run")
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(tiny_config(dataset_dir, steps=3), tmp_path / "run")
+    with pytest.raises(ValueError, match="differs"):
+        train(tiny_config(dataset_dir, steps=4, alpha=0.3), tmp_path / "run", resume=True)
+
+
+def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_path):
+    """A run SIGKILLed after a checkpoint and resumed logs the same losses as an uninterrupted one, bit for bit."""
+    config = tiny_config(dataset_dir, steps=30, checkpoint_every=5)
+    reference = read_metrics(train(config, tmp_path / "reference") / "metrics.jsonl")
+
+    run_dir = tmp_path / "killed"
+    script = (
+        "from mee_jax.training.config import TrainConfig; from mee_jax.training.loop import train; "
+        f"train(TrainConfig.from_dict({config.to_dict()!r}), {str(run_dir)!r})"
+    )
+    process = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and process.poll() is None and not (run_dir / "checkpoints" / "5").exists():
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    resume_step = checkpoint.manager(run_dir).latest_step()
+    assert resume_step is not None and resume_step < 30, "the run must be killed between checkpoints"
+
+    train(config, run_dir, resume=True)
+    resumed = read_metrics(run_dir / "metrics.jsonl")
+    assert [row["step"] for row in resumed] == list(range(30))
+    for before, after in zip(reference[resume_step:], resumed[resume_step:]):
+        for key in ("loss", "mse", "mee", "grad_norm"):
+            assert before[key] == after[key], (before["step"], key, before[key], after[key])
+
+
+def test_train_cli_help_runs():
+    out = subprocess.run([sys.executable, "train.py", "--help"], cwd=REPO, capture_output=True, text=True)
+    assert out.returncode == 0 and "--loss" in out.stdout and "--resume" in out.stdout
+    assert json.dumps(PRESETS["demo"].to_dict())

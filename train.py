@@ -1,0 +1,38 @@
+"""Train a policy with MSE + MEE on an MJX task suite, then evaluate it.
+
+    python train.py                                   # the demo preset: CPU, minutes, prints a success table
+    python train.py --preset paper-small --loss tmee --alpha 1.0 --workdir runs/spatial_tmee
+    python train.py --workdir runs/spatial_tmee --preset paper-small --loss tmee --alpha 1.0 --resume
+
+Every field of mee_jax.training.config.TrainConfig is a flag (--field-name value). Multi-host: start one process
+per host with --distributed (jax.distributed.initialize() reads the coordinator from the cluster environment).
+"""
+
+import os
+
+# Without this flag XLA can hang on some MJX programs on small CPUs; it must be set before JAX is imported.
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_concurrency_optimized_scheduler=false"
+).strip()
+
+import jax  # noqa: E402
+
+from mee_jax.training.config import parse_args  # noqa: E402
+from mee_jax.training.loop import train  # noqa: E402
+
+
+def main() -> None:
+    config, args = parse_args()
+    if args.distributed:
+        jax.distributed.initialize()
+    run_dir = train(config, args.workdir, resume=args.resume)
+    print(f"run directory: {run_dir}")
+    if config.eval_trials > 0:
+        from mee_jax.evaluation.report import evaluate_run, format_table
+
+        results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)
+        print(format_table({f"{config.policy} + {config.loss}": results}))
+
+
+if __name__ == "__main__":
+    main()
