@@ -1,0 +1,182 @@
+"""The environment: one suite's MJCF model in MJX, with pure ``reset``/``step`` in the brax/Playground style.
+
+``State`` is a pytree; every function here is jit/vmap-able. The task id is data (``State.info["task_id"]``),
+so one compiled program serves all tasks of a suite.
+
+Control: 20 Hz; each ``step`` applies the action (see `envs.robot`) and runs ``substeps`` physics steps.
+Observations (``State.obs``): ``image`` and ``wrist_image`` (H, W, 3) uint8 and ``state`` (8,) float32.
+Privileged information for scripted experts lives in ``State.data`` (the full MJX physics state), never in obs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs import camera, predicates, robot, rotations, scene
+from envs.suites.base import IN, ON, SuiteSpec
+
+CONTROL_DT = 0.05
+PHYSICS_DT = 0.005
+EVALUATION_SEED = 0
+
+
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=["data", "obs", "reward", "done", "info"], meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class State:
+    """One environment's state (add leading axes when batched).
+
+    ``info``: ``success`` bool, ``step`` int32 (control steps taken), ``task_id`` int32, ``invalid_action`` bool
+    (the last action had a NaN/inf and was replaced by a no-op), ``physics_error`` bool (the simulation diverged;
+    the episode ends), ``gripper_command`` float32 (last valid gripper action, the no-op's gripper value).
+    """
+
+    data: mjx.Data
+    obs: dict[str, jax.Array]
+    reward: jax.Array
+    done: jax.Array
+    info: dict[str, jax.Array]
+
+    def replace(self, **changes) -> "State":
+        return dataclasses.replace(self, **changes)
+
+
+class Env:
+    """A task suite as an environment. Build with `envs.make`."""
+
+    def __init__(self, suite: SuiteSpec, image_size: int = 64, render: bool = True):
+        self.suite = suite
+        self.image_size = image_size
+        self.render_images = render
+        mocap, gripper, equality, actuators = robot.gripper_xml()
+        self.mjcf = scene.assemble(
+            suite.name, suite.static_xml + "".join(f.xml for f in suite.fixtures),
+            "".join(o.xml for o in suite.objects), gripper, mocap, equality, actuators, PHYSICS_DT)
+        self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.substeps = int(round(CONTROL_DT / PHYSICS_DT))
+
+        model = self.mj_model
+        body = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        joint = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        self.gripper_body = body("gripper")
+        self.gripper_mocap = int(model.body_mocapid[body("gripper_target")])
+        self.gripper_qpos_adr = int(model.jnt_qposadr[joint("gripper_joint")])
+        self.finger_qpos_adr = tuple(int(model.jnt_qposadr[joint(f"finger_{s}")]) for s in ("left", "right"))
+        self.object_bodies = np.array([body(o.name) for o in suite.objects], np.int32)
+        self.object_qpos_adr = np.array([model.jnt_qposadr[joint(f"{o.name}_joint")] for o in suite.objects])
+        self.fixture_mocap = np.array([model.body_mocapid[body(f.name)] for f in suite.fixtures], np.int32)
+        self.geom_body = model.geom_bodyid.copy()
+
+        # Goal tables (T,), indexed by task id inside jit.
+        name_to_body = {o.name: body(o.name) for o in suite.objects} | {f.name: body(f.name) for f in suite.fixtures}
+        object_index = {o.name: i for i, o in enumerate(suite.objects)}
+        goals = [task.goal for task in suite.tasks]
+        self.goal_kind = np.array([g.kind for g in goals], np.int32)
+        self.goal_subject = np.array([object_index[g.subject] for g in goals], np.int32)
+        self.goal_subject_body = np.array([name_to_body[g.subject] for g in goals], np.int32)
+        self.goal_target_body = np.array([name_to_body[g.target] for g in goals], np.int32)
+        self.goal_place_height = np.array([g.place_height for g in goals], np.float32)
+        fixture_by_name = {f.name: f for f in suite.fixtures}
+        region = lambda g, field: getattr(fixture_by_name[g.target], field) if g.kind == IN else (0.0, 0.0, 0.0)
+        self.goal_region_centre = np.array([region(g, "region_centre") for g in goals], np.float32)
+        self.goal_region_half = np.array([region(g, "region_half") for g in goals], np.float32)
+
+        self.cameras = {
+            "image": camera.Camera.from_model(model, "agentview", image_size, image_size),
+            "wrist_image": camera.Camera.from_model(model, "wrist", image_size, image_size),
+        }
+        self.scene_geoms = camera.SceneGeoms.from_model(model)
+        self._initial_states = jax.jit(jax.vmap(self.reset))
+
+    # ------------------------------------------------------------------------------------------- public API
+    @property
+    def instructions(self) -> list[str]:
+        return self.suite.instructions
+
+    @property
+    def max_steps(self) -> int:
+        return self.suite.max_steps
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.suite.tasks)
+
+    def reset(self, rng: jax.Array, task_id: jax.Array) -> State:
+        """A fresh episode of task ``task_id`` with a layout drawn from ``rng``."""
+        task_id = jnp.asarray(task_id, jnp.int32)
+        layout = self.suite.sample_layout(rng, task_id)
+        data = mjx.make_data(self.mjx_model)
+        qpos = jnp.asarray(self.mj_model.qpos0)
+        home = jnp.concatenate([jnp.asarray(robot.HOME_POSITION), jnp.asarray(robot.POINTING_DOWN)])
+        qpos = qpos.at[self.gripper_qpos_adr:self.gripper_qpos_adr + 7].set(home)
+        qpos = qpos.at[jnp.asarray(self.finger_qpos_adr)].set(robot.FINGER_OPEN)
+        object_pose = jnp.concatenate([layout.object_position, rotations.yaw_quat(layout.object_yaw)], axis=1)
+        qpos = qpos.at[jnp.asarray(self.object_qpos_adr)[:, None] + jnp.arange(7)].set(object_pose)
+        mocap_pos = data.mocap_pos.at[self.gripper_mocap].set(home[:3]).at[self.fixture_mocap].set(
+            layout.fixture_position)
+        mocap_quat = data.mocap_quat.at[self.gripper_mocap].set(home[3:])
+        data = data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
+                            ctrl=jnp.full_like(data.ctrl, robot.FINGER_OPEN))
+        data = mjx.forward(self.mjx_model, data)
+        info = {
+            "success": jnp.zeros((), bool),
+            "step": jnp.zeros((), jnp.int32),
+            "task_id": task_id,
+            "invalid_action": jnp.zeros((), bool),
+            "physics_error": jnp.zeros((), bool),
+            "gripper_command": jnp.full((), -1.0, jnp.float32),
+        }
+        return State(data, self._observe(data), jnp.zeros(()), jnp.zeros((), bool), info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One 20 Hz control step with a (7,) action in [-1, 1] (clipped; non-finite -> no-op)."""
+        action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
+        data = robot.apply_action(state.data, action, self.gripper_body, self.gripper_mocap)
+        data = jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        physics_error = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+        # A diverged simulation keeps its last finite state, so NaNs never reach observations or batch mates.
+        data = jax.tree.map(lambda new, old: jnp.where(physics_error, old, new), data, state.data)
+        success = self.goal_reached(data, state.info["task_id"])
+        step = state.info["step"] + 1
+        done = success | physics_error | (step >= self.max_steps)
+        info = dict(state.info, success=success, step=step, invalid_action=invalid, physics_error=physics_error,
+                    gripper_command=action[6])
+        return State(data, self._observe(data), success.astype(jnp.float32), done, info)
+
+    def initial_states(self, task_id: int, num: int = 50, seed: int = EVALUATION_SEED) -> State:
+        """``num`` initial states of task ``task_id``, batched; a pure function of (task_id, num, seed)."""
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), task_id), num)
+        return self._initial_states(keys, jnp.full((num,), task_id, jnp.int32))
+
+    # ------------------------------------------------------------------------------------------- internals
+    def goal_reached(self, data: mjx.Data, task_id: jax.Array) -> jax.Array:
+        """The task's success predicate on ``data`` (bool scalar)."""
+        subject = jnp.asarray(self.goal_subject_body)[task_id]
+        target = jnp.asarray(self.goal_target_body)[task_id]
+        in_contact = predicates.bodies_in_contact(data, self.geom_body, subject, target)
+        subject_position, target_position = data.xpos[subject], data.xpos[target]
+        target_rotation = data.xmat[target]
+        region_centre = target_position + target_rotation @ jnp.asarray(self.goal_region_centre)[task_id]
+        satisfied = {
+            ON: predicates.on(subject_position, target_position, in_contact),
+            IN: predicates.inside(subject_position, region_centre, target_rotation,
+                                  jnp.asarray(self.goal_region_half)[task_id], in_contact),
+        }
+        kind = jnp.asarray(self.goal_kind)[task_id]
+        return jnp.select([kind == k for k in satisfied], list(satisfied.values()), False)
+
+    def _observe(self, data: mjx.Data) -> dict[str, jax.Array]:
+        shape = (self.image_size, self.image_size, 3)
+        images = {
+            name: camera.render(self.scene_geoms, cam, data) if self.render_images else jnp.zeros(shape, jnp.uint8)
+            for name, cam in self.cameras.items()
+        }
+        return images | {"state": robot.proprioception(data, self.gripper_body, self.finger_qpos_adr)}

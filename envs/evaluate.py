@@ -1,0 +1,72 @@
+"""Success-rate evaluation of a policy over task suites: one compiled rollout per suite, vmapped over
+tasks × trials, from the fixed evaluation initial states (or fresh ones from another seed).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs.core import EVALUATION_SEED, Env
+from envs.rollout import rollout
+
+
+def initial_state_batch(env: Env, trials: int, seed: int = EVALUATION_SEED):
+    """Every task's ``trials`` initial states, concatenated task-major: (num_tasks * trials, ...)."""
+    per_task = [env.initial_states(task, trials, seed) for task in range(env.num_tasks)]
+    return jax.tree.map(lambda *parts: jnp.concatenate(parts), *per_task)
+
+
+def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SEED, rng_seed: int = 0,
+                   policy_carry=None, tasks_per_batch: int | None = None) -> dict:
+    """{"success_rate", "tasks": [{"instruction", "successes", "trials", "success_rate"}]} for one suite.
+
+    ``policy_carry``: the policy's initial carry for all num_tasks × trials envs (default ``policy.init``).
+    ``tasks_per_batch``: by default all tasks × trials run as one batch (what an accelerator wants); on a CPU,
+    smaller batches (a divisor of the number of tasks) finish sooner, since a batch runs until its slowest
+    episode is done. Requires ``policy_carry`` to be None.
+    """
+    tasks_per_batch = tasks_per_batch or env.num_tasks
+    if env.num_tasks % tasks_per_batch or (policy_carry is not None and tasks_per_batch != env.num_tasks):
+        raise ValueError("tasks_per_batch must divide the number of tasks, and policy_carry needs one batch")
+    everything = initial_state_batch(env, trials, seed)
+    batch = tasks_per_batch * trials
+    success = np.concatenate([
+        np.asarray(rollout(env, policy, jax.tree.map(lambda x: x[first:first + batch], everything), env.max_steps,
+                           jax.random.PRNGKey(rng_seed), policy_carry=policy_carry).success)
+        for first in range(0, env.num_tasks * trials, batch)])
+    successes = success.reshape(env.num_tasks, trials).sum(axis=1)
+    tasks = [{"instruction": instruction, "successes": int(s), "trials": trials, "success_rate": float(s) / trials}
+             for instruction, s in zip(env.instructions, successes)]
+    return {"success_rate": float(successes.sum()) / (trials * env.num_tasks), "tasks": tasks}
+
+
+def evaluate_suites(make_policy: Callable[[Env], object], suites: list[str], trials: int = 50,
+                    seed: int = EVALUATION_SEED, image_size: int = 64, render: bool = True,
+                    tasks_per_batch: int | None = None) -> dict:
+    """Evaluate ``make_policy(env)`` on each suite: {"suites": {name: evaluate_suite(...)}, "average": x}.
+
+    ``render=False`` skips the cameras (for policies that read privileged state only, such as the expert).
+    """
+    report = {}
+    for name in suites:
+        env = envs.make(name, image_size=image_size, render=render)
+        report[name] = evaluate_suite(env, make_policy(env), trials, seed, tasks_per_batch=tasks_per_batch)
+    average = float(np.mean([suite["success_rate"] for suite in report.values()]))
+    return {"suites": report, "average": average}
+
+
+def format_report(report: dict) -> str:
+    """A plain-text table of a report from `evaluate_suites`."""
+    lines = []
+    for name, suite in report["suites"].items():
+        lines.append(f"== {name}: {suite['success_rate']:.1%}")
+        for task_id, task in enumerate(suite["tasks"]):
+            lines.append(f"  {task_id:2d}  {task['successes']:3d}/{task['trials']:<3d} "
+                         f"{task['success_rate']:6.1%}  {task['instruction']}")
+    lines.append(f"== average: {report['average']:.1%}")
+    return "\n".join(lines)

@@ -1,0 +1,44 @@
+"""LIBERO's success predicates as pure functions of positions and a contact flag, plus contact extraction.
+
+LIBERO (``libero/envs/predicates``, ``object_states``): ``On(a, b)`` holds when a is in contact with b, a's
+origin is above b's, and their horizontal distance is under 3 cm; ``In(a, region)`` holds when a's origin lies
+inside the container's region box and a is in contact with the container.
+
+The predicates take plain arrays so they can be unit-tested on hand-built states; ``bodies_in_contact`` reads the
+contact list of an MJX ``Data``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+ON_XY_TOLERANCE = 0.03
+# A contact "touches" when the geoms' signed distance is below this (resting contacts sit at about −1e-4 m).
+TOUCH_DISTANCE = 1e-3
+
+
+def on(subject_position: jax.Array, support_position: jax.Array, in_contact: jax.Array) -> jax.Array:
+    """On(subject, support): (3,), (3,), bool -> bool."""
+    above = subject_position[2] > support_position[2]
+    centred = jnp.linalg.norm(subject_position[:2] - support_position[:2]) < ON_XY_TOLERANCE
+    return in_contact & above & centred
+
+
+def inside(subject_position: jax.Array, region_centre: jax.Array, region_rotation: jax.Array,
+           region_half: jax.Array, in_contact: jax.Array) -> jax.Array:
+    """In(subject, region): positions (3,), region rotation (3, 3) (world from region frame), half extents (3,)."""
+    local = region_rotation.T @ (subject_position - region_centre)
+    return in_contact & jnp.all(jnp.abs(local) <= region_half)
+
+
+def bodies_in_contact(data: mjx.Data, geom_body: np.ndarray, body_a: jax.Array, body_b: jax.Array) -> jax.Array:
+    """Whether any geom of body_a touches any geom of body_b (bool scalar); ``geom_body`` = model.geom_bodyid."""
+    contact = data._impl.contact
+    if contact.dist.shape[0] == 0:
+        return jnp.zeros((), bool)
+    bodies = jnp.asarray(geom_body)[contact.geom]  # (C, 2)
+    pair = ((bodies[:, 0] == body_a) & (bodies[:, 1] == body_b)) | ((bodies[:, 0] == body_b) & (bodies[:, 1] == body_a))
+    return jnp.any(pair & (contact.dist < TOUCH_DISTANCE))

@@ -1,0 +1,6 @@
+"""The task suites, by name. Each module defines ``SUITE`` (an `envs.suites.base.SuiteSpec`)."""
+
+from envs.suites import object as object_suite
+from envs.suites import spatial
+
+SUITES = {"spatial": spatial.SUITE, "object": object_suite.SUITE}
