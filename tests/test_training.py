@@ -99,6 +99,10 @@ def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
         assert all(np.isfinite(row[key]) for row in rows), key
     # The paper's schedule: MEE off for the first third of the 9 steps, on afterwards.
     assert [row["mee_weight"] for row in rows] == [0.0] * 3 + [pytest.approx(0.1)] * 6
+    # Logging every 4th step: the error entropy is computed exactly at the logged steps (and the last).
+    sparse = read_metrics(train(tiny_config(dataset_dir, log_every=4), tmp_path / "sparse") / "metrics.jsonl")
+    assert [row["step"] for row in sparse] == [3, 7, 8]
+    assert all(np.isfinite(row["error_entropy"]) for row in sparse)
     assert sorted(checkpoint.manager(run_dir).all_steps()) == [3, 6, 9]
     step, meta = checkpoint.restore_meta(run_dir)
     assert step == 9 and meta["config"] == tiny_config(dataset_dir).to_dict()

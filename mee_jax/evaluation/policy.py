@@ -51,7 +51,8 @@ def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun
     tokenizer = InstructionTokenizer.from_dict(meta["tokenizer"])
     policy = policy_for(config, tokenizer)
     abstract_state = jax.eval_shape(
-        lambda: init_state(policy, optimizer_for(config), jax.random.key(0), example_batch(policy.config))
+        lambda batch: init_state(policy, optimizer_for(config), jax.random.key(0), batch),
+        example_batch(policy.config),
     )
     state, _ = checkpoint.restore(checkpoint.manager(run_dir), abstract_state, step)
     stats = NormalizationStats.from_dict(meta["stats"])

@@ -68,8 +68,8 @@ def train_step_fn(
 
     ``rng`` is the step's key, identical on every device; each device folds in its index for its own noise
     draws (generative heads). The error entropy (``diagnostics.renyi_entropy`` of the global errors, the
-    paper's entropy curve) costs one more pairwise pass, so it is computed every ``entropy_every`` steps
-    and NaN in between.
+    paper's entropy curve) costs one more pairwise pass, so it is computed only at the steps the loop logs
+    (every ``entropy_every``-th completed step, and the last) and NaN in between.
     """
 
     def step(state: TrainState, batch: Batch, rng: jax.Array) -> tuple[TrainState, Metrics]:
@@ -91,12 +91,14 @@ def train_step_fn(
             flat_mask = jax.lax.all_gather(sample_mask.reshape(-1), axis_name, tiled=True)
             return diagnostics.renyi_entropy(flat, sigma=objective.sigma, where=flat_mask)
 
+        completed = state.step + 1
+        is_logged_step = (completed % entropy_every == 0) | (completed == total_steps)
         metrics = {
             **terms,
             "grad_norm": optax.tree.norm(grads),
             "learning_rate": jnp.asarray(learning_rate(state.step), jnp.float32),
             "error_entropy": jax.lax.cond(
-                state.step % entropy_every == 0, entropy, lambda _: jnp.float32(jnp.nan), None
+                is_logged_step, entropy, lambda _: jnp.float32(jnp.nan), None
             ),
         }
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
