@@ -120,18 +120,32 @@ def test_refuses_to_overwrite_a_run(dataset_dir, tmp_path):
         train(tiny_config(dataset_dir, steps=4, alpha=0.3), tmp_path / "run", resume=True)
 
 
-def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_path):
-    """A run SIGKILLed after a checkpoint and resumed logs the same losses as an uninterrupted one, bit for bit."""
-    config = tiny_config(dataset_dir, steps=30, checkpoint_every=5)
-    reference = read_metrics(train(config, tmp_path / "reference") / "metrics.jsonl")
-
-    run_dir = tmp_path / "killed"
+def _training_process(config: TrainConfig, run_dir: pathlib.Path, resume: bool = False) -> subprocess.Popen:
+    """``train(config, run_dir)`` in a fresh Python process (same environment as a user's command line)."""
     script = (
         "from mee_jax.training.config import TrainConfig; from mee_jax.training.loop import train; "
-        f"train(TrainConfig.from_dict({config.to_dict()!r}), {str(run_dir)!r})"
+        f"train(TrainConfig.from_dict({config.to_dict()!r}), {str(run_dir)!r}, resume={resume})"
     )
-    process = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    return subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _finish(process: subprocess.Popen) -> None:
+    _, errors = process.communicate(timeout=600)
+    assert process.returncode == 0, errors[-3000:]
+
+
+def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_path):
+    """A run SIGKILLed after a checkpoint and resumed logs the same losses as an uninterrupted one, bit for bit.
+
+    All three runs are separate processes, as they would be for a user.
+    """
+    config = tiny_config(dataset_dir, steps=30, checkpoint_every=5)
+    _finish(_training_process(config, tmp_path / "reference"))
+    reference = read_metrics(tmp_path / "reference" / "metrics.jsonl")
+
+    run_dir = tmp_path / "killed"
+    process = _training_process(config, run_dir)
     deadline = time.time() + 300
     while time.time() < deadline and process.poll() is None and not (run_dir / "checkpoints" / "5").exists():
         time.sleep(0.02)
@@ -140,7 +154,7 @@ def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_
     resume_step = checkpoint.manager(run_dir).latest_step()
     assert resume_step is not None and resume_step < 30, "the run must be killed between checkpoints"
 
-    train(config, run_dir, resume=True)
+    _finish(_training_process(config, run_dir, resume=True))
     resumed = read_metrics(run_dir / "metrics.jsonl")
     assert [row["step"] for row in resumed] == list(range(30))
     for before, after in zip(reference[resume_step:], resumed[resume_step:]):

@@ -31,7 +31,9 @@ CONFIG_FILE = "config.json"
 
 
 def default_workdir(config: TrainConfig) -> pathlib.Path:
-    return cache.cache_dir() / "runs" / f"{config.suite}_{config.policy}_{config.loss}_seed{config.seed}"
+    """A new run directory under the cache, named by what it trains and when it started."""
+    started = time.strftime("%Y%m%d-%H%M%S")
+    return cache.cache_dir() / "runs" / f"{config.suite}_{config.policy}_{config.loss}_seed{config.seed}_{started}"
 
 
 def dataset_dir_for(config: TrainConfig) -> pathlib.Path:
@@ -66,6 +68,8 @@ def _raise_stop(signum, frame):
 
 def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
     """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl)."""
+    if workdir is None and resume:
+        raise ValueError("--resume needs the --workdir of the run to continue")
     run_dir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
     config_path = run_dir / CONFIG_FILE
     if resume:
