@@ -3,6 +3,7 @@ the two cameras, plus the cameras alone, compile times, and MuJoCo C stepping th
 
     python -m bench.envs --out bench/results/envs.md                       # GPU: batches 1,64,1024,4096
     python -m bench.envs --batches 1,64 --steps 10 --out /tmp/envs_cpu.md  # a small CPU run
+    python -m bench.envs --suites goal,long --batches 1 --steps 5           # the articulated scenes only
 
 A control step is 0.05 s of simulated time = 10 physics steps; actions are uniform random in [-1, 1]^7.
 Anchor (MuJoCo Playground, PandaPickCubeCartesian, RTX 4090, 1024 envs): ~64k env steps/s state-only, ~37k with
@@ -86,7 +87,7 @@ def bench_mujoco_c(env, physics_steps: int = 2000) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--suites", default="spatial,object")
+    parser.add_argument("--suites", default="spatial,object,goal,long")
     parser.add_argument("--batches", default="1,64,1024,4096")
     parser.add_argument("--steps", type=int, default=20, help="control steps per timed call")
     parser.add_argument("--repeats", type=int, default=2)

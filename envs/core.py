@@ -20,7 +20,8 @@ import numpy as np
 from mujoco import mjx
 
 from envs import camera, predicates, robot, rotations, scene
-from envs.suites.base import IN, ON, SuiteSpec
+from envs.suites.base import (AT, CLOSE, IN, JOINT_KINDS, NO_GOAL, ON, OPEN, TURN_OFF, TURN_ON, SuiteSpec,
+                              placement_joints)
 
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
@@ -75,19 +76,55 @@ class Env:
         self.fixture_mocap = np.array([model.body_mocapid[body(f.name)] for f in suite.fixtures], np.int32)
         self.geom_body = model.geom_bodyid.copy()
 
-        # Goal tables (T,), indexed by task id inside jit.
-        name_to_body = {o.name: body(o.name) for o in suite.objects} | {f.name: body(f.name) for f in suite.fixtures}
+        # Articulations (A,): every fixture's joints, in fixture order.
+        articulations = suite.articulations
+        self.joint_qpos_adr = np.array([model.jnt_qposadr[joint(a.joint)] for a in articulations], np.int32)
+        # Each moving part's placement joints (x, y) take its fixture's position at reset (see envs.suites.kitchen).
+        self.placement_qpos_adr = np.array(
+            [[model.jnt_qposadr[joint(name)] for name in placement_joints(a.body)] for a in articulations],
+            np.int32).reshape(-1, 2)
+        self.placement_fixture = np.array(
+            [k for k, f in enumerate(suite.fixtures) for _ in f.articulations], np.int32)
+        self.joint_body = np.array([body(a.body) for a in articulations], np.int32)
+        self.joint_lower = np.array([a.lower for a in articulations], np.float32)
+        self.joint_upper = np.array([a.upper for a in articulations], np.float32)
+        contact = lambda side, field: np.array([getattr(getattr(a, side), field) for a in articulations],
+                                               np.float32).reshape(-1, 3)
+        self.joint_open_point, self.joint_open_direction = contact("opening", "point"), contact("opening", "direction")
+        self.joint_close_point, self.joint_close_direction = (contact("closing", "point"),
+                                                              contact("closing", "direction"))
+        self.joint_open_back_off = np.array([a.opening.back_off for a in articulations], np.float32)
+        self.joint_close_back_off = np.array([a.closing.back_off for a in articulations], np.float32)
+
+        # Goal tables (T, G): G = the most predicates of any task; shorter tasks are padded with NO_GOAL.
+        # Indexed by task id (and goal index) inside jit.
         object_index = {o.name: i for i, o in enumerate(suite.objects)}
-        goals = [task.goal for task in suite.tasks]
-        self.goal_kind = np.array([g.kind for g in goals], np.int32)
-        self.goal_subject = np.array([object_index[g.subject] for g in goals], np.int32)
-        self.goal_subject_body = np.array([name_to_body[g.subject] for g in goals], np.int32)
-        self.goal_target_body = np.array([name_to_body[g.target] for g in goals], np.int32)
-        self.goal_place_height = np.array([g.place_height for g in goals], np.float32)
-        fixture_by_name = {f.name: f for f in suite.fixtures}
-        region = lambda g, field: getattr(fixture_by_name[g.target], field) if g.kind == IN else (0.0, 0.0, 0.0)
-        self.goal_region_centre = np.array([region(g, "region_centre") for g in goals], np.float32)
-        self.goal_region_half = np.array([region(g, "region_half") for g in goals], np.float32)
+        joint_index = {a.joint: i for i, a in enumerate(articulations)}
+        regions = suite.regions
+        self.num_goals = max(len(task.goals) for task in suite.tasks)
+
+        def table(field, padding, dtype):
+            rows = [[field(g) for g in task.goals] + [padding] * (self.num_goals - len(task.goals))
+                    for task in suite.tasks]
+            return np.array(rows, dtype)
+
+        is_joint = lambda g: g.kind in JOINT_KINDS
+        region = lambda g: regions[g.target] if g.kind in (IN, AT) else None
+        target_body = lambda g: body(region(g).body) if region(g) else body(g.target) if g.target else 0
+        zeros3 = (0.0, 0.0, 0.0)
+        self.goal_kind = table(lambda g: g.kind, NO_GOAL, np.int32)
+        self.goal_primitive = table(lambda g: g.primitive, 0, np.int32)
+        self.goal_subject = table(lambda g: joint_index[g.subject] if is_joint(g) else object_index[g.subject], 0,
+                                  np.int32)  # object index, or articulation index for joint kinds
+        self.goal_subject_body = table(
+            lambda g: self.joint_body[joint_index[g.subject]] if is_joint(g) else body(g.subject), 0, np.int32)
+        self.goal_target_body = table(target_body, 0, np.int32)
+        self.goal_place_height = table(lambda g: g.place_height, 0.0, np.float32)
+        self.goal_place_offset = table(lambda g: (*g.place_offset, 0.0), zeros3, np.float32)
+        self.goal_entry = table(lambda g: g.entry or zeros3, zeros3, np.float32)
+        self.goal_has_entry = table(lambda g: g.entry is not None, False, bool)
+        self.goal_region_centre = table(lambda g: region(g).centre if region(g) else zeros3, zeros3, np.float32)
+        self.goal_region_half = table(lambda g: region(g).half if region(g) else zeros3, zeros3, np.float32)
 
         self.cameras = {
             "image": camera.Camera.from_model(model, "agentview", image_size, image_size),
@@ -120,6 +157,11 @@ class Env:
         qpos = qpos.at[jnp.asarray(self.finger_qpos_adr)].set(robot.FINGER_OPEN)
         object_pose = jnp.concatenate([layout.object_position, rotations.yaw_quat(layout.object_yaw)], axis=1)
         qpos = qpos.at[jnp.asarray(self.object_qpos_adr)[:, None] + jnp.arange(7)].set(object_pose)
+        if len(self.placement_qpos_adr):
+            qpos = qpos.at[jnp.asarray(self.placement_qpos_adr)].set(
+                layout.fixture_position[jnp.asarray(self.placement_fixture), :2])
+        if layout.joint_position is not None:
+            qpos = qpos.at[jnp.asarray(self.joint_qpos_adr)].set(layout.joint_position)
         mocap_pos = data.mocap_pos.at[self.gripper_mocap].set(home[:3]).at[self.fixture_mocap].set(
             layout.fixture_position)
         mocap_quat = data.mocap_quat.at[self.gripper_mocap].set(home[3:])
@@ -158,20 +200,35 @@ class Env:
 
     # ------------------------------------------------------------------------------------------- internals
     def goal_reached(self, data: mjx.Data, task_id: jax.Array) -> jax.Array:
-        """The task's success predicate on ``data`` (bool scalar)."""
-        subject = jnp.asarray(self.goal_subject_body)[task_id]
-        target = jnp.asarray(self.goal_target_body)[task_id]
+        """The task's success predicate on ``data`` (bool scalar): the conjunction of its goals."""
+        return jnp.all(jnp.stack([self.predicate(data, task_id, g) for g in range(self.num_goals)]))
+
+    def predicate(self, data: mjx.Data, task_id: jax.Array, goal: int) -> jax.Array:
+        """Whether goal ``goal`` of task ``task_id`` holds in ``data`` (padding goals always hold)."""
+        entry = lambda table: jnp.asarray(table)[task_id, goal]
+        subject, target = entry(self.goal_subject_body), entry(self.goal_target_body)
         in_contact = predicates.bodies_in_contact(data, self.geom_body, subject, target)
         subject_position, target_position = data.xpos[subject], data.xpos[target]
         target_rotation = data.xmat[target]
-        region_centre = target_position + target_rotation @ jnp.asarray(self.goal_region_centre)[task_id]
+        region_centre = target_position + target_rotation @ entry(self.goal_region_centre)
+        region_half = entry(self.goal_region_half)
         satisfied = {
             ON: predicates.on(subject_position, target_position, in_contact),
-            IN: predicates.inside(subject_position, region_centre, target_rotation,
-                                  jnp.asarray(self.goal_region_half)[task_id], in_contact),
+            IN: predicates.inside(subject_position, region_centre, target_rotation, region_half, in_contact),
+            AT: predicates.inside(subject_position, region_centre, target_rotation, region_half, True),
         }
-        kind = jnp.asarray(self.goal_kind)[task_id]
-        return jnp.select([kind == k for k in satisfied], list(satisfied.values()), False)
+        if len(self.joint_qpos_adr):
+            articulation = entry(self.goal_subject)
+            q = data.qpos[jnp.asarray(self.joint_qpos_adr)[articulation]]
+            lower, upper = jnp.asarray(self.joint_lower)[articulation], jnp.asarray(self.joint_upper)[articulation]
+            satisfied |= {
+                OPEN: predicates.opened(q, lower, upper),
+                CLOSE: predicates.closed(q, lower, upper),
+                TURN_ON: predicates.turned_on(q, lower),
+                TURN_OFF: predicates.turned_off(q, lower),
+            }
+        kind = entry(self.goal_kind)
+        return jnp.select([kind == k for k in satisfied], list(satisfied.values()), kind == NO_GOAL)
 
     def _observe(self, data: mjx.Data) -> dict[str, jax.Array]:
         shape = (self.image_size, self.image_size, 3)

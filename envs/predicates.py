@@ -42,3 +42,32 @@ def bodies_in_contact(data: mjx.Data, geom_body: np.ndarray, body_a: jax.Array, 
     bodies = jnp.asarray(geom_body)[contact.geom]  # (C, 2)
     pair = ((bodies[:, 0] == body_a) & (bodies[:, 1] == body_b)) | ((bodies[:, 0] == body_b) & (bodies[:, 1] == body_a))
     return jnp.any(pair & (contact.dist < TOUCH_DISTANCE))
+
+
+# Joint-threshold predicates (LIBERO's ``Open``/``Close`` on drawers and doors, ``TurnOn``/``TurnOff`` on knobs).
+# Every articulation's lower limit is its closed / off position.
+OPEN_FRACTION = 0.6  # Open: at least this fraction of the joint's range from closed
+CLOSE_FRACTION = 0.05  # Close: at most this fraction of the range from closed
+TURN_ON_ANGLE = 0.5  # TurnOn: the knob turned at least this far (rad) from off
+TURN_OFF_ANGLE = 0.1  # TurnOff: at most this far
+
+
+def joint_fraction(q: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    """How far a joint is across its range: 0 at ``lower`` (closed), 1 at ``upper``."""
+    return (q - lower) / (upper - lower)
+
+
+def opened(q: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    return joint_fraction(q, lower, upper) >= OPEN_FRACTION
+
+
+def closed(q: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    return joint_fraction(q, lower, upper) <= CLOSE_FRACTION
+
+
+def turned_on(q: jax.Array, lower: jax.Array) -> jax.Array:
+    return q - lower >= TURN_ON_ANGLE
+
+
+def turned_off(q: jax.Array, lower: jax.Array) -> jax.Array:
+    return q - lower <= TURN_OFF_ANGLE

@@ -14,7 +14,9 @@ static         1        4            gripper, objects (table plane, fixtures, pl
 table          9        4            like static, plus bowl rims (bit 8)
 object         2        5            static, gripper — objects do not collide with each other
 rim            2        12           gripper and the table plane only (cheap: 8 rim boxes/bowl)
-gripper        4        0            static, objects, rims
+support        1        13           static, table, objects, gripper, other supports (things others rest on:
+                                     a movable plate, a bowl's base in the Goal and Long suites)
+gripper        4        0            static, objects, rims, supports
 =============  =======  ===========  ====================================================
 
 Objects not colliding with each other is a speed simplification: layouts keep them apart, and a carried object is
@@ -112,10 +114,11 @@ BOWL_RIM_RADIUS, BOWL_HEIGHT, BOWL_RIM_SEGMENTS = 0.052, 0.05, 8
 BOWL_BASE_THICKNESS = 0.01
 
 
-def bowl(name: str, rgba: RGBA) -> str:
+def bowl(name: str, rgba: RGBA, base_class: str = "object") -> str:
     """A free bowl: a base slab and a ring of ``BOWL_RIM_SEGMENTS`` wall boxes (grasped by the rim).
 
-    The body origin is the centre of the bowl's bottom face.
+    The body origin is the centre of the bowl's bottom face. ``base_class="support"`` lets objects rest in it and
+    it rest on other free bodies (a movable plate).
     """
     segments = []
     tangential_half = BOWL_RIM_RADIUS * np.tan(np.pi / BOWL_RIM_SEGMENTS) + 0.003
@@ -129,8 +132,16 @@ def bowl(name: str, rgba: RGBA) -> str:
                             mass=0.01, quat=quat))
     return (f'<body name="{name}"><freejoint name="{name}_joint"/>'
             + round_solid(f"{name}_base", (0, 0, BOWL_BASE_THICKNESS / 2), BOWL_RIM_RADIUS - 0.004,
-                          BOWL_BASE_THICKNESS / 2, rgba, "object", mass=0.08)
+                          BOWL_BASE_THICKNESS / 2, rgba, base_class, mass=0.08)
             + "".join(segments) + '</body>')
+
+
+def free_plate(name: str) -> str:
+    """A plate that can be pushed (class ``support``); the body origin is the centre of its bottom face."""
+    return (f'<body name="{name}"><freejoint name="{name}_joint"/>'
+            + round_solid(f"{name}_geom", (0, 0, PLATE_HALF_HEIGHT), PLATE_RADIUS, PLATE_HALF_HEIGHT,
+                          (0.93, 0.93, 0.9, 1), "support", mass=0.2)
+            + '</body>')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,6 +153,7 @@ class Item:
     half: tuple[float, float, float]
     rgba: RGBA
     mass: float = 0.15
+    decoration: str = ""  # extra visual-only geoms (a mug's handle, a label), body frame
 
     def xml(self) -> str:
         """A free body whose origin is the item's centre."""
@@ -151,7 +163,7 @@ class Item:
                                 self.mass)
         else:
             body += box(f"{self.name}_geom", (0, 0, 0), self.half, self.rgba, "object", self.mass)
-        return body + '</body>'
+        return body + self.decoration + '</body>'
 
 
 # ----------------------------------------------------------------------------------------------- assembly
@@ -163,6 +175,8 @@ _DEFAULTS = """
   <default class="table"><geom contype="9" conaffinity="4" group="3"/></default>
   <default class="object"><geom contype="2" conaffinity="5" group="0"/></default>
   <default class="object_hidden"><geom contype="2" conaffinity="5" group="3"/></default>
+  <default class="support"><geom contype="1" conaffinity="13" group="0"/></default>
+  <default class="support_hidden"><geom contype="1" conaffinity="13" group="3"/></default>
   <default class="rim"><geom contype="2" conaffinity="12" group="0"/></default>
   <default class="gripper"><geom contype="4" conaffinity="0" group="0" friction="1.5 0.02 0.002"/></default>
   <default class="visual"><geom contype="0" conaffinity="0" group="1" mass="0"/></default>

@@ -76,3 +76,42 @@ def test_orientation_feature_is_continuous_around_pointing_down():
         features.append(np.asarray(robot.orientation_feature(jnp.asarray(quat))))
     assert np.linalg.norm(features[0] - features[1]) < 0.1
     np.testing.assert_allclose(np.asarray(robot.orientation_feature(jnp.asarray(down))), [np.pi, 0, 0], atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------- joint predicates
+# A drawer with range [0, 0.2] m: Open from 0.12 m (60 %), Close up to 0.01 m (5 %).
+@pytest.mark.parametrize(
+    "q, is_open, is_closed",
+    [
+        (0.0, False, True),
+        (0.009, False, True),
+        (0.011, False, False),  # ajar: neither
+        (0.119, False, False),
+        (0.121, True, False),
+        (0.2, True, False),
+    ],
+)
+def test_open_and_close_are_fractions_of_the_joint_range(q, is_open, is_closed):
+    q, lower, upper = jnp.array(q), jnp.array(0.0), jnp.array(0.2)
+    assert bool(predicates.opened(q, lower, upper)) is is_open
+    assert bool(predicates.closed(q, lower, upper)) is is_closed
+
+
+def test_open_and_close_respect_a_nonzero_lower_limit():
+    """Range [-1, 1] rad: 60 % is 0.2 rad, 5 % is -0.9 rad."""
+    lower, upper = jnp.array(-1.0), jnp.array(1.0)
+    opened = lambda q: bool(predicates.opened(jnp.array(q), lower, upper))
+    closed = lambda q: bool(predicates.closed(jnp.array(q), lower, upper))
+    assert opened(0.25) and not opened(0.15)
+    assert closed(-0.95) and not closed(-0.85)
+    np.testing.assert_allclose(float(predicates.joint_fraction(jnp.array(0.5), lower, upper)), 0.75)
+
+
+@pytest.mark.parametrize(
+    "angle, on, off",
+    [(0.0, False, True), (0.09, False, True), (0.3, False, False), (0.51, True, False), (1.6, True, False)],
+)
+def test_turn_on_and_off_are_knob_angle_thresholds(angle, on, off):
+    lower = jnp.array(0.0)
+    assert bool(predicates.turned_on(jnp.array(angle), lower)) is on
+    assert bool(predicates.turned_off(jnp.array(angle), lower)) is off

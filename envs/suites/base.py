@@ -4,14 +4,17 @@ One suite = one MJCF model shared by all its tasks (objects a task does not use 
 single compiled env, rollout and expert serve every task; the task id indexes the tables below inside jit.
 
 * ``objects``: the free bodies (things the gripper moves), each with how to grasp it.
-* ``fixtures``: bodies that do not move during an episode (plates, baskets, cabinets). They are *mocap* bodies,
-  so the layout sampler can place them per episode at no simulation cost; physically they are immovable.
-* ``tasks``: for each task, its instruction and goal: ``On(subject, target)`` or ``In(subject, target's region)``.
-  The ``place_height`` says how high above the target body's origin the subject's bottom should be released.
+* ``fixtures``: bodies that do not move as a whole during an episode (plates, baskets, cabinets). They are
+  *mocap* bodies, so the layout sampler can place them per episode at no simulation cost; physically they are
+  immovable. A fixture may have *articulations*: child bodies on a slide or hinge joint (drawers, doors, knobs)
+  that the gripper pushes or pulls, and named *regions* (boxes in one of its bodies' frames) for ``In``/``At``.
+* ``tasks``: for each task, its instruction and goal: a conjunction of one or more predicates (`Goal`), in the
+  order the expert achieves them (each goal is one expert primitive: pick-and-place, push, or joint actuation).
 * ``sample_layout(rng, task_id) -> Layout``: a pure JAX function.
 
-Later suites (Goal, Long) extend ``Goal`` with more predicate kinds (joint thresholds for drawers and knobs) and
-more than one predicate per task; the env and the predicate evaluator already treat goals as tables.
+Predicate kinds (LIBERO's, ``libero/envs/predicates``): ``On(subject, target)`` and ``In(subject, region)`` as in
+`envs.predicates`; ``At(subject, region)`` is ``In`` without the contact (a region of the table, e.g. "the front
+of the stove"); ``Open``/``Close``/``TurnOn``/``TurnOff(articulation)`` are joint thresholds.
 """
 
 from __future__ import annotations
@@ -21,9 +24,14 @@ from typing import Callable, NamedTuple
 
 import jax
 
-ON, IN = 0, 1
+ON, IN, AT, OPEN, CLOSE, TURN_ON, TURN_OFF = range(7)
+JOINT_KINDS = (OPEN, CLOSE, TURN_ON, TURN_OFF)
+NO_GOAL = -1  # padding in the (tasks, goals) tables: always satisfied
 
 GRASP_CENTRE, GRASP_RIM = 0, 1
+
+# Expert primitives (see `envs.experts`).
+PICK_PLACE, PUSH, ACTUATE = range(3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,7 +41,7 @@ class FreeObject:
     ``grasp_kind``: ``GRASP_CENTRE`` closes the fingers across the body centre along local axis ``grasp_axis``;
     ``GRASP_RIM`` closes them across a wall of a bowl rim at radius ``grasp_radius``.
     ``grasp_height``: TCP height above the body origin when grasping. ``bottom``: body origin height above the
-    object's lowest point.
+    object's lowest point. ``push_half_width``: half width of its collision footprint, for pushes.
     """
 
     name: str
@@ -44,40 +52,101 @@ class FreeObject:
     grasp_axis: int = 0
     grasp_radius: float = 0.0
     rim_segments: int = 1
+    push_half_width: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Region:
+    """A box (``centre``, ``half`` extents) in the frame of body ``body``; the target of ``In``/``At`` goals."""
+
+    name: str
+    body: str
+    centre: tuple[float, float, float]
+    half: tuple[float, float, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class Contact:
+    """Where the expert's tool centre point starts a push (``point``) and which way it pushes (``direction``),
+    both in the moving body's frame, so they follow the body as the joint moves; after the push the TCP backs off
+    ``back_off`` metres from ``point`` against the direction before it rises (to clear handles above)."""
+
+    point: tuple[float, float, float]
+    direction: tuple[float, float, float]
+    back_off: float = 0.0
+
+
+def placement_joints(body: str) -> tuple[str, str]:
+    """The names of a moving part's two placement slide joints (x, y), which the env sets to its fixture's
+    position at reset (MJX does not carry a mocap body's pose to its children; see `envs.suites.kitchen`)."""
+    return f"{body}_place_x", f"{body}_place_y"
+
+
+@dataclasses.dataclass(frozen=True)
+class Articulation:
+    """A joint of a fixture: ``joint`` (MJCF joint name) moves body ``body`` over [``lower``, ``upper``]
+    (metres or radians; ``lower`` is closed/off). ``opening``/``closing``: how the expert increases/decreases it."""
+
+    joint: str
+    body: str
+    lower: float
+    upper: float
+    opening: Contact
+    closing: Contact
 
 
 @dataclasses.dataclass(frozen=True)
 class Fixture:
-    """A static (mocap) body; ``region_centre``/``region_half`` (body frame) define its ``In`` region if any."""
+    """A static (mocap) body with optional articulations and regions; ``xml`` also holds the articulations' moving
+    bodies (world bodies on `placement_joints`, then on their own joint)."""
 
     name: str
     xml: str
-    region_centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    region_half: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    regions: tuple[Region, ...] = ()
+    articulations: tuple[Articulation, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
 class Goal:
-    """``kind``(subject, target): subject is an object name, target an object or fixture name."""
+    """One predicate ``kind(subject, target)``.
+
+    ``On``/``In``/``At``: subject is an object name; target an object or fixture body (``On``) or a region name.
+    Joint kinds: subject is an articulation's joint name (no target).
+    ``place_height``: how high above the target body's origin the subject's bottom is released (pick-and-place).
+    ``place_offset``: where in the region (its frame, x/y) the expert places the subject (two pots on one stove).
+    ``entry``: for containers with a roof (a microwave), the expert carries the subject in horizontally from this
+    offset (target body frame) at release height; None = from above.
+    ``push``: the expert pushes the subject along the table instead of carrying it.
+    """
 
     kind: int
     subject: str
-    target: str
-    place_height: float
+    target: str = ""
+    place_height: float = 0.0
+    place_offset: tuple[float, float] = (0.0, 0.0)
+    entry: tuple[float, float, float] | None = None
+    push: bool = False
+
+    @property
+    def primitive(self) -> int:
+        if self.kind in JOINT_KINDS:
+            return ACTUATE
+        return PUSH if self.push else PICK_PLACE
 
 
 @dataclasses.dataclass(frozen=True)
 class Task:
     instruction: str
-    goal: Goal
+    goals: tuple[Goal, ...]
 
 
 class Layout(NamedTuple):
-    """An episode's initial placement. Shapes: O objects, F fixtures."""
+    """An episode's initial placement. Shapes: O objects, F fixtures, A articulations (all fixtures', in order)."""
 
     object_position: jax.Array  # (O, 3) body origin
     object_yaw: jax.Array  # (O,)
     fixture_position: jax.Array  # (F, 3)
+    joint_position: jax.Array | None = None  # (A,); None = every joint at its lower limit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +158,16 @@ class SuiteSpec:
     objects: tuple[FreeObject, ...]
     tasks: tuple[Task, ...]
     sample_layout: Callable[[jax.Array, jax.Array], Layout]
+    object_regions: tuple[Region, ...] = ()  # regions of free bodies (the inside of a bowl)
 
     @property
     def instructions(self) -> list[str]:
         return [task.instruction for task in self.tasks]
+
+    @property
+    def articulations(self) -> tuple[Articulation, ...]:
+        return tuple(a for f in self.fixtures for a in f.articulations)
+
+    @property
+    def regions(self) -> dict[str, Region]:
+        return {r.name: r for r in (*(r for f in self.fixtures for r in f.regions), *self.object_regions)}

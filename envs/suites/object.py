@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import scene
-from envs.suites.base import GRASP_CENTRE, IN, Fixture, FreeObject, Goal, Layout, SuiteSpec, Task
+from envs.suites.base import GRASP_CENTRE, IN, Fixture, FreeObject, Goal, Layout, Region, SuiteSpec, Task
 
 ITEMS = (
     scene.Item("alphabet_soup", "cylinder", (0.033, 0.033, 0.04), (0.85, 0.15, 0.12, 1)),
@@ -70,13 +70,13 @@ SUITE = SuiteSpec(
     name="object",
     max_steps=280,
     static_xml=scene.table(),
-    fixtures=(Fixture("basket", scene.basket("basket"),
-                      region_centre=(0.0, 0.0, _REGION_HALF_HEIGHT),
-                      region_half=(scene.BASKET_INNER_HALF, scene.BASKET_INNER_HALF, _REGION_HALF_HEIGHT)),),
+    fixtures=(Fixture("basket", scene.basket("basket"), regions=(Region(
+        "basket", "basket", (0.0, 0.0, _REGION_HALF_HEIGHT),
+        (scene.BASKET_INNER_HALF, scene.BASKET_INNER_HALF, _REGION_HALF_HEIGHT)),)),),
     objects=tuple(_grasp(item) for item in ITEMS),
     tasks=tuple(
         Task(f"pick up the {phrase} and place it in the basket",
-             Goal(IN, item.name, "basket", place_height=scene.BASKET_FLOOR_THICKNESS + PLACE_CLEARANCE))
+             (Goal(IN, item.name, "basket", place_height=scene.BASKET_FLOOR_THICKNESS + PLACE_CLEARANCE),))
         for phrase, item in zip(_PHRASES, ITEMS)),
     sample_layout=sample_layout,
 )

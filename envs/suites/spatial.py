@@ -134,7 +134,7 @@ SUITE = SuiteSpec(
     objects=(_bowl("bowl_target"), _bowl("bowl_other")),
     tasks=tuple(
         Task(f"pick up the black bowl {phrase} and place it on the plate",
-             Goal(ON, "bowl_target", "plate", place_height=2 * scene.PLATE_HALF_HEIGHT + PLACE_CLEARANCE))
+             (Goal(ON, "bowl_target", "plate", place_height=2 * scene.PLATE_HALF_HEIGHT + PLACE_CLEARANCE),))
         for phrase, _ in _RELATIONS),
     sample_layout=sample_layout,
 )

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import math
 import pathlib
+from typing import Any
 
 import jax
 import numpy as np
 
-from mee_jax.evaluation.policy import CheckpointPolicy, load_run
+from mee_jax.evaluation.policy import CheckpointPolicy, TrainedRun, load_run
 
 SUITE_ORDER = ("spatial", "object", "goal", "long")
 
@@ -39,6 +40,17 @@ def add_intervals(report: dict) -> dict:
     return report
 
 
+def _suite_env_and_policy(run: TrainedRun, suite: str, image_noise: str | None) -> tuple[Any, CheckpointPolicy]:
+    """The suite's environment at the run's image size, and the run's policy for that suite's instructions."""
+    import envs
+
+    env = envs.make(suite, image_size=run.config.image_size)
+    policy = CheckpointPolicy(
+        run.policy, run.stats, run.tokenizer.encode(env.instructions), run.config.image_size, image_noise
+    )
+    return env, policy
+
+
 def evaluate_run(
     run_dir: str | pathlib.Path,
     *,
@@ -49,23 +61,46 @@ def evaluate_run(
     rng_seed: int = 0,
 ) -> dict:
     """Rolls out a run's latest checkpoint on ``suites`` × tasks × ``trials`` fixed initial states."""
-    import envs
     from envs import evaluate
     from envs.core import EVALUATION_SEED
 
     run = load_run(run_dir)
     report = {}
     for name in suites:
-        env = envs.make(name, image_size=run.config.image_size)
-        policy = CheckpointPolicy(
-            run.policy, run.stats, run.tokenizer.encode(env.instructions), run.config.image_size, image_noise
-        )
+        env, policy = _suite_env_and_policy(run, name, image_noise)
         carry = policy.initial_carry(jax.device_put(run.params), env.num_tasks * trials)
-        report[name] = evaluate.evaluate_suite(
-            env, policy, trials, EVALUATION_SEED if seed is None else seed, rng_seed, policy_carry=carry
-        )
+        initial_seed = EVALUATION_SEED if seed is None else seed
+        report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
     return add_intervals({"suites": report, "average": average})
+
+
+def record_run_videos(
+    run_dir: str | pathlib.Path,
+    *,
+    suites: list[str],
+    videos: int,
+    video_dir: str | pathlib.Path | None = None,
+    seed: int | None = None,
+    image_noise: str | None = None,
+    rng_seed: int = 0,
+) -> list[pathlib.Path]:
+    """GIFs of trial 0 of the first ``videos`` tasks of each suite, named ``{suite}_task{k}_{success|failure}``,
+    under ``video_dir`` (default ``RUN_DIR/videos``); returns their paths."""
+    from envs.core import EVALUATION_SEED
+    from mee_jax.evaluation.videos import record_episodes, write_gif
+
+    run = load_run(run_dir)
+    folder = pathlib.Path(video_dir) if video_dir is not None else pathlib.Path(run_dir) / "videos"
+    paths = []
+    for name in suites:
+        env, policy = _suite_env_and_policy(run, name, image_noise)
+        episodes = record_episodes(env, policy, jax.device_put(run.params), range(min(videos, env.num_tasks)),
+                                   seed=EVALUATION_SEED if seed is None else seed, rng_seed=rng_seed)
+        for task, (frames, success) in enumerate(episodes):
+            outcome = "success" if success else "failure"
+            paths.append(write_gif(frames, folder / f"{name}_task{task:02d}_{outcome}.gif"))
+    return paths
 
 
 def format_table(results: dict[str, dict]) -> str:

@@ -48,6 +48,8 @@ def restore(checkpoints: ocp.CheckpointManager, like_state: Any, step: int | Non
 
 def restore_meta(run_dir: str | pathlib.Path, step: int | None = None) -> tuple[int, dict]:
     """Only the JSON meta of a run's checkpoint (latest by default) and its step."""
+    if not (pathlib.Path(run_dir) / CHECKPOINT_DIR).is_dir():
+        raise FileNotFoundError(f"{run_dir}: not a training run directory (it has no {CHECKPOINT_DIR}/)")
     checkpoints = manager(run_dir)
     step = checkpoints.latest_step() if step is None else step
     if step is None:

@@ -1,0 +1,48 @@
+"""Videos of evaluation episodes: agent view and wrist view side by side, one GIF per episode.
+
+A recorded rollout keeps every frame of every episode, so it runs separately from the success-rate
+evaluation (which would otherwise hold tasks × trials × steps images) and only for the episodes asked for:
+trial ``trial`` of each chosen task, from the same initial states the evaluation uses.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from PIL import Image
+
+from envs.core import Env
+from envs.rollout import rollout
+
+
+def record_episodes(env: Env, policy: Any, params: Any, task_ids: Sequence[int], *, seed: int, trial: int = 0,
+                    rng_seed: int = 0) -> list[tuple[np.ndarray, bool]]:
+    """For each task in ``task_ids``: (frames (T, H, 2W, 3) uint8 up to the episode's end, success).
+
+    ``policy`` is a `mee_jax.evaluation.policy.CheckpointPolicy` (its parameters travel in the carry).
+    """
+    initial = [jax.tree.map(lambda x: x[trial:trial + 1], env.initial_states(task, trial + 1, seed))
+               for task in task_ids]
+    initial = jax.tree.map(lambda *parts: jnp.concatenate(parts), *initial)
+    carry = policy.initial_carry(params, len(task_ids))
+    result = rollout(env, policy, initial, env.max_steps, jax.random.PRNGKey(rng_seed), record=True,
+                     policy_carry=carry)
+    frames = np.concatenate([np.asarray(result.trajectory["image"]), np.asarray(result.trajectory["wrist_image"])],
+                            axis=3)  # (N, max_steps, H, 2W, 3)
+    lengths, successes = np.asarray(result.length), np.asarray(result.success)
+    return [(frames[i, :max(int(lengths[i]), 1)], bool(successes[i])) for i in range(len(task_ids))]
+
+
+def write_gif(frames: np.ndarray, path: str | pathlib.Path, scale: int = 2, fps: int = 20) -> pathlib.Path:
+    """Writes frames (T, H, W, 3) uint8 as a looping GIF, each pixel upscaled ``scale`` times."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    size = (frames.shape[2] * scale, frames.shape[1] * scale)
+    images = [Image.fromarray(frame).resize(size, Image.NEAREST) for frame in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    return path

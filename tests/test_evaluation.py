@@ -1,0 +1,98 @@
+"""Evaluation of trained runs: Wilson intervals, the paper's table, the JSON report and episode videos."""
+
+import dataclasses
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+from PIL import Image, ImageSequence
+
+from mee_jax.data.loader import save_dataset_statistics
+from mee_jax.data.rlds import write_dataset
+from mee_jax.data.synthetic import synthetic_episode
+from mee_jax.evaluation.report import (
+    evaluate_run,
+    format_table,
+    record_run_videos,
+    wilson_interval,
+)
+from mee_jax.training.config import PRESETS
+from mee_jax.training.loop import train
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+IMAGE_SIZE = 16
+
+
+@pytest.mark.parametrize("successes, trials, expected", [
+    # Textbook Wilson 95% intervals (z = 1.96).
+    (0, 10, (0.0, 0.2775)),
+    (5, 10, (0.2366, 0.7634)),
+    (50, 50, (0.9287, 1.0)),
+    (0, 0, (0.0, 1.0)),
+])
+def test_wilson_interval(successes, trials, expected):
+    assert wilson_interval(successes, trials) == pytest.approx(expected, abs=1e-4)
+
+
+def test_table_has_one_row_per_method_with_suite_rates_and_average():
+    def report(spatial, goal):
+        suites = {"spatial": {"success_rate": spatial, "tasks": []}, "goal": {"success_rate": goal, "tasks": []}}
+        return {"suites": suites, "average": (spatial + goal) / 2}
+
+    lines = format_table({"MSE": report(0.5, 0.25), "T-MEE": report(0.75, 0.5)}).splitlines()
+    assert lines[0].split() == ["Method", "Spatial", "Goal", "Avg"]  # the paper's suite order
+    assert lines[2].split() == ["MSE", "50.0", "25.0", "37.5"]
+    assert lines[3].split() == ["T-MEE", "75.0", "50.0", "62.5"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A tiny policy trained for 3 steps on synthetic episodes (it will not succeed; the plumbing is tested)."""
+    root = tmp_path_factory.mktemp("datasets")
+    episodes = [synthetic_episode(seed, num_steps=12, image_size=IMAGE_SIZE, task_id=seed % 3) for seed in range(4)]
+    dataset = write_dataset(episodes, root=root, name="synthetic_16px", image_size=IMAGE_SIZE)
+    save_dataset_statistics(dataset, episodes)
+    config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(dataset), image_size=IMAGE_SIZE, batch_size=4,
+                                 steps=3, log_every=1, checkpoint_every=3, eval_trials=0)
+    return train(config, tmp_path_factory.mktemp("runs") / "run")
+
+
+def test_evaluate_run_report_schema(run_dir):
+    report = evaluate_run(run_dir, suites=["spatial"], trials=1)
+    assert set(report) == {"suites", "average"}
+    suite = report["suites"]["spatial"]
+    assert len(suite["tasks"]) == 10
+    for task in suite["tasks"]:
+        assert set(task) == {"instruction", "successes", "trials", "success_rate", "ci95"}
+        assert task["trials"] == 1 and task["successes"] in (0, 1)
+        assert task["success_rate"] == task["successes"] / task["trials"]
+        assert task["ci95"] == wilson_interval(task["successes"], 1)
+    successes = sum(task["successes"] for task in suite["tasks"])
+    assert suite["success_rate"] == successes / 10 == report["average"]
+    assert suite["ci95"] == wilson_interval(successes, 10)
+    json.dumps(report)  # the report is plain JSON
+
+
+def test_videos_are_gifs_of_both_cameras_up_to_the_episode_end(run_dir, tmp_path):
+    paths = record_run_videos(run_dir, suites=["spatial"], videos=2, video_dir=tmp_path)
+    assert [path.name.rsplit("_", 1)[0] for path in paths] == ["spatial_task00", "spatial_task01"]
+    for path in paths:
+        assert path.name.endswith(("_success.gif", "_failure.gif"))
+        with Image.open(path) as gif:
+            assert gif.size == (2 * 2 * IMAGE_SIZE, 2 * IMAGE_SIZE)  # agent view | wrist view, upscaled 2x
+            # One 50 ms frame per control step (the GIF merges repeated frames and adds up their durations);
+            # a failed episode runs to the Spatial step limit of 220 steps.
+            duration = sum(frame.info["duration"] for frame in ImageSequence.Iterator(gif))
+            assert duration == 220 * 50 if path.name.endswith("_failure.gif") else 50 <= duration < 220 * 50
+
+
+def test_eval_cli_names_a_directory_that_is_not_a_run(tmp_path):
+    missing = tmp_path / "no_such_run"
+    result = subprocess.run([sys.executable, "eval.py", "--checkpoint", str(missing), "--suites", "spatial"],
+                            cwd=REPO, capture_output=True, text=True, check=False)
+    assert result.returncode == 2  # argparse's usage error, not a traceback
+    assert f"{missing}: not a training run directory" in result.stderr and "Traceback" not in result.stderr
+    assert not missing.exists()  # nothing was created on the way
