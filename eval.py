@@ -47,6 +47,8 @@ def main() -> None:
 
     start = time.time()
     suites = args.suites.split(",")
+    if args.videos and not args.checkpoint:
+        parser.error("--videos needs --checkpoint (for expert episodes use python -m envs.show)")
     unknown = [name for name in suites if name not in envs.SUITES]
     if unknown:
         parser.error(f"--suites: unknown suite(s) {unknown}; choose from {list(envs.SUITES)}")
