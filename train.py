@@ -8,21 +8,17 @@ Every field of mee_jax.training.config.TrainConfig is a flag (--field-name value
 per host with --distributed (jax.distributed.initialize() reads the coordinator from the cluster environment).
 """
 
-import os
+import jax
 
-# Without this flag XLA can hang on some MJX programs on small CPUs; it must be set before JAX is imported.
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_concurrency_optimized_scheduler=false"
-).strip()
-
-import jax  # noqa: E402
-
-from mee_jax.training.config import parse_args  # noqa: E402
-from mee_jax.training.loop import train  # noqa: E402
+from envs import platform
+from mee_jax.data.cache import cache_dir
+from mee_jax.training.config import parse_args
+from mee_jax.training.loop import train
 
 
 def main() -> None:
     config, args = parse_args()
+    platform.configure(compilation_cache=cache_dir() / "xla")
     if args.distributed:
         jax.distributed.initialize()
     run_dir = train(config, args.workdir, resume=args.resume)

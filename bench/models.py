@@ -46,7 +46,7 @@ def bench(name: str, preset: str, batch_size: int, steps: int) -> dict[str, str]
         0, batch_size, history=c.history, chunk=c.chunk, image_size=c.image_size, vocab_size=c.vocab_size
     )
     batch = {key: jnp.asarray(value) for key, value in batch.items()}
-    observation = {key: batch[key] for key in OBSERVATION_KEYS}
+    observation = {key: batch[key] for key in OBSERVATION_KEYS if key in batch}
     params = policy.init(jax.random.key(0), batch)  # eager: jitting it only adds compile time
     rng = jax.random.key(1)
 

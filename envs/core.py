@@ -4,8 +4,10 @@
 so one compiled program serves all tasks of a suite.
 
 Control: 20 Hz; each ``step`` applies the action (see `envs.robot`) and runs ``substeps`` physics steps.
-Observations (``State.obs``): ``image`` and ``wrist_image`` (H, W, 3) uint8 and ``state`` (8,) float32.
-Privileged information for scripted experts lives in ``State.data`` (the full MJX physics state), never in obs.
+Observations (``State.obs``): ``state`` (8,) float32 proprioception; ``object_state`` (O·7 + F·3 + A,) float32, what
+a camera could reveal of the scene (see `Env.object_state_layout`); and, unless ``render=False``, ``image`` and
+``wrist_image`` (H, W, 3) uint8. Everything else (velocities, contacts, the expert's targets) lives in
+``State.data`` (the full MJX physics state) for scripted experts and predicates, never in obs.
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ class Env:
     """A task suite as an environment. Build with `envs.make`."""
 
     def __init__(self, suite: SuiteSpec, image_size: int = 64, render: bool = True):
+        """``render=False``: the cameras are never rendered, and observations have no image keys (low-dim
+        policies and the privileged expert need none)."""
         self.suite = suite
         self.image_size = image_size
         self.render_images = render
@@ -137,6 +141,20 @@ class Env:
     @property
     def instructions(self) -> list[str]:
         return self.suite.instructions
+
+    @property
+    def object_state_layout(self) -> list[tuple[str, int]]:
+        """(name, size) of each field of ``obs["object_state"]``, in order: every free object's position (3) and
+        orientation quaternion (4, sign with w ≥ 0) in the suite's object order, every fixture's position (3)
+        (fixtures are placed per episode too), and every articulation's joint position (1)."""
+        return ([field for o in self.suite.objects for field in ((f"{o.name}/position", 3),
+                                                                 (f"{o.name}/quaternion", 4))]
+                + [(f"{f.name}/position", 3) for f in self.suite.fixtures]
+                + [(f"{a.joint}/qpos", 1) for a in self.suite.articulations])
+
+    @property
+    def object_state_dim(self) -> int:
+        return sum(size for _, size in self.object_state_layout)
 
     @property
     def max_steps(self) -> int:
@@ -230,10 +248,18 @@ class Env:
         kind = entry(self.goal_kind)
         return jnp.select([kind == k for k in satisfied], list(satisfied.values()), kind == NO_GOAL)
 
+    def object_state(self, data: mjx.Data) -> jax.Array:
+        """(object_state_dim,) float32: object poses, fixture positions, joint positions (`object_state_layout`)."""
+        quat = data.xquat[self.object_bodies]
+        quat = jnp.where(quat[:, :1] < 0, -quat, quat)  # q and -q are one rotation: keep w >= 0
+        objects = jnp.concatenate([data.xpos[self.object_bodies], quat], axis=1).reshape(-1)
+        fixtures = data.mocap_pos[self.fixture_mocap].reshape(-1)
+        joints = data.qpos[self.joint_qpos_adr]
+        return jnp.concatenate([objects, fixtures, joints]).astype(jnp.float32)
+
     def _observe(self, data: mjx.Data) -> dict[str, jax.Array]:
-        shape = (self.image_size, self.image_size, 3)
-        images = {
-            name: camera.render(self.scene_geoms, cam, data) if self.render_images else jnp.zeros(shape, jnp.uint8)
-            for name, cam in self.cameras.items()
-        }
-        return images | {"state": robot.proprioception(data, self.gripper_body, self.finger_qpos_adr)}
+        obs = {"state": robot.proprioception(data, self.gripper_body, self.finger_qpos_adr),
+               "object_state": self.object_state(data)}
+        if self.render_images:
+            obs |= {name: camera.render(self.scene_geoms, cam, data) for name, cam in self.cameras.items()}
+        return obs

@@ -12,7 +12,7 @@ import numpy as np
 
 import envs
 from envs.core import EVALUATION_SEED, Env
-from envs.rollout import rollout
+from envs.rollout import rollout, spread_over_devices
 
 
 def initial_state_batch(env: Env, trials: int, seed: int = EVALUATION_SEED):
@@ -36,8 +36,8 @@ def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SE
     everything = initial_state_batch(env, trials, seed)
     batch = tasks_per_batch * trials
     success = np.concatenate([
-        np.asarray(rollout(env, policy, jax.tree.map(lambda x: x[first:first + batch], everything), env.max_steps,
-                           jax.random.PRNGKey(rng_seed), policy_carry=policy_carry).success)
+        np.asarray(rollout(env, policy, spread_over_devices(jax.tree.map(lambda x: x[first:first + batch], everything)),
+                           env.max_steps, jax.random.PRNGKey(rng_seed), policy_carry=policy_carry).success)
         for first in range(0, env.num_tasks * trials, batch)])
     successes = success.reshape(env.num_tasks, trials).sum(axis=1)
     tasks = [{"instruction": instruction, "successes": int(s), "trials": trials, "success_rate": float(s) / trials}

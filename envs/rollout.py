@@ -1,8 +1,9 @@
 """Batched episodes with ``lax.scan``: a policy drives a batch of environments for a fixed number of steps.
 
 Finished episodes stay finished: once ``done``, an environment's state is frozen (later steps are computed and
-discarded), so ``success`` and ``length`` are those at the end of each episode. Without ``record`` the loop
-stops early once every episode of the batch is done.
+discarded), so ``success`` and ``length`` are those at the end of each episode. The loop stops once every episode
+of the batch is done; a recorded trajectory still has ``max_steps`` rows, the rows after the end holding the
+frozen final states.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.core import Env, State
 
@@ -25,6 +27,21 @@ class RolloutResult(NamedTuple):
     success: jax.Array
     length: jax.Array
     trajectory: dict | None = None
+
+
+def spread_over_devices(batch):
+    """``batch`` (a pytree of (N, ...) arrays) split along N over every device, when N divides evenly.
+
+    A jitted rollout of a spread batch runs each device's share of the environments in parallel: on a CPU with one
+    XLA host device per core (`envs.platform.configure`) that is one share per core. Otherwise (one device, or N
+    not divisible) the batch is returned as it is.
+    """
+    devices = jax.devices()
+    size = jax.tree.leaves(batch)[0].shape[0]
+    if len(devices) == 1 or size % len(devices):
+        return batch
+    mesh = jax.sharding.Mesh(np.array(devices), ("envs",))
+    return jax.device_put(batch, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("envs")))
 
 
 def _freeze_finished(previous: State, stepped: State) -> State:
@@ -56,18 +73,32 @@ def rollout(env: Env, policy, initial_states: State, max_steps: int, rng: jax.Ar
         return (next_state, policy_carry), trace
 
     carry = (initial_states, policy.init(num_envs) if policy_carry is None else policy_carry)
-    if record:
-        (final, _), trajectory = jax.lax.scan(control_step, carry, step_rngs)
-        trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
-        return RolloutResult(final.info["success"], final.info["step"], trajectory)
-    # Without a trajectory to record, stop as soon as every episode is done (same result as the full scan).
+
+    # Stop as soon as every episode is done: later steps would only repeat the frozen states.
     def unfinished(loop):
-        t, (state, _) = loop
+        t, (state, _), _ = loop
         return (t < max_steps) & ~jnp.all(state.done)
 
     def advance(loop):
-        t, carry = loop
-        return t + 1, control_step(carry, step_rngs[t])[0]
+        t, carry, buffer = loop
+        carry, trace = control_step(carry, step_rngs[t])
+        if record:
+            buffer = jax.tree.map(lambda rows, row: rows.at[t].set(row), buffer, trace)
+        return t + 1, carry, buffer
 
-    _, (final, _) = jax.lax.while_loop(unfinished, advance, (jnp.zeros((), jnp.int32), carry))
-    return RolloutResult(final.info["success"], final.info["step"])
+    buffer = None
+    if record:
+        shapes = jax.eval_shape(control_step, carry, step_rngs[0])[1]
+        buffer = jax.tree.map(lambda x: jnp.zeros((max_steps, *x.shape), x.dtype), shapes)
+    end, (final, _), buffer = jax.lax.while_loop(unfinished, advance, (jnp.zeros((), jnp.int32), carry, buffer))
+    if not record:
+        return RolloutResult(final.info["success"], final.info["step"])
+    # The steps after the loop ended record the frozen final states, as a full-length loop would (with zero
+    # actions: what a policy would do in a finished episode is never used).
+    frozen = dict(final.obs, action=jnp.zeros_like(buffer["action"][0]), active=jnp.zeros_like(final.done),
+                  done=final.done, success=final.info["success"])
+    after_end = jnp.arange(max_steps) >= end
+    trajectory = jax.tree.map(
+        lambda rows, row: jnp.swapaxes(jnp.where(after_end.reshape(-1, *([1] * row.ndim)), row[None], rows), 0, 1),
+        buffer, frozen)
+    return RolloutResult(final.info["success"], final.info["step"], trajectory)

@@ -5,19 +5,15 @@
 
 from __future__ import annotations
 
-import os
+import argparse
 
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_concurrency_optimized_scheduler=false").strip()
+import jax
+import numpy as np
+from PIL import Image
 
-import argparse  # noqa: E402
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from PIL import Image  # noqa: E402
-
-import envs  # noqa: E402
-from envs import experts  # noqa: E402
-from envs.rollout import rollout  # noqa: E402
+import envs
+from envs import experts, platform
+from envs.rollout import rollout
 
 
 def episode_frames(suite: str, task: int, trial: int = 0, seed: int = 0, image_size: int = 128,
@@ -34,6 +30,7 @@ def episode_frames(suite: str, task: int, trial: int = 0, seed: int = 0, image_s
 
 
 def main() -> None:
+    platform.configure()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="spatial", choices=envs.SUITES)
     parser.add_argument("--task", type=int, default=0)

@@ -151,11 +151,16 @@ def log_kernel_sum(
       log_weight_x: (N,) log-weights, −inf drops a point. log_weight_y: (M,) likewise.
       sigma: kernel bandwidth, > 0.
       method: "dense", "blockwise", or "auto" (dense for N·M ≤ 2048², else blockwise).
-      block_rows: rows of x per block for the blockwise form (default: about 2²² pairs per block).
+      block_rows: rows of x per block for the blockwise form, ≥ 1 (default: about 2²² pairs per block).
 
     Returns:
       A scalar; −inf if every pair is dropped.
+
+    Raises:
+      ValueError: for ``block_rows`` ≤ 0 (whatever the method) or an unknown ``method``.
     """
+    if block_rows is not None and block_rows <= 0:
+        raise ValueError(f"block_rows must be >= 1, got {block_rows!r}")
     sigma = jnp.asarray(sigma, x.dtype)
     if resolve_method(method, x.shape[0], y.shape[0]) == "dense":
         return _dense(x, y, log_weight_x, log_weight_y, sigma)

@@ -8,10 +8,13 @@ length):
 ==================  =======  ================  ===========================================================
 key                 dtype    shape             meaning
 ==================  =======  ================  ===========================================================
-image               uint8    (B, T, H, W, 3)   agent-view camera
-wrist_image         uint8    (B, T, H, W, 3)   wrist (eye-in-hand) camera
+image               uint8    (B, T, H, W, 3)   agent-view camera (absent in low-dim batches)
+wrist_image         uint8    (B, T, H, W, 3)   wrist (eye-in-hand) camera (absent in low-dim batches)
 state               float32  (B, T, S)         proprioception, normalised (S = 8: eef pos 3, eef axis-angle
                                                3, gripper finger positions 2)
+object_state        float32  (B, T, O)         object poses, fixture positions and joint positions,
+                                               normalised (``envs.Env.object_state_layout``; absent for
+                                               datasets without it)
 obs_mask            bool     (B, T)            False for history steps padded before the episode start
 instruction_tokens  int32    (B, L)            word ids of the language instruction, 0 = padding
 task_id             int32    (B,)              index of the task in its suite (for per-task metrics only;
@@ -20,15 +23,30 @@ actions             float32  (B, T, K, D)      target action chunks, normalised
 action_mask         bool     (B, T, K)         False for chunk steps past the episode end or padded history
 ==================  =======  ================  ===========================================================
 
-Policies see everything but ``actions``, ``action_mask`` and ``task_id`` as their observation; the loss sees the
-errors ``predicted - actions`` with ``where=action_mask``.
+Policies see everything but ``actions``, ``action_mask`` and ``task_id`` as their observation (the keys of their
+observation mode, ``OBSERVATION_MODES``); the loss sees the errors ``predicted - actions`` with ``where=action_mask``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-OBSERVATION_KEYS = ("image", "wrist_image", "state", "obs_mask", "instruction_tokens")
+OBSERVATION_KEYS = ("image", "wrist_image", "state", "object_state", "obs_mask", "instruction_tokens")
+CAMERA_KEYS = ("image", "wrist_image")
+# What a policy observes, besides proprioception, the instruction and the masks: "rgb" the two cameras (the paper's
+# policies), "low_dim" the object state (robomimic's low_dim datasets), "rgb_low_dim" both.
+OBSERVATION_MODES = ("rgb", "low_dim", "rgb_low_dim")
+
+
+def observation_keys(mode: str) -> tuple[str, ...]:
+    """The per-step observation keys (with a history axis) a policy of observation ``mode`` reads."""
+    if mode not in OBSERVATION_MODES:
+        raise ValueError(f"unknown observation mode {mode!r}; expected one of {OBSERVATION_MODES}")
+    cameras = CAMERA_KEYS if "rgb" in mode else ()
+    objects = ("object_state",) if "low_dim" in mode else ()
+    return (*cameras, "state", *objects)
+
+
 TARGET_KEYS = ("actions", "action_mask")
 BATCH_KEYS = (*OBSERVATION_KEYS, "task_id", *TARGET_KEYS)
 
@@ -44,6 +62,7 @@ def synthetic_batch(
     chunk: int = 4,
     image_size: int = 32,
     vocab_size: int = 32,
+    object_state_dim: int = 12,
 ) -> dict[str, np.ndarray]:
     """A random batch that follows the contract, for tests and benchmarks of models and train steps.
 
@@ -63,6 +82,7 @@ def synthetic_batch(
         "image": rng.integers(0, 256, size=image_shape, dtype=np.uint8),
         "wrist_image": rng.integers(0, 256, size=image_shape, dtype=np.uint8),
         "state": rng.normal(size=(b, t, STATE_DIM)).astype(np.float32),
+        "object_state": rng.normal(size=(b, t, object_state_dim)).astype(np.float32),
         "obs_mask": obs_mask,
         "instruction_tokens": tokens,
         "task_id": rng.integers(0, 10, size=(b,)).astype(np.int32),

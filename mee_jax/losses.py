@@ -5,6 +5,14 @@ All functions are pure and jit-compiled. ``errors`` has shape ``(..., D)``: ever
 shape) keeps samples; N counts the kept ones, and a dropped sample has no influence on the value or the
 gradient, whatever it holds (NaN included).
 
+Every loss is computed in the input dtype promoted to at least float32 (float32 for 16-bit and integer
+inputs, float64 for float64 inputs with x64 enabled) and returns a scalar of that dtype; the gradient with
+respect to the inputs has the inputs' own dtype.
+
+Arguments are checked eagerly: an error array without samples (a zero-size leading axis) or with D = 0, a
+``block_rows`` ≤ 0 and a bandwidth (``sigma``, ``sigma_w``) given as a Python or NumPy scalar that is not
+finite and > 0 raise ``ValueError``. A bandwidth passed as a ``jax.Array`` (traced or not) is not checked.
+
 With ``axis_name`` (inside ``pmap``/``shard_map``) the errors of all devices are gathered and each device
 computes the loss of the *global* batch; the gradient a device gets for its own errors is that of the global
 loss (see :mod:`mee_jax._collectives`: combine per-device parameter gradients with ``psum``).
@@ -19,10 +27,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Literal
+from typing import Callable, Literal
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mee_jax import _collectives, _pairwise
 from mee_jax._pairwise import Method
@@ -33,46 +42,96 @@ Granularity = Literal["step", "chunk"]
 _STATIC = ("axis_name", "method", "block_rows")
 
 
-def _flatten(errors: jax.Array, where: jax.Array | None) -> tuple[jax.Array, jax.Array]:
-    """(..., D) errors and (...) mask → (N, D) errors and (N,) bool mask."""
+def _compute_dtype(dtype: jnp.dtype) -> jnp.dtype:
+    """The dtype a loss of ``dtype`` inputs is computed and returned in: float32, or a wider float's own."""
+    if not jnp.issubdtype(dtype, jnp.floating):
+        return jnp.dtype(jnp.float32)
+    return jnp.promote_types(dtype, jnp.float32)
+
+
+def _check_positive(name: str, value: float) -> None:
+    """Refuses a number that is not finite and > 0."""
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+
+
+def _check_bandwidth(name: str, value: float | jax.Array) -> None:
+    """Refuses a non-scalar bandwidth, and a Python/NumPy one that is not finite and > 0 (a jax.Array may be
+    traced, so its value is not checked)."""
+    if jnp.ndim(value) != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {jnp.shape(value)}")
+    if isinstance(value, (int, float, np.number, np.ndarray)):
+        _check_positive(name, value)
+
+
+def _checked_bandwidths(loss: Callable[..., jax.Array]) -> Callable[..., jax.Array]:
+    """jit-compiles an MEE loss behind an eager check of its ``sigma``/``sigma_w`` (jit would trace them)."""
+    jitted = jax.jit(loss, static_argnames=_STATIC)
+
+    @functools.wraps(loss)
+    def checked(errors: jax.Array, **options) -> jax.Array:
+        for name in ("sigma", "sigma_w"):
+            if name in options:
+                _check_bandwidth(name, options[name])
+        return jitted(errors, **options)
+
+    return checked
+
+
+def _flatten(errors: jax.Array, where: jax.Array | None, name: str = "errors") -> tuple[jax.Array, jax.Array]:
+    """(..., D) errors and (...) mask → (N, D) errors in :func:`_compute_dtype` and (N,) bool mask.
+
+    Raises:
+      ValueError: for a scalar, no samples (N = 0 before masking), D = 0, or a mis-shaped ``where``.
+    """
     errors = jnp.asarray(errors)
     if errors.ndim < 1:
-        raise ValueError(f"errors must have shape (..., D), got a scalar of shape {errors.shape}")
+        raise ValueError(f"{name} must have shape (..., D), got a scalar of shape {errors.shape}")
+    if errors.shape[-1] == 0:
+        raise ValueError(f"{name} must have D >= 1 action dimensions (last axis), got shape {errors.shape}")
+    if errors.size == 0:
+        raise ValueError(
+            f"{name} must hold at least one sample (leading axes of size > 0), got shape {errors.shape}"
+        )
     if where is None:
         mask = jnp.ones(errors.shape[:-1], bool)
     else:
         where = jnp.asarray(where)
         if where.shape != errors.shape[:-1]:
             raise ValueError(
-                f"where must have the leading shape of errors {errors.shape[:-1]}, got {where.shape}"
+                f"where must have the leading shape of {name} {errors.shape[:-1]}, got {where.shape}"
             )
         mask = where.astype(bool)
-    if not jnp.issubdtype(errors.dtype, jnp.floating):
-        errors = errors.astype(jnp.float32)
+    errors = errors.astype(_compute_dtype(errors.dtype))
     return errors.reshape(-1, errors.shape[-1]), mask.reshape(-1)
 
 
-def _kept_samples(errors, where, axis_name):
-    """Flattened, globally gathered samples with dropped ones zeroed: (N, D) errors, (N,) mask, count."""
+def _kept_samples(
+    errors: jax.Array, where: jax.Array | None, axis_name: str | None
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Flattened, globally gathered samples with dropped ones zeroed before any arithmetic (so that NaN there
+    reaches neither value nor gradient): (N, D) errors, (N,) mask, and the kept count in the errors' dtype."""
     samples, mask = _flatten(errors, where)
     if axis_name is not None:
         samples = _collectives.gather_replicated(samples, axis_name)
         mask = _collectives.gather_mask(mask, axis_name)
     samples = jnp.where(mask[:, None], samples, 0.0)
-    return samples, mask, jnp.sum(mask)
+    return samples, mask, jnp.sum(mask, dtype=samples.dtype)
 
 
-def _log_keep(mask, dtype):
+def _log_keep(mask: jax.Array, dtype: jnp.dtype) -> jax.Array:
+    """(N,) log-weights 0 for kept samples, −inf for dropped ones."""
     return jnp.where(mask, jnp.zeros((), dtype), -jnp.inf)
 
 
-def _log_importance_weights(samples, mask, sigma_w):
-    """log w_i, w = softmax over kept samples of −‖e_i‖²/2σ_w² (the paper's reliability weights)."""
+def _log_importance_weights(samples: jax.Array, mask: jax.Array, sigma_w: float | jax.Array) -> jax.Array:
+    """(N,) log w_i, w = softmax over kept samples of −‖e_i‖²/2σ_w² (the paper's reliability weights)."""
+    sigma_w = jnp.asarray(sigma_w, samples.dtype)
     logits = jnp.where(mask, -jnp.sum(jnp.square(samples), axis=-1) / (2.0 * sigma_w**2), -jnp.inf)
     return logits - _pairwise.safe_logsumexp(logits)
 
 
-def _empty_to_zero(value, count):
+def _empty_to_zero(value: jax.Array, count: jax.Array) -> jax.Array:
     """The entropy of an empty error set is undefined: report 0 (and a zero gradient) instead of NaN."""
     return jnp.where(count > 0, value, 0.0)
 
@@ -87,24 +146,28 @@ def mse(
 ) -> jax.Array:
     """Mean squared error over kept samples and all D dimensions (PyTorch's ``MSELoss`` on kept samples).
 
+    Dropped samples are zeroed before they are squared: NaN or inf there reaches neither value nor gradient.
+
     Args:
-      predictions, targets: (..., D).
+      predictions, targets: (..., D), of at least one sample and D ≥ 1.
       where: (...) bool, samples to keep; default all.
       axis_name: mean over the global batch of a ``pmap``/``shard_map`` axis.
 
     Returns:
-      Scalar; 0 when no sample is kept.
+      Scalar in :func:`_compute_dtype` of the inputs; 0 when no sample is kept.
     """
-    errors, mask = _flatten(jnp.asarray(predictions) - jnp.asarray(targets), where)
-    squared = jnp.sum(jnp.where(mask[:, None], jnp.square(errors), 0.0))
-    count = jnp.sum(mask) * errors.shape[-1]
+    predictions, targets = jnp.asarray(predictions), jnp.asarray(targets)
+    dtype = _compute_dtype(jnp.result_type(predictions, targets))
+    errors, mask = _flatten(predictions.astype(dtype) - targets.astype(dtype), where, "predictions - targets")
+    squared = jnp.sum(jnp.square(jnp.where(mask[:, None], errors, 0.0)))
+    count = jnp.sum(mask, dtype=dtype) * errors.shape[-1]
     if axis_name is not None:
         squared = _collectives.sum_replicated(squared, axis_name)
         count = jax.lax.psum(count, axis_name)
     return squared / jnp.maximum(count, 1)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
+@_checked_bandwidths
 def tmee(
     errors: jax.Array,
     *,
@@ -119,15 +182,16 @@ def tmee(
         T-MEE = −log( 1/N² Σ_ij exp(−‖e_i − e_j‖² / 2σ²) ),   0 ≤ T-MEE ≤ log N.
 
     Args:
-      errors: (..., D) action errors; leading axes are samples.
-      sigma: kernel bandwidth σ (the paper uses 0.5 on normalised actions).
+      errors: (..., D) action errors; leading axes are samples (at least one), D ≥ 1.
+      sigma: kernel bandwidth σ > 0 (the paper uses 0.5 on normalised actions); checked when a Python/NumPy
+        scalar, unchecked when a ``jax.Array``.
       where: (...) bool, samples to keep; default all.
       axis_name: compute the loss of the global batch over this ``pmap``/``shard_map`` axis.
       method: "dense" (N×N logits, plain autodiff), "blockwise" (O(N·block) memory, custom VJP) or "auto".
-      block_rows: rows per block for the blockwise form.
+      block_rows: rows per block for the blockwise form, ≥ 1.
 
     Returns:
-      Scalar; 0 when no sample is kept.
+      Scalar in :func:`_compute_dtype` of ``errors``; 0 when no sample is kept.
     """
     samples, mask, count = _kept_samples(errors, where, axis_name)
     log_keep = _log_keep(mask, samples.dtype)
@@ -135,7 +199,7 @@ def tmee(
     return _empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
+@_checked_bandwidths
 def cw_tmee(
     errors: jax.Array,
     *,
@@ -153,7 +217,9 @@ def cw_tmee(
     The weights emphasise small ("reliable") errors as the anchor of each pair. As the paper defines it,
     Σ_ij ω_ij = 1/N, so the value is ≥ log N (a constant offset; the gradient is unaffected).
 
-    Args: as :func:`tmee`, plus ``sigma_w``, the bandwidth of the reliability weights (paper: 0.5).
+    Args: as :func:`tmee`, plus ``sigma_w`` > 0, the bandwidth of the reliability weights (paper: 0.5).
+
+    Returns: as :func:`tmee`.
     """
     samples, mask, count = _kept_samples(errors, where, axis_name)
     log_weights = _log_importance_weights(samples, mask, sigma_w)
@@ -164,7 +230,7 @@ def cw_tmee(
     return _empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
+@_checked_bandwidths
 def ew_tmee(
     errors: jax.Array,
     *,
@@ -180,6 +246,8 @@ def ew_tmee(
         Ew-TMEE = −log Σ_ij w_i w_j exp(−‖e_i − e_j‖² / 2σ²),   w = softmax_i(−‖e_i‖² / 2σ_w²).
 
     Args: as :func:`cw_tmee`.
+
+    Returns: as :func:`tmee`.
     """
     samples, mask, count = _kept_samples(errors, where, axis_name)
     log_weights = _log_importance_weights(samples, mask, sigma_w)
@@ -224,14 +292,16 @@ class Objective:
     """The training objective of Eq. (total_loss) with the paper's two-phase schedule.
 
     L = MSE + α(step) · MEE, where α(step) = 0 for the first ``warmup_fraction`` of training (MSE alone
-    "stabilises the action error distribution") and ``alpha`` afterwards.
+    "stabilises the action error distribution") and ``alpha`` afterwards. The MEE term is evaluated only where
+    its weight is > 0: not at all for ``loss="mse"`` or ``alpha=0``, and behind ``jax.lax.cond`` on the step
+    during the warm-up, so that neither its value nor its gradient is computed there.
 
     Attributes:
       loss: "mse" (α ≡ 0), "tmee", "cw_tmee" or "ew_tmee".
-      alpha: MEE weight after warm-up (paper: 0.01, 0.1 or 1.0).
-      sigma: kernel bandwidth (paper: 0.5).
-      sigma_w: bandwidth of the reliability weights of the weighted variants (paper: 0.5).
-      warmup_fraction: share of training steps with MSE only (paper: 1/3).
+      alpha: MEE weight after warm-up, finite and ≥ 0 (paper: 0.01, 0.1 or 1.0).
+      sigma: kernel bandwidth, finite and > 0 (paper: 0.5).
+      sigma_w: bandwidth of the reliability weights of the weighted variants, finite and > 0 (paper: 0.5).
+      warmup_fraction: share of training steps with MSE only, in [0, 1] (paper: 1/3).
       granularity: "step" or "chunk", see :func:`error_samples`.
     """
 
@@ -245,10 +315,14 @@ class Objective:
     def __post_init__(self):
         if self.loss not in ("mse", *MEE_LOSSES):
             raise ValueError(f"loss must be one of mse, {', '.join(MEE_LOSSES)}; got {self.loss!r}")
+        if self.granularity not in ("step", "chunk"):
+            raise ValueError(f"granularity must be 'step' or 'chunk', got {self.granularity!r}")
+        if not (math.isfinite(self.alpha) and self.alpha >= 0):
+            raise ValueError(f"alpha must be finite and >= 0, got {self.alpha!r}")
         if not 0.0 <= self.warmup_fraction <= 1.0:
-            raise ValueError(f"warmup_fraction must be in [0, 1], got {self.warmup_fraction}")
-        if self.sigma <= 0 or self.sigma_w <= 0:
-            raise ValueError(f"sigma and sigma_w must be > 0, got {self.sigma}, {self.sigma_w}")
+            raise ValueError(f"warmup_fraction must be in [0, 1], got {self.warmup_fraction!r}")
+        _check_positive("sigma", self.sigma)
+        _check_positive("sigma_w", self.sigma_w)
 
     def mee_weight(self, step: jax.Array | int, total_steps: int) -> jax.Array:
         """α at ``step`` of ``total_steps``: 0 before ⌈warmup_fraction · total_steps⌉, ``alpha`` from then on."""
@@ -277,13 +351,25 @@ class Objective:
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """Total loss and its terms for (..., K, D) chunk errors with (..., K) mask at training ``step``.
 
-        The MEE term is always evaluated (it is the training curve the paper plots); before the switch its
-        weight is 0, and so is its gradient. For ``loss="mse"`` it is reported without a gradient.
+        Args:
+          errors: (..., K, D) chunk errors. where: (..., K) bool mask of valid steps, or None for all.
+          step: the training step (may be traced; under ``pmap``/``shard_map`` it must be replicated, as a
+            train state's step is, so that every device takes the same branch of the MEE term's ``lax.cond``).
+          total_steps: the number of training steps of the schedule.
+          axis_name: compute every term over the global batch of this ``pmap``/``shard_map`` axis.
+
+        Returns:
+          (total, terms): scalars in :func:`_compute_dtype` of ``errors``; terms holds "loss" (the total),
+          "mse", "mee" and "mee_weight". "mee" is the MEE value where its weight is > 0 and 0 where it is not
+          evaluated (the warm-up, ``loss="mse"``, ``alpha=0``).
         """
         squared = mse(errors, jnp.zeros_like(errors), where=where, axis_name=axis_name)
         weight = self.mee_weight(step, total_steps)
-        mee_term = self.mee(errors, where, axis_name)
-        if self.loss == "mse":
-            mee_term = jax.lax.stop_gradient(mee_term)
+        # A zero typed like the MEE value: under shard_map, varying over the axes the errors vary over.
+        skipped = jnp.zeros_like(errors, squared.dtype, shape=())
+        if self.loss == "mse" or self.alpha == 0:
+            mee_term = skipped
+        else:
+            mee_term = jax.lax.cond(weight > 0, lambda: self.mee(errors, where, axis_name), lambda: skipped)
         total = squared + weight * mee_term
         return total, {"loss": total, "mse": squared, "mee": mee_term, "mee_weight": weight}

@@ -26,6 +26,7 @@ class _State(NamedTuple):
 class _FakeEnv:
     instructions = ("pick up the cup", "open the drawer")
     max_steps = 6
+    object_state_dim = 3
 
     def initial_states(self, task_id, num, seed):
         """qpos = (success marker, initial-state index, random); success iff the marker > 0.3."""
@@ -55,6 +56,7 @@ def _fake_rollout(env, policy, states, max_steps, rng, record=True):
             "image": image,
             "wrist_image": 255 - image,
             "state": noise[..., :1].repeat(8, -1),
+            "object_state": noise[..., :3],
             "action": action,
         },
     )

@@ -6,7 +6,7 @@ from mee_jax import batch as contract
 from mee_jax.data import loader, rlds
 from mee_jax.data.regimes import DataRegime
 from mee_jax.data.stats import NormalizationStats
-from mee_jax.data.synthetic import synthetic_episode
+from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
 from mee_jax.data.tokenizer import InstructionTokenizer
 
 IDENTITY = NormalizationStats(
@@ -35,7 +35,8 @@ def _labelled_episodes(lengths=(3, 7, 1)):
         action[:, 0], action[:, 1] = e, time
         episodes.append(
             rlds.Episode(
-                image, image + 100, state, action, episode.reward, episode.instruction, e, episode.metadata
+                image, image + 100, state, action, episode.reward, episode.instruction, e, episode.metadata,
+                object_state=np.zeros((n, SYNTHETIC_OBJECT_STATE_DIM), np.float32),
             )
         )
     return episodes
@@ -89,7 +90,7 @@ def test_windows_match_a_loop_reference_for_every_step():
 
 def test_batch_follows_the_contract(tmp_path):
     episodes = [synthetic_episode(seed, num_steps=12, image_size=16, task_id=seed % 3) for seed in range(6)]
-    dataset_dir = rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=16)
+    dataset_dir = rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
     loader.save_dataset_statistics(dataset_dir, episodes)
     data = loader.load_training_data(dataset_dir, batch_size=8, history=3, chunk=5, seed=1)
     batch = next(iter(data.loader))
@@ -192,7 +193,7 @@ def test_inconsistent_shapes_across_episodes_are_named():
 
 def test_regime_is_applied_before_loading(tmp_path):
     episodes = [synthetic_episode(seed, num_steps=4, image_size=4, task_id=seed % 2) for seed in range(10)]
-    dataset_dir = rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=4)
+    dataset_dir = rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=4, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
     data = loader.load_training_data(
         dataset_dir, batch_size=2, history=1, chunk=1, regime=DataRegime(few_shot_fraction=0.4)
     )

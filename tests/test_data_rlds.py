@@ -1,12 +1,15 @@
 import dataclasses
 import hashlib
 
+import jax
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
 from mee_jax.data import rlds
-from mee_jax.data.synthetic import synthetic_episode
+from mee_jax.data.loader import load_training_data
+from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
+from mee_jax.models import make_policy
 
 
 def _episodes():
@@ -19,7 +22,7 @@ def _digests(directory):
 
 def test_write_read_round_trip(tmp_path):
     episodes = _episodes()
-    dataset_dir = rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=16)
+    dataset_dir = rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
     assert (dataset_dir / "dataset_info.json").exists()
     read = rlds.read_episodes(dataset_dir)
     assert len(read) == len(episodes)
@@ -37,7 +40,7 @@ def test_write_read_round_trip(tmp_path):
 
 
 def test_rlds_step_flags(tmp_path):
-    dataset_dir = rlds.write_dataset(_episodes()[:1], root=tmp_path, name="toy", image_size=16)
+    dataset_dir = rlds.write_dataset(_episodes()[:1], root=tmp_path, name="toy", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
     steps = list(tfds.builder_from_directory(str(dataset_dir)).as_data_source("train")[0]["steps"])
     assert [bool(step["is_first"]) for step in steps] == [True, False, False, False, False]
     assert [bool(step["is_last"]) for step in steps] == [False, False, False, False, True]
@@ -46,15 +49,15 @@ def test_rlds_step_flags(tmp_path):
 
 
 def test_identical_episodes_give_identical_files(tmp_path):
-    first = rlds.write_dataset(_episodes(), root=tmp_path / "a", name="toy", image_size=16)
-    second = rlds.write_dataset(_episodes(), root=tmp_path / "b", name="toy", image_size=16)
+    first = rlds.write_dataset(_episodes(), root=tmp_path / "a", name="toy", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
+    second = rlds.write_dataset(_episodes(), root=tmp_path / "b", name="toy", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
     assert _digests(first) == _digests(second)
 
 
 def test_existing_dataset_is_not_overwritten(tmp_path):
-    rlds.write_dataset(_episodes(), root=tmp_path, name="toy", image_size=16)
+    rlds.write_dataset(_episodes(), root=tmp_path, name="toy", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
     with pytest.raises(FileExistsError, match="'toy' already exists"):
-        rlds.write_dataset(_episodes(), root=tmp_path, name="toy", image_size=16)
+        rlds.write_dataset(_episodes(), root=tmp_path, name="toy", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
 
 
 def _with(episode, **changes):
@@ -103,7 +106,7 @@ def test_bad_data_is_named(tmp_path, corrupt, message):
     with pytest.raises(
         rlds.DatasetError, match=r"^dataset 'toy', episode 1 \('task01_seed00001'\): " + message
     ):
-        rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=16)
+        rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
 
 
 class ExternalRlds(tfds.core.GeneratorBasedBuilder, skip_registration=True):
@@ -112,15 +115,14 @@ class ExternalRlds(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     VERSION = tfds.core.Version("1.0.0")
     code_path = None
 
-    def __init__(self, *, with_wrist: bool, **kwargs):
-        self._with_wrist = with_wrist
+    def __init__(self, *, with_wrist: bool, with_state: bool = True, **kwargs):
+        self._with_wrist, self._with_state = with_wrist, with_state
         super().__init__(**kwargs)
 
     def _info(self):
-        observation = {
-            "image": tfds.features.Tensor(shape=(4, 4, 3), dtype=np.uint8),
-            "state": tfds.features.Tensor(shape=(8,), dtype=np.float32),
-        }
+        observation = {"image": tfds.features.Tensor(shape=(4, 4, 3), dtype=np.uint8)}
+        if self._with_state:
+            observation["state"] = tfds.features.Tensor(shape=(8,), dtype=np.float32)
         if self._with_wrist:
             observation["wrist_image"] = tfds.features.Tensor(shape=(4, 4, 3), dtype=np.uint8)
         steps = {
@@ -144,7 +146,9 @@ class ExternalRlds(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
     def _generate_examples(self):
         for index, instruction in enumerate(["open the drawer", "close the drawer", "open the drawer"]):
-            observation = {"image": np.full((4, 4, 3), index, np.uint8), "state": np.zeros(8, np.float32)}
+            observation = {"image": np.full((4, 4, 3), index, np.uint8)}
+            if self._with_state:
+                observation["state"] = np.zeros(8, np.float32)
             if self._with_wrist:
                 observation["wrist_image"] = np.zeros((4, 4, 3), np.uint8)
             step = {
@@ -166,11 +170,36 @@ def test_external_dataset_reads_with_task_ids_from_instructions(tmp_path):
     assert task_of == {"demo_0.hdf5": 1, "demo_1.hdf5": 0, "demo_2.hdf5": 1}
 
 
-def test_external_dataset_missing_a_key_is_named(tmp_path):
+def test_external_dataset_without_a_wrist_camera_reads_and_an_rgb_policy_names_the_missing_key(tmp_path):
     builder = ExternalRlds(with_wrist=False, data_dir=str(tmp_path), file_format="array_record")
+    builder.download_and_prepare()
+    episodes = rlds.read_episodes(builder.data_dir)
+    assert all(e.wrist_image is None and e.image.shape == (2, 4, 4, 3) and e.object_state is None for e in episodes)
+    data = load_training_data(builder.data_dir, batch_size=2, history=2, chunk=4)
+    batch = next(iter(data.loader))
+    assert "wrist_image" not in batch and "object_state" not in batch and batch["image"].shape == (2, 2, 4, 4, 3)
+    policy = make_policy("bc_transformer", "tiny", vocab_size=data.tokenizer.vocab_size, image_size=4)
+    with pytest.raises(ValueError, match=r"observation mode 'rgb' needs the keys \['wrist_image'\]"):
+        policy.init(jax.random.key(0), batch)
+
+
+def test_held_out_episodes_are_kept_out_of_the_training_stream(tmp_path):
+    episodes = [synthetic_episode(seed, task_id=seed % 2, num_steps=5 + seed,
+                                  split="validation" if seed >= 4 else "train") for seed in range(6)]
+    dataset_dir = rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=16,
+                                     object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
+    data = load_training_data(dataset_dir, batch_size=4, history=2, chunk=3)
+    train_steps = sum(5 + seed for seed in range(4))
+    assert data.loader.store.num_steps == train_steps
+    assert data.validation.num_steps == (5 + 4) + (5 + 5)
+    assert sorted(data.validation.episode_length.tolist()) == [9, 10]
+
+
+def test_external_dataset_missing_a_required_key_is_named(tmp_path):
+    builder = ExternalRlds(with_wrist=True, with_state=False, data_dir=str(tmp_path), file_format="array_record")
     builder.download_and_prepare()
     with pytest.raises(
         rlds.DatasetError,
-        match=r"dataset 'external_rlds/1.0.0', episode 0: missing key 'observation/wrist_image'",
+        match=r"dataset 'external_rlds/1.0.0', episode 0: missing key 'observation/state'",
     ):
         rlds.read_episodes(builder.data_dir)

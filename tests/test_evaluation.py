@@ -6,12 +6,13 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from PIL import Image, ImageSequence
 
 from mee_jax.data.loader import save_dataset_statistics
 from mee_jax.data.rlds import write_dataset
-from mee_jax.data.synthetic import synthetic_episode
+from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
 from mee_jax.evaluation.report import (
     evaluate_run,
     format_table,
@@ -53,9 +54,10 @@ def run_dir(tmp_path_factory):
     """A tiny policy trained for 3 steps on synthetic episodes (it will not succeed; the plumbing is tested)."""
     root = tmp_path_factory.mktemp("datasets")
     episodes = [synthetic_episode(seed, num_steps=12, image_size=IMAGE_SIZE, task_id=seed % 3) for seed in range(4)]
-    dataset = write_dataset(episodes, root=root, name="synthetic_16px", image_size=IMAGE_SIZE)
+    dataset = write_dataset(episodes, root=root, name="synthetic_16px", image_size=IMAGE_SIZE, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
     save_dataset_statistics(dataset, episodes)
-    config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(dataset), image_size=IMAGE_SIZE, batch_size=4,
+    config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(dataset), observation="rgb", model_preset="tiny",
+                                 image_size=IMAGE_SIZE, batch_size=4,
                                  steps=3, log_every=1, checkpoint_every=3, eval_trials=0)
     return train(config, tmp_path_factory.mktemp("runs") / "run")
 
@@ -96,3 +98,22 @@ def test_eval_cli_names_a_directory_that_is_not_a_run(tmp_path):
     assert result.returncode == 2  # argparse's usage error, not a traceback
     assert f"{missing}: not a training run directory" in result.stderr and "Traceback" not in result.stderr
     assert not missing.exists()  # nothing was created on the way
+
+
+def test_failure_classes_of_hand_made_episodes():
+    from mee_jax.evaluation.diagnose import OUTCOMES, classify_episode
+
+    rest = np.zeros((5, 3))
+    lifted_then_kept = np.array([[0, 0, 0], [0, 0, 0.03], [0, 0, 0.1], [0.1, 0, 0.1], [0.2, 0, 0.1]])
+    lifted_then_put_down = lifted_then_kept * [1, 1, 0] + [0, 0, 0.001]
+    lifted_then_put_down[2:4, 2] = 0.1
+    target = np.array([0.2, 0.03, 0.0])
+    closed, open_ = np.ones(5), -np.ones(5)
+    assert classify_episode(rest, target, open_, True) == OUTCOMES[0]
+    assert classify_episode(rest, target, open_, False) == "never closed the gripper"
+    assert classify_episode(rest + [0, 0, 0.049], target, closed, False) == "closed but never lifted"
+    assert classify_episode(lifted_then_kept, target, closed, False) == "still holding at time-out"
+    assert classify_episode(lifted_then_put_down, target, closed, False) == "released near the target, goal not met"
+    assert classify_episode(lifted_then_put_down, target + [0.1, 0, 0], closed, False) == (
+        "dropped or released elsewhere")
+    assert classify_episode(lifted_then_put_down, None, closed, False) == "dropped or released elsewhere"

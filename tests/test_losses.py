@@ -1,6 +1,8 @@
 """mee_jax.losses against float64 NumPy references written here, plus the properties the paper relies on."""
 
+import functools
 import math
+import re
 import subprocess
 import sys
 
@@ -14,6 +16,7 @@ from hypothesis import strategies as st
 from jax.sharding import Mesh, PartitionSpec
 
 from mee_jax import Objective, cw_tmee, error_samples, ew_tmee, mse, tmee
+from mee_jax import losses as losses_module
 
 # ---------------------------------------------------------------------------------------------------------
 # float64 NumPy references (direct transcriptions of the paper's equations)
@@ -78,6 +81,36 @@ LOSSES = {"tmee": tmee, "cw_tmee": cw_tmee, "ew_tmee": ew_tmee}
 
 def random_errors(seed, shape, scale=1.0):
     return (np.random.default_rng(seed).normal(size=shape) * scale).astype(np.float32)
+
+
+def np_mse(predictions, targets):
+    return ((np.asarray(predictions, np.float64) - np.asarray(targets, np.float64)) ** 2).mean()
+
+
+def np_reference(name, errors, sigma=0.5):
+    """The float64 value of loss ``name`` (σ_w = σ for the weighted ones) and its gradient."""
+    if name == "tmee":
+        return np_tmee(errors, sigma), np_tmee_grad(errors, sigma)
+    value = NP_REFERENCES[name](errors, sigma, sigma)
+    return value, np_numeric_grad(lambda e: NP_REFERENCES[name](e, sigma, sigma), errors)
+
+
+def primitive_names(jaxpr):
+    """Names of every primitive in a (closed) jaxpr, nested jaxprs (jit, cond, scan, ...) included."""
+    jaxpr = getattr(jaxpr, "jaxpr", jaxpr)
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else (param,):
+                if hasattr(sub, "eqns"):
+                    names |= primitive_names(sub)
+    return names
+
+
+def exploding_mee(samples, **_):
+    """A stand-in MEE loss whose value and gradient are NaN wherever it is evaluated."""
+    return jnp.sum(jnp.sqrt(-1.0 - jnp.square(samples)))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -148,6 +181,94 @@ def test_empty_selection_gives_zero_and_zero_gradient():
     assert mse(errors, 0 * errors, where=where) == 0
 
 
+def test_mse_dropped_nan_reaches_neither_value_nor_gradient():
+    """NaN/inf in dropped predictions and targets: the value and gradient of zeros there."""
+    predictions, targets = random_errors(30, (6, 4, 7)), random_errors(31, (6, 4, 7))
+    where = np.random.default_rng(32).random((6, 4)) > 0.3
+    bad_predictions, bad_targets = predictions.copy(), targets.copy()
+    bad_predictions[~where], bad_targets[~where] = np.nan, np.inf
+    bad_predictions[tuple(np.argwhere(~where)[0])] = -np.inf
+    clean_predictions, clean_targets = predictions * where[..., None], targets * where[..., None]
+
+    def value_and_grad(p, t):
+        return jax.value_and_grad(lambda p, t: mse(p, t, where=where), argnums=(0, 1))(p, t)
+
+    value, grads = value_and_grad(bad_predictions, bad_targets)
+    expected, expected_grads = value_and_grad(clean_predictions, clean_targets)
+    assert np.isfinite(value) and all(np.all(np.isfinite(g)) for g in grads)
+    np.testing.assert_allclose(value, expected, rtol=1e-7)
+    for grad, expected_grad in zip(grads, expected_grads):
+        np.testing.assert_array_equal(grad, expected_grad)
+        assert np.all(grad[~where] == 0)
+
+
+@pytest.mark.parametrize("name", ["mse", *LOSSES])
+@pytest.mark.parametrize("granularity", ["step", "chunk"])
+def test_objective_dropped_nan_reaches_neither_value_nor_gradient(name, granularity):
+    errors = random_errors(33, (4, 2, 3, 7), scale=0.5)  # (B, T, K, D)
+    where = np.random.default_rng(34).random((4, 2, 3)) > 0.3
+    where[0, 0] = False  # one chunk dropped entirely
+    garbage = errors.copy()
+    garbage[~where] = np.nan
+    garbage[0, 0, 0] = np.inf
+    objective = Objective(loss=name, alpha=0.3, granularity=granularity)
+    for step in (0, 5):  # before and after the switch at step 3 of 9
+
+        def total(e):
+            return objective(e, where, step=step, total_steps=9)[0]
+
+        value, grad = jax.value_and_grad(total)(garbage)
+        expected, expected_grad = jax.value_and_grad(total)(errors * where[..., None])
+        assert np.isfinite(value) and np.all(np.isfinite(grad)), (step, value)
+        np.testing.assert_allclose(value, expected, rtol=1e-6)
+        np.testing.assert_allclose(grad, expected_grad, rtol=1e-5, atol=1e-8)
+        assert np.all(grad[~where] == 0)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# argument checks
+
+
+@pytest.mark.parametrize("name", LOSSES)
+def test_no_samples_or_no_dimensions_are_refused(name):
+    """A zero-size error array is a shape bug (ValueError); a mask that drops every sample gives 0."""
+    for shape in [(0, 7), (3, 0, 7)]:
+        with pytest.raises(ValueError, match=r"errors must hold at least one sample.*\(" + str(shape[0])):
+            LOSSES[name](np.zeros(shape, np.float32))
+    for shape in [(5, 0), (0, 0)]:
+        with pytest.raises(ValueError, match=r"errors must have D >= 1 .*got shape \(" + str(shape[0])):
+            LOSSES[name](np.zeros(shape, np.float32))
+    with pytest.raises(ValueError, match="predictions - targets must hold at least one sample"):
+        mse(np.zeros((0, 7)), np.zeros((0, 7)))
+    with pytest.raises(ValueError, match="predictions - targets must have D >= 1"):
+        mse(np.zeros((5, 0)), np.zeros((5, 0)))
+
+
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize("method", ["auto", "dense", "blockwise"])
+def test_block_rows_must_be_positive(name, method):
+    errors = random_errors(35, (10, 3))
+    for block_rows in (0, -4):
+        with pytest.raises(ValueError, match=f"block_rows must be >= 1, got {block_rows}"):
+            LOSSES[name](errors, method=method, block_rows=block_rows)
+
+
+@pytest.mark.parametrize("name", LOSSES)
+def test_concrete_bandwidths_must_be_finite_and_positive(name):
+    errors = random_errors(36, (10, 3))
+    bandwidths = ["sigma"] if name == "tmee" else ["sigma", "sigma_w"]
+    for bandwidth in bandwidths:
+        for bad in (0.0, -0.5, 0, math.nan, math.inf, np.float32(0.0), np.array(-1.0)):
+            message = re.escape(f"{bandwidth} must be finite and > 0, got {bad!r}")
+            with pytest.raises(ValueError, match=message):
+                LOSSES[name](errors, **{bandwidth: bad})
+        with pytest.raises(ValueError, match=f"{bandwidth} must be a scalar, got shape \\(3,\\)"):
+            LOSSES[name](errors, **{bandwidth: np.ones(3)})
+    # A traced bandwidth cannot be checked eagerly: it is used as given (documented).
+    traced = jax.jit(lambda s: LOSSES[name](errors, **{b: s for b in bandwidths}))(0.7)
+    np.testing.assert_allclose(traced, LOSSES[name](errors, **{b: 0.7 for b in bandwidths}), rtol=1e-6)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # gradients
 
@@ -200,6 +321,91 @@ def test_large_nearby_errors_keep_their_distances():
     """Errors of magnitude 10⁴ that differ by O(σ): a ‖x‖²+‖y‖²−2xy form would lose them to cancellation."""
     errors = (1e4 + random_errors(12, (32, 7), scale=0.3)).astype(np.float32)
     np.testing.assert_allclose(tmee(errors), np_tmee(errors), rtol=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# dtypes: 16-bit inputs are computed in float32; gradients come back in the input dtype
+
+LOW_PRECISION = {"bfloat16": (jnp.bfloat16, 8e-3), "float16": (jnp.float16, 2e-3)}  # dtype, gradient rtol
+
+
+def low_precision(values, dtype):
+    """``values`` rounded to ``dtype`` (the array a loss gets) and as float64 (what its reference gets)."""
+    rounded = jnp.asarray(values, dtype)
+    return rounded, np.asarray(rounded.astype(jnp.float32), np.float64)
+
+
+def assert_low_precision_grad(grad, expected, rtol):
+    """A 16-bit gradient against its float64 reference, up to its rounding (and its underflow to 0)."""
+    atol = 1e-3 * np.abs(expected).max() + float(jnp.finfo(grad.dtype).smallest_subnormal)
+    np.testing.assert_allclose(np.asarray(grad, np.float32), expected, rtol=rtol, atol=atol)
+
+
+@pytest.mark.parametrize("dtype_name", LOW_PRECISION)
+@pytest.mark.parametrize("name", LOSSES)
+def test_16_bit_errors_are_computed_in_float32(dtype_name, name):
+    dtype, grad_rtol = LOW_PRECISION[dtype_name]
+    errors, reference_errors = low_precision(random_errors(37, (12, 3), scale=0.5), dtype)
+    expected, expected_grad = np_reference(name, reference_errors)
+    value, grad = jax.value_and_grad(lambda e: LOSSES[name](e))(errors)
+    assert value.dtype == jnp.float32 and grad.dtype == dtype
+    np.testing.assert_allclose(value, expected, rtol=2e-5, atol=1e-6)
+    assert_low_precision_grad(grad, expected_grad, grad_rtol)
+
+
+@pytest.mark.parametrize("dtype_name", LOW_PRECISION)
+def test_16_bit_mse_is_computed_in_float32(dtype_name):
+    dtype, grad_rtol = LOW_PRECISION[dtype_name]
+    predictions, reference_predictions = low_precision(random_errors(38, (6, 4, 7), scale=200.0), dtype)
+    targets, reference_targets = low_precision(random_errors(39, (6, 4, 7), scale=200.0), dtype)
+    value, (grad_p, grad_t) = jax.value_and_grad(mse, argnums=(0, 1))(predictions, targets)
+    assert value.dtype == jnp.float32 and grad_p.dtype == grad_t.dtype == dtype
+    np.testing.assert_allclose(value, np_mse(reference_predictions, reference_targets), rtol=1e-6)
+    expected_grad = 2 * (reference_predictions - reference_targets) / reference_predictions.size
+    np.testing.assert_allclose(np.asarray(grad_p, np.float32), expected_grad, rtol=grad_rtol, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(grad_t, np.float32), -expected_grad, rtol=grad_rtol, atol=1e-6)
+    mixed = mse(predictions, reference_targets.astype(np.float32))  # 16-bit and float32 inputs: float32
+    assert mixed.dtype == jnp.float32
+    np.testing.assert_allclose(mixed, np_mse(reference_predictions, reference_targets), rtol=1e-6)
+
+
+@pytest.mark.parametrize("dtype_name", LOW_PRECISION)
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize("scale", [1e-6, 1.0, 1e4])
+@pytest.mark.parametrize("sigma", [1e-3, 1e3])
+def test_16_bit_errors_at_extreme_bandwidths(dtype_name, name, scale, sigma):
+    """float16 would overflow 2σ² at σ = 1e3 and flush it to subnormals at σ = 1e-3; float32 does neither."""
+    dtype, grad_rtol = LOW_PRECISION[dtype_name]
+    errors, reference_errors = low_precision(random_errors(40, (24, 7), scale=scale), dtype)
+    bandwidths = {"sigma": sigma} if name == "tmee" else {"sigma": sigma, "sigma_w": sigma}
+    expected = NP_REFERENCES[name](reference_errors, *bandwidths.values())
+    for method in ("dense", "blockwise"):
+        value, grad = jax.value_and_grad(
+            lambda e: LOSSES[name](e, **bandwidths, method=method, block_rows=10)
+        )(errors)
+        assert value.dtype == jnp.float32 and grad.dtype == dtype
+        assert np.isfinite(value) and np.all(np.isfinite(np.asarray(grad, np.float32))), (method, value)
+        np.testing.assert_allclose(value, expected, rtol=1e-4, atol=1e-4)
+        # Dense only: where every kernel underflows (σ = 1e-3), the blockwise VJP's r_i·e_i − (P·e)_i leaves
+        # float32 cancellation noise of order eps·|e|/σ² in place of the exact zero.
+        if name == "tmee" and method == "dense":
+            assert_low_precision_grad(grad, np_tmee_grad(reference_errors, sigma), grad_rtol)
+
+
+def test_float64_inputs_stay_float64_with_x64():
+    errors64 = np.random.default_rng(41).normal(size=(12, 3)) * 0.5
+    with jax.enable_x64(True):
+        for name, loss in LOSSES.items():
+            value, grad = jax.value_and_grad(lambda e: loss(e))(errors64)
+            expected, expected_grad = np_reference(name, errors64)
+            assert value.dtype == grad.dtype == jnp.float64, name
+            np.testing.assert_allclose(value, expected, rtol=1e-12)
+            np.testing.assert_allclose(grad, expected_grad, rtol=1e-6, atol=1e-9)
+            assert loss(errors64.astype(np.float32)).dtype == jnp.float32, name
+        assert mse(errors64, 0 * errors64).dtype == jnp.float64
+        assert mse(errors64.astype(np.float32), np.zeros((12, 3), np.float32)).dtype == jnp.float32
+        total, terms = Objective()(errors64.reshape(4, 3, 3), None, step=9, total_steps=9)
+        assert total.dtype == terms["mse"].dtype == terms["mee"].dtype == jnp.float64
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -374,10 +580,126 @@ def test_objective_is_mse_plus_alpha_mee(name):
 
 
 def test_objective_rejects_bad_config():
-    with pytest.raises(ValueError, match="loss must be"):
+    with pytest.raises(ValueError, match="loss must be one of mse, tmee, cw_tmee, ew_tmee; got 'mae'"):
         Objective(loss="mae")
-    with pytest.raises(ValueError, match="warmup_fraction"):
-        Objective(warmup_fraction=1.5)
+    with pytest.raises(ValueError, match="granularity must be 'step' or 'chunk', got 'episode'"):
+        Objective(granularity="episode")
+    for bad in (-0.1, math.nan, math.inf):
+        with pytest.raises(ValueError, match=f"alpha must be finite and >= 0, got {bad}"):
+            Objective(alpha=bad)
+    for field in ("sigma", "sigma_w"):
+        for bad in (0.0, -1.0, math.nan, math.inf):
+            with pytest.raises(ValueError, match=f"{field} must be finite and > 0, got {bad}"):
+                Objective(**{field: bad})
+    for bad in (-0.1, 1.5, math.nan):
+        with pytest.raises(ValueError, match=f"warmup_fraction must be in \\[0, 1\\], got {bad}"):
+            Objective(warmup_fraction=bad)
+    Objective(alpha=0.0, warmup_fraction=0.0)
+    Objective(warmup_fraction=1.0)
+
+
+@pytest.mark.parametrize("name", LOSSES)
+def test_objective_warmup_does_not_evaluate_mee(name, monkeypatch):
+    """Before the switch the MEE term is skipped (lax.cond): a NaN MEE value and gradient cannot leak in."""
+    monkeypatch.setattr(losses_module, "tmee", exploding_mee)
+    monkeypatch.setitem(losses_module.MEE_LOSSES, name, exploding_mee)
+    errors = random_errors(42, (4, 2, 3, 7), scale=0.5)
+    where = np.random.default_rng(43).random((4, 2, 3)) > 0.2
+    objective = Objective(loss=name, alpha=0.3)
+
+    def total(e, step):
+        return objective(e, where, step=step, total_steps=9)
+
+    expected, expected_grad = jax.value_and_grad(lambda e: mse(e, 0 * e, where=where))(errors)
+    for value_and_grad, step in [
+        (jax.value_and_grad(total, has_aux=True), 2),  # a Python step
+        (jax.jit(jax.value_and_grad(total, has_aux=True)), jnp.asarray(2)),  # a traced step
+    ]:
+        (value, terms), grad = value_and_grad(errors, step)
+        assert np.isfinite(value) and np.all(np.isfinite(grad))
+        np.testing.assert_allclose(value, expected, rtol=1e-7)
+        np.testing.assert_allclose(grad, expected_grad, rtol=1e-7)
+        assert terms["mee"] == 0 and terms["mee_weight"] == 0 and terms["mse"] == value
+        (after, _), after_grad = value_and_grad(errors, step + 1)  # the switch: the stand-in is evaluated
+        assert np.isnan(after) and np.all(np.isnan(after_grad))
+
+
+@pytest.mark.parametrize("config", [{"loss": "mse"}, {"loss": "tmee", "alpha": 0.0}])
+def test_objective_without_mee_weight_never_evaluates_mee(config, monkeypatch):
+    """loss="mse" (and alpha = 0) trace no MEE at any step: no pairwise exp/log in the program at all."""
+    errors = random_errors(44, (4, 2, 3, 7))
+    objective = Objective(**config)
+
+    def total(e, step):
+        return objective(e, None, step=step, total_steps=9)[0]
+
+    for step in (0, 8):
+        names = primitive_names(jax.make_jaxpr(jax.value_and_grad(total))(errors, step))
+        assert not names & {"exp", "log", "cond"}, names
+    weighted = Objective(loss="tmee")
+    traced = jax.make_jaxpr(lambda e, step: weighted(e, None, step=step, total_steps=9)[0])(errors, 0)
+    assert {"exp", "log", "cond"} <= primitive_names(traced)  # where the MEE term is traced, this sees it
+
+    def forbidden(*_, **__):
+        raise AssertionError("the MEE term was evaluated")
+
+    monkeypatch.setattr(losses_module._pairwise, "log_kernel_sum", forbidden)
+    monkeypatch.setattr(losses_module, "tmee", forbidden)
+    for name in LOSSES:
+        monkeypatch.setitem(losses_module.MEE_LOSSES, name, forbidden)
+    for step in (0, 8, jnp.asarray(8)):
+        value, terms = objective(errors, None, step=step, total_steps=9)
+        np.testing.assert_allclose(value, (errors.astype(np.float64) ** 2).mean(), rtol=1e-6)
+        assert terms["mee"] == 0 and terms["mee_weight"] == 0
+
+
+@pytest.mark.parametrize("transform", ["pmap", "shard_map"])
+@pytest.mark.parametrize("step", [0, 5])
+def test_data_parallel_objective_equals_single_device(transform, step):
+    """The MEE term's lax.cond around an all-gather: every device takes the branch of the replicated step."""
+    errors, where = _global_and_sharded()  # (36, K=2, D=7)
+    objective = Objective(loss="cw_tmee", alpha=0.3)
+
+    def value_and_grad(e, w, s, axis_name=None):
+        def total(x):
+            return objective(x, w, step=s, total_steps=9, axis_name=axis_name)
+
+        return jax.value_and_grad(total, has_aux=True)(e)
+
+    (value, expected_terms), grad = value_and_grad(errors, where, step)
+    assert (expected_terms["mee"] == 0) == (step < 3)
+    if transform == "pmap":
+        per_device = functools.partial(value_and_grad, axis_name="batch")
+        (values, terms), grads = jax.pmap(per_device, axis_name="batch", devices=jax.local_devices()[:4])(
+            errors.reshape(4, -1, 2, 7), where.reshape(4, -1, 2), jnp.full(4, step)
+        )
+        np.testing.assert_allclose(grads.reshape(errors.shape), grad, rtol=1e-5, atol=1e-8)
+    else:
+        mesh = Mesh(np.array(jax.local_devices()[:4]), ("batch",))
+        in_specs = (PartitionSpec("batch"), PartitionSpec("batch"), PartitionSpec())
+
+        def per_shard(e, w, s):
+            (shard_value, shard_terms), shard_grad = value_and_grad(e, w, s, axis_name="batch")
+            return (shard_value[None], jax.tree.map(lambda t: t[None], shard_terms)), shard_grad
+
+        # Gradients with check_vma=False: mse's psum (mee_jax._collectives.sum_replicated) has no varying-type
+        # rule for its custom VJP yet. The forward pass is also checked with the default check_vma=True.
+        sharded = jax.shard_map(
+            per_shard, mesh=mesh, in_specs=in_specs, out_specs=(PartitionSpec("batch"),) * 2, check_vma=False
+        )
+        (values, terms), grads = jax.jit(sharded)(errors, where, jnp.asarray(step))
+        np.testing.assert_allclose(grads, grad, rtol=1e-5, atol=1e-8)
+
+        def forward(e, w, s):
+            shard_value, shard_terms = objective(e, w, step=s, total_steps=9, axis_name="batch")
+            return shard_value[None], jax.tree.map(lambda t: t[None], shard_terms)
+
+        checked = jax.shard_map(forward, mesh=mesh, in_specs=in_specs, out_specs=PartitionSpec("batch"))
+        checked_values, checked_terms = jax.jit(checked)(errors, where, jnp.asarray(step))
+        np.testing.assert_allclose(checked_values, np.full(4, value), rtol=1e-6)
+        np.testing.assert_allclose(checked_terms["mee"], np.full(4, expected_terms["mee"]), rtol=1e-6)
+    np.testing.assert_allclose(values, np.full(4, value), rtol=1e-6)
+    np.testing.assert_allclose(terms["mee"], np.full(4, expected_terms["mee"]), rtol=1e-6)
 
 
 def test_importing_the_losses_stays_cheap():

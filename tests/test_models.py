@@ -76,7 +76,7 @@ def test_paper_preset_shapes_and_size(name):
     errors, mask = jax.eval_shape(policy.errors, params, batch, KEY)
     assert errors.shape == (*expected_layout(policy, 2), 10, 7) and errors.dtype == jnp.float32
     assert mask.shape == errors.shape[:-1] and mask.dtype == jnp.bool_
-    observation = {key: batch[key] for key in OBSERVATION_KEYS}
+    observation = {key: batch[key] for key in OBSERVATION_KEYS if key in batch}
     actions = jax.eval_shape(policy.act, params, observation, KEY)
     assert actions.shape == (2, 10, 7) and actions.dtype == jnp.float32
     if name in PAPER_SIZES:
@@ -126,7 +126,7 @@ def test_overfits_a_tiny_batch(tiny, batch):
 
 
 def test_act_is_jitted(tiny, batch):
-    observation = {key: batch[key] for key in OBSERVATION_KEYS}
+    observation = {key: batch[key] for key in OBSERVATION_KEYS if key in batch}
     actions = tiny.act(tiny.params, observation, jax.random.key(3))
     assert actions.shape == (4, 4, 7) and actions.dtype == jnp.float32
     assert bool(jnp.all(jnp.isfinite(actions)))

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import pathlib
 import signal
 import subprocess
@@ -17,7 +18,8 @@ from flax import jax_utils
 from mee_jax.batch import synthetic_batch
 from mee_jax.data.loader import save_dataset_statistics, split_for_devices
 from mee_jax.data.rlds import write_dataset
-from mee_jax.data.synthetic import synthetic_episode
+from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
+from mee_jax.evaluation.policy import load_run
 from mee_jax.losses import Objective
 from mee_jax.models import make_policy
 from mee_jax.training import checkpoint
@@ -33,7 +35,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 def dataset_dir(tmp_path_factory):
     root = tmp_path_factory.mktemp("datasets")
     episodes = [synthetic_episode(seed, num_steps=12, image_size=16, task_id=seed % 3) for seed in range(6)]
-    directory = write_dataset(episodes, root=root, name="synthetic_16px", image_size=16)
+    directory = write_dataset(episodes, root=root, name="synthetic_16px", image_size=16, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
     save_dataset_statistics(directory, episodes)
     return directory
 
@@ -42,6 +44,8 @@ def tiny_config(dataset_dir, **changes) -> TrainConfig:
     base = dataclasses.replace(
         PRESETS["demo"],
         dataset_dir=str(dataset_dir),
+        observation="rgb",
+        model_preset="tiny",
         image_size=16,
         batch_size=8,
         steps=9,
@@ -166,3 +170,18 @@ def test_train_cli_help_runs():
     out = subprocess.run([sys.executable, "train.py", "--help"], cwd=REPO, capture_output=True, text=True)
     assert out.returncode == 0 and "--loss" in out.stdout and "--resume" in out.stdout
     assert json.dumps(PRESETS["demo"].to_dict())
+
+
+def test_run_with_the_recipe_options_logs_its_schedule_and_restores(dataset_dir, tmp_path):
+    config = tiny_config(dataset_dir, lr_schedule="cosine", warmup_steps=3, augment_shift=2, color_jitter=0.2)
+    run_dir = train(config, tmp_path / "run")
+    assert TrainConfig.load(run_dir / "config.json") == config
+    rows = read_metrics(run_dir / "metrics.jsonl")
+    assert all(np.isfinite(row["loss"]) for row in rows)
+    # Linear warm-up over 3 of the 9 steps, then peak · (1 + cos(π (t - 3) / 6)) / 2, down to 0 at step 9.
+    peak = config.learning_rate
+    expected = [peak * t / 3 for t in range(3)] + [peak * (1 + math.cos(math.pi * (t - 3) / 6)) / 2
+                                                   for t in range(3, 9)]
+    np.testing.assert_allclose([row["learning_rate"] for row in rows], expected, rtol=1e-5, atol=1e-12)
+    # Evaluation restores the checkpoint without knowing the run's length (the optimizer state's structure).
+    assert load_run(run_dir).step == 9

@@ -28,6 +28,8 @@ from mee_jax.data.cache import cache_dir
 from mee_jax.data.loader import save_dataset_statistics
 from mee_jax.data.rlds import DatasetError, Episode, write_dataset
 
+SPLIT_TRAIN, SPLIT_VALIDATION = "train", "validation"
+
 NOOP_TRANSLATION_ROTATION_NORM = 1e-4
 
 
@@ -42,10 +44,26 @@ class BuildConfig:
     filter_noops: bool = False
     attempts_factor: float = 2.0  # initial states drawn per task, as a multiple of demos_per_task
     rollout_batch: int = 64
+    cameras: bool = True  # False: a low-dimensional dataset (object state, no images; the renderer never runs)
+    validation_fraction: float = 0.1  # the last round(fraction * demos_per_task) demos of each task are held out
+
+    def __post_init__(self):
+        if self.demos_per_task < 1:
+            raise ValueError(f"demos_per_task must be >= 1, got {self.demos_per_task}")
+        if not 0.0 <= self.validation_fraction < 1.0:
+            raise ValueError(f"validation_fraction must be in [0, 1), got {self.validation_fraction}")
 
     @property
     def name(self) -> str:
-        return f"{self.suite}_{self.image_size}px"
+        return f"{self.suite}_{self.image_size}px" if self.cameras else f"{self.suite}_lowdim"
+
+    @property
+    def validation_demos(self) -> int:
+        """Demos per task held out from training (``split`` = "validation"), at least 1 when the fraction is > 0
+        and a task has 2 demos or more."""
+        if self.validation_fraction == 0 or self.demos_per_task < 2:
+            return 0
+        return min(self.demos_per_task - 1, max(1, round(self.validation_fraction * self.demos_per_task)))
 
 
 @dataclasses.dataclass
@@ -90,14 +108,17 @@ def _task_episodes(
     progress: tqdm.tqdm,
 ) -> Iterator[Episode]:
     import jax  # only the generating side needs jax here
+    from envs.rollout import spread_over_devices
 
     num_states = int(np.ceil(config.demos_per_task * config.attempts_factor))
+    # The experts rarely fail: roll out about as many episodes as are needed, then more only if some failed.
+    batch_size = min(config.rollout_batch, config.demos_per_task + config.demos_per_task % 2)
     initial = env.initial_states(task_id, num_states, config.seed)
     instruction = env.instructions[task_id]
     kept = 0
-    for batch_index, first in enumerate(range(0, num_states, config.rollout_batch)):
-        indices = np.arange(first, min(first + config.rollout_batch, num_states))
-        states = jax.tree.map(operator.itemgetter(indices), initial)
+    for batch_index, first in enumerate(range(0, num_states, batch_size)):
+        indices = np.arange(first, min(first + batch_size, num_states))
+        states = spread_over_devices(jax.tree.map(operator.itemgetter(indices), initial))
         rollout_seed = _rollout_seed(config.seed, task_id, batch_index)
         result = rollout(env, policy, states, env.max_steps, jax.random.key(rollout_seed), record=True)
         success, length = np.asarray(result.success), np.asarray(result.length)
@@ -119,10 +140,12 @@ def _task_episodes(
             kept += 1
             counts.kept += 1
             progress.update()
+            camera = lambda key: trajectory[key][row, steps].astype(np.uint8) if config.cameras else None
             yield Episode(
-                image=trajectory["image"][row, steps].astype(np.uint8),
-                wrist_image=trajectory["wrist_image"][row, steps].astype(np.uint8),
+                image=camera("image"),
+                wrist_image=camera("wrist_image"),
                 state=trajectory["state"][row, steps].astype(np.float32),
+                object_state=trajectory["object_state"][row, steps].astype(np.float32),
                 action=trajectory["action"][row, steps].astype(np.float32),
                 reward=reward,
                 instruction=instruction,
@@ -137,7 +160,9 @@ def _task_episodes(
                     "initial_state_index": int(index),
                     "initial_qpos": qpos,
                     "initial_qvel": qvel,
-                    "image_size": config.image_size,
+                    "image_size": config.image_size if config.cameras else 0,
+                    "split": SPLIT_TRAIN if kept <= config.demos_per_task - config.validation_demos
+                    else SPLIT_VALIDATION,
                     "rollout_seed": rollout_seed,
                     "expert_noise_scale": config.expert_noise_scale,
                     "expert_timing_jitter": config.expert_timing_jitter,
@@ -187,7 +212,8 @@ def build_dataset(
         import envs.experts
         import envs.rollout
 
-        env = env if env is not None else envs.make(config.suite, image_size=config.image_size)
+        env = env if env is not None else envs.make(config.suite, image_size=config.image_size,
+                                                     render=config.cameras)
         expert_policy = expert_policy or envs.experts.expert_policy
         rollout = rollout or envs.rollout.rollout
     counts = BuildCounts()
@@ -196,14 +222,14 @@ def build_dataset(
     def keep_light(episodes: Iterator[Episode]) -> Iterator[Episode]:
         """Passes episodes to the writer, keeping only what the statistics need (no images) in memory."""
         for episode in episodes:
-            stored.append(
-                dataclasses.replace(episode, image=episode.image[:0], wrist_image=episode.wrist_image[:0])
-            )
+            if episode.split == SPLIT_TRAIN:  # statistics come from the training demonstrations only
+                stored.append(dataclasses.replace(episode, image=None, wrist_image=None))
             yield episode
 
     episodes = generate_episodes(env, expert_policy, rollout, config, counts)
     dataset_dir = write_dataset(
-        keep_light(episodes), root=out, name=config.name, image_size=config.image_size
+        keep_light(episodes), root=out, name=config.name, image_size=config.image_size if config.cameras else 0,
+        object_state_dim=env.object_state_dim,
     )
     save_dataset_statistics(dataset_dir, stored)
     return dataset_dir, counts
@@ -231,7 +257,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--attempts-factor", type=float, default=2.0, help="initial states per task / demos")
     parser.add_argument("--rollout-batch", type=int, default=64, help="episodes rolled out at once")
+    parser.add_argument("--low-dim", action="store_true", help="no cameras: object state only (much cheaper)")
+    parser.add_argument("--validation-fraction", type=float, default=0.1,
+                        help="fraction of each task's demos held out from training (episode_metadata/split)")
     args = parser.parse_args(argv)
+    from envs import platform
+
+    platform.configure(compilation_cache=cache_dir() / "xla")
     config = BuildConfig(
         suite=args.suite,
         demos_per_task=args.demos_per_task,
@@ -242,6 +274,8 @@ def main(argv: list[str] | None = None) -> None:
         filter_noops=args.filter_noops,
         attempts_factor=args.attempts_factor,
         rollout_batch=args.rollout_batch,
+        cameras=not args.low_dim,
+        validation_fraction=args.validation_fraction,
     )
     began = time.perf_counter()
     dataset_dir, counts = build_dataset(config, args.out)

@@ -31,6 +31,7 @@ from mee_jax.data.stats import (
     NormalizationStats,
     compute_stats,
     normalize_actions,
+    normalize_object_state,
     normalize_state,
 )
 from mee_jax.data.tokenizer import InstructionTokenizer
@@ -43,8 +44,9 @@ Batch = dict[str, np.ndarray]
 class EpisodeStore:
     """All steps of all episodes concatenated along axis 0 (N steps, E episodes), normalised."""
 
-    image: np.ndarray  # uint8 (N, H, W, 3)
-    wrist_image: np.ndarray  # uint8 (N, H, W, 3)
+    image: np.ndarray | None  # uint8 (N, H, W, 3); None: the dataset has no such camera
+    wrist_image: np.ndarray | None  # uint8 (N, H, W, 3)
+    object_state: np.ndarray | None  # float32 (N, O), normalised; None: the dataset has none
     state: np.ndarray  # float32 (N, S), normalised
     actions: np.ndarray  # float32 (N, D), normalised
     step_episode: np.ndarray  # int64 (N,): the episode of each step
@@ -65,7 +67,8 @@ def build_store(
     *,
     dataset: str = "?",
 ) -> EpisodeStore:
-    """Normalises and concatenates ``episodes``; they must share image, state and action shapes."""
+    """Normalises and concatenates ``episodes``; they must share image, state and action shapes, and an optional
+    key (a camera, the object state) is kept only if every episode has it."""
     if not episodes:
         raise DatasetError(f"dataset {dataset!r}: no episodes to load")
     first = episodes[0]
@@ -73,19 +76,33 @@ def build_store(
         for key, value, reference in (
             ("observation/image", episode.image, first.image),
             ("observation/wrist_image", episode.wrist_image, first.wrist_image),
+            ("observation/object_state", episode.object_state, first.object_state),
             ("observation/state", episode.state, first.state),
             ("action", episode.action, first.action),
         ):
-            if value.shape[1:] != reference.shape[1:]:
+            if (value is None) != (reference is None):
+                raise DatasetError(
+                    f"dataset {dataset!r}, episode {index} ({episode.episode_id!r}): key {key!r} is "
+                    f"{'missing' if value is None else 'present'}, unlike in episode 0"
+                )
+            if value is not None and value.shape[1:] != reference.shape[1:]:
                 raise DatasetError(
                     f"dataset {dataset!r}, episode {index} ({episode.episode_id!r}): key {key!r} has "
                     f"per-step shape {value.shape[1:]}, episode 0 has {reference.shape[1:]}"
                 )
     lengths = np.array([episode.num_steps for episode in episodes], np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    joined = lambda key: None if getattr(first, key) is None else np.concatenate(
+        [getattr(episode, key) for episode in episodes])
+    object_state = joined("object_state")
+    if object_state is not None and stats.object_state_mean is not None:
+        object_state = normalize_object_state(object_state, stats)
+    elif object_state is not None:
+        object_state = None  # statistics without object state (an older dataset's): the key is not offered
     return EpisodeStore(
-        image=np.concatenate([episode.image for episode in episodes]),
-        wrist_image=np.concatenate([episode.wrist_image for episode in episodes]),
+        image=joined("image"),
+        wrist_image=joined("wrist_image"),
+        object_state=object_state,
         state=normalize_state(np.concatenate([episode.state for episode in episodes]), stats),
         actions=normalize_actions(np.concatenate([episode.action for episode in episodes]), stats),
         step_episode=np.repeat(np.arange(len(episodes)), lengths),
@@ -111,9 +128,10 @@ def gather_windows(store: EpisodeStore, steps: np.ndarray, history: int, chunk: 
     chunk_time = clamped_time[:, :, None] + np.arange(chunk)  # (B, T, K)
     action_mask = obs_mask[:, :, None] & (chunk_time < length)
     action_index = start[:, :, None] + np.minimum(chunk_time, length - 1)
+    optional = {key: np.take(getattr(store, key), obs_index, axis=0)
+                for key in ("image", "wrist_image", "object_state") if getattr(store, key) is not None}
     return {
-        "image": np.take(store.image, obs_index, axis=0),
-        "wrist_image": np.take(store.wrist_image, obs_index, axis=0),
+        **optional,
         "state": np.take(store.state, obs_index, axis=0),
         "obs_mask": obs_mask,
         "instruction_tokens": store.instruction_tokens[episode],
@@ -228,8 +246,11 @@ def prefetch_to_device(
 
 
 def dataset_statistics(episodes: Sequence[Episode]) -> tuple[NormalizationStats, InstructionTokenizer]:
-    """Normalisation statistics and tokenizer of a (full, clean) training dataset."""
-    stats = compute_stats([episode.state for episode in episodes], [episode.action for episode in episodes])
+    """Normalisation statistics and tokenizer of a (full, clean) training dataset (the object state's only if
+    every episode has one)."""
+    has_objects = all(episode.object_state is not None for episode in episodes)
+    stats = compute_stats([episode.state for episode in episodes], [episode.action for episode in episodes],
+                          [episode.object_state for episode in episodes] if has_objects else None)
     return stats, InstructionTokenizer.from_texts(episode.instruction for episode in episodes)
 
 
@@ -249,6 +270,7 @@ class TrainingData:
     tokenizer: InstructionTokenizer
     regime_record: dict
     dataset_dir: pathlib.Path
+    validation: EpisodeStore | None = None  # the held-out demonstrations (clean, never in the regime)
 
 
 def load_training_data(
@@ -261,19 +283,41 @@ def load_training_data(
     regime: DataRegime | None = None,
     drop_remainder: bool = True,
 ) -> TrainingData:
-    """Reads the dataset, applies ``regime`` (default: the standard one); returns loader and statistics.
+    """Reads the dataset, applies ``regime`` (default: the standard one) to its training split; returns the
+    loader, the statistics and the held-out (``split == "validation"``) episodes as a store.
 
     The statistics and tokenizer saved next to the dataset are used when present (our datasets); otherwise
-    (an external RLDS dataset) they are computed from all its episodes.
+    (an external RLDS dataset) they are computed from all its training episodes.
     """
     dataset_dir = pathlib.Path(dataset_dir)
     episodes = read_episodes(dataset_dir)
+    training = [episode for episode in episodes if episode.split != "validation"]
+    held_out = [episode for episode in episodes if episode.split == "validation"]
+    if not training:
+        raise DatasetError(f"dataset {str(dataset_dir)!r}: every episode is in the validation split")
     if (dataset_dir / STATS_FILENAME).exists() and (dataset_dir / TOKENIZER_FILENAME).exists():
         stats = NormalizationStats.load(dataset_dir / STATS_FILENAME)
         tokenizer = InstructionTokenizer.load(dataset_dir / TOKENIZER_FILENAME)
     else:
-        stats, tokenizer = dataset_statistics(episodes)
-    selected, record = apply_regime(episodes, regime or DataRegime(), dataset=str(dataset_dir))
+        stats, tokenizer = dataset_statistics(training)
+    selected, record = apply_regime(training, regime or DataRegime(), dataset=str(dataset_dir))
     store = build_store(selected, stats, tokenizer, dataset=str(dataset_dir))
+    validation = build_store(held_out, stats, tokenizer, dataset=str(dataset_dir)) if held_out else None
     loader = BatchLoader(store, batch_size, history, chunk, seed=seed, drop_remainder=drop_remainder)
-    return TrainingData(loader, stats, tokenizer, record, dataset_dir)
+    return TrainingData(loader, stats, tokenizer, record, dataset_dir, validation)
+
+
+def validation_batches(store: EpisodeStore, history: int, chunk: int, batch_size: int,
+                       max_windows: int) -> list[Batch]:
+    """A fixed set of held-out windows, at most ``max_windows`` steps evenly spaced over all held-out steps, in
+    batches of ``batch_size`` (the last one padded by repeating its first window, with ``action_mask`` False, so
+    every batch has one shape)."""
+    steps = np.unique(np.linspace(0, store.num_steps - 1, min(max_windows, store.num_steps)).round().astype(np.int64))
+    batches = []
+    for first in range(0, len(steps), batch_size):
+        chosen = steps[first:first + batch_size]
+        padding = batch_size - len(chosen)
+        batch = gather_windows(store, np.concatenate([chosen, np.full(padding, chosen[0])]), history, chunk)
+        batch["action_mask"][len(chosen):] = False
+        batches.append(batch)
+    return batches

@@ -140,6 +140,9 @@ def apply_regime(
     for position, episode in zip(kept, selected):
         changes = {}
         if regime.image_noise is not None:
+            if episode.image is None or episode.wrist_image is None:
+                raise DatasetError(f"dataset {dataset!r}: image_noise {regime.image_noise!r} needs both cameras, "
+                                   f"episode {episode.episode_id!r} lacks one (a low-dim dataset?)")
             rng = np.random.default_rng([regime.seed, _IMAGE_NOISE, position])
             changes["image"] = noise.corrupt_images(regime.image_noise, episode.image, rng)
             changes["wrist_image"] = noise.corrupt_images(regime.image_noise, episode.wrist_image, rng)

@@ -24,7 +24,8 @@ import tensorflow_datasets as tfds
 
 from mee_jax.batch import ACTION_DIM, STATE_DIM
 
-VERSION = "1.0.0"
+# 1.1.0: ``observation/object_state``, optional cameras, ``episode_metadata/split``.
+VERSION = "1.1.0"
 F = tfds.features
 
 
@@ -37,17 +38,24 @@ class Episode:
     """One demonstration with its N steps stacked along the first axis.
 
     ``metadata`` holds the episode-level fields; for our datasets those of ``METADATA_FEATURES`` (everything
-    needed to replay the episode), for external datasets whatever they store.
+    needed to replay the episode), for external datasets whatever they store. A camera or the object state is
+    None when the dataset has none (low-dim datasets have no cameras; external datasets no object state).
     """
 
-    image: np.ndarray  # uint8 (N, H, W, 3), agent view
-    wrist_image: np.ndarray  # uint8 (N, H, W, 3)
+    image: np.ndarray | None  # uint8 (N, H, W, 3), agent view
+    wrist_image: np.ndarray | None  # uint8 (N, H, W, 3)
     state: np.ndarray  # float32 (N, S), raw proprioception
     action: np.ndarray  # float32 (N, D), raw env actions
     reward: np.ndarray  # float32 (N,)
     instruction: str
     task_id: int
     metadata: dict[str, Any]
+    object_state: np.ndarray | None = None  # float32 (N, O), raw object poses (see envs.Env.object_state_layout)
+
+    @property
+    def split(self) -> str:
+        """``"train"`` or ``"validation"`` (held-out demonstrations); external datasets are all ``"train"``."""
+        return str(self.metadata.get("split", "train"))
 
     @property
     def num_steps(self) -> int:
@@ -76,39 +84,42 @@ METADATA_FEATURES: dict[str, Any] = {
     "initial_state_index": np.int32,
     "initial_qpos": _vector(np.float64),
     "initial_qvel": _vector(np.float64),
-    "image_size": np.int32,
+    "image_size": np.int32,  # 0: no cameras
+    "split": F.Text(),  # "train" or "validation" (held out from training)
     "rollout_seed": np.int64,
     "expert_noise_scale": np.float32,
     "expert_timing_jitter": np.int32,
     "kept_step_indices": _vector(np.int32),
 }
 
-# Step keys the reader needs from any RLDS dataset ('/' separates nesting levels).
+# Step keys the reader needs from any RLDS dataset ('/' separates nesting levels), and the ones it reads when
+# present (a dataset may lack a camera, and only ours have the object state).
 REQUIRED_STEP_KEYS = (
-    "observation/image",
-    "observation/wrist_image",
     "observation/state",
     "action",
     "reward",
     "language_instruction",
 )
+OPTIONAL_STEP_KEYS = ("observation/image", "observation/wrist_image", "observation/object_state")
 
 
 def episode_features(
-    image_size: int, state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM
+    image_size: int, object_state_dim: int, state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM
 ) -> F.FeaturesDict:
-    """The TFDS feature spec of our datasets (square ``image_size`` images)."""
-    image = F.Tensor(shape=(image_size, image_size, 3), dtype=np.uint8, encoding=F.Encoding.ZLIB)
-    wrist_image = F.Tensor(shape=(image_size, image_size, 3), dtype=np.uint8, encoding=F.Encoding.ZLIB)
+    """The TFDS feature spec of our datasets: square ``image_size`` images (none for ``image_size`` 0) and the
+    ``object_state_dim`` object state."""
+    observation = {
+        "state": F.Tensor(shape=(state_dim,), dtype=np.float32),
+        "object_state": F.Tensor(shape=(object_state_dim,), dtype=np.float32),
+    }
+    if image_size:
+        for key in ("image", "wrist_image"):
+            observation[key] = F.Tensor(shape=(image_size, image_size, 3), dtype=np.uint8, encoding=F.Encoding.ZLIB)
     return F.FeaturesDict(
         {
             "steps": F.Dataset(
                 {
-                    "observation": {
-                        "image": image,
-                        "wrist_image": wrist_image,
-                        "state": F.Tensor(shape=(state_dim,), dtype=np.float32),
-                    },
+                    "observation": observation,
                     "action": F.Tensor(shape=(action_dim,), dtype=np.float32),
                     "reward": np.float32,
                     "discount": np.float32,
@@ -143,10 +154,13 @@ def validate_episode(
         "observation/image": (episode.image, np.uint8, expected_image),
         "observation/wrist_image": (episode.wrist_image, np.uint8, expected_image),
         "observation/state": (episode.state, np.float32, (n, state_dim)),
+        "observation/object_state": (episode.object_state, np.float32, (n, None)),
         "action": (episode.action, np.float32, (n, action_dim)),
         "reward": (episode.reward, np.float32, (n,)),
     }
     for key, (value, dtype, shape) in expected.items():
+        if value is None and key in OPTIONAL_STEP_KEYS:
+            continue
         value = np.asarray(value)
         if value.dtype != dtype:
             raise DatasetError(f"{where}: key {key!r} has dtype {value.dtype}, expected {np.dtype(dtype)}")
@@ -159,7 +173,7 @@ def validate_episode(
                 f"{where}: key {key!r} has a non-finite value {value.reshape(n, -1)[step, dim]} "
                 f"at step {step}, element {dim}"
             )
-    if episode.image.shape != episode.wrist_image.shape:
+    if episode.image is not None and episode.wrist_image is not None and episode.image.shape != episode.wrist_image.shape:
         raise DatasetError(
             f"{where}: key 'observation/wrist_image' has shape {episode.wrist_image.shape}, "
             f"but 'observation/image' has {episode.image.shape}"
@@ -171,12 +185,14 @@ def validate_episode(
 def _steps(episode: Episode) -> Iterator[dict[str, Any]]:
     """RLDS step dicts; every stored episode ended in success, so its last step is terminal."""
     last = episode.num_steps - 1
+    cameras = {key: value for key, value in (("image", episode.image), ("wrist_image", episode.wrist_image))
+               if value is not None}
     for t in range(episode.num_steps):
         yield {
             "observation": {
-                "image": episode.image[t],
-                "wrist_image": episode.wrist_image[t],
+                **{key: value[t] for key, value in cameras.items()},
                 "state": episode.state[t],
+                "object_state": episode.object_state[t],
             },
             "action": episode.action[t],
             "reward": episode.reward[t],
@@ -196,10 +212,12 @@ class _EpisodeWriter(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     # would also import ``importlib_resources``, which the base install lacks.)
     code_path = None
 
-    def __init__(self, *, name: str, image_size: int, episodes: Iterable[Episode], data_dir: pathlib.Path):
+    def __init__(self, *, name: str, image_size: int, object_state_dim: int, episodes: Iterable[Episode],
+                 data_dir: pathlib.Path):
         self.name = name
         self.VERSION = tfds.core.Version(VERSION)
         self._image_size = image_size
+        self._object_state_dim = object_state_dim
         self._episodes = episodes
         super().__init__(data_dir=str(data_dir), file_format="array_record")
 
@@ -207,7 +225,7 @@ class _EpisodeWriter(tfds.core.GeneratorBasedBuilder, skip_registration=True):
         return tfds.core.DatasetInfo(
             builder=self,
             description="Scripted-expert demonstrations of the mee-jax MJX suites (successes only).",
-            features=episode_features(self._image_size),
+            features=episode_features(self._image_size, self._object_state_dim),
             disable_shuffling=True,  # episodes stay in generation order: task by task, demo by demo
         )
 
@@ -218,7 +236,15 @@ class _EpisodeWriter(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     def _generate_examples(self):
         seen: set[str] = set()
         for index, episode in enumerate(self._episodes):
-            validate_episode(episode, dataset=self.name, index=index, image_size=self._image_size)
+            validate_episode(episode, dataset=self.name, index=index, image_size=self._image_size or None)
+            where = f"dataset {self.name!r}, episode {index} ({episode.episode_id!r})"
+            if episode.object_state is None or episode.object_state.shape[1:] != (self._object_state_dim,):
+                shape = None if episode.object_state is None else episode.object_state.shape
+                raise DatasetError(f"{where}: key 'observation/object_state' has shape {shape}, expected "
+                                   f"(N, {self._object_state_dim})")
+            if (episode.image is None) != (self._image_size == 0):
+                raise DatasetError(f"{where}: key 'observation/image' is {'missing' if episode.image is None else 'present'}"
+                                   f" but the dataset's image_size is {self._image_size}")
             missing = sorted(set(METADATA_FEATURES) - set(episode.metadata))
             if missing:
                 raise DatasetError(
@@ -235,10 +261,11 @@ class _EpisodeWriter(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
 
 def write_dataset(
-    episodes: Iterable[Episode], *, root: str | pathlib.Path, name: str, image_size: int
+    episodes: Iterable[Episode], *, root: str | pathlib.Path, name: str, image_size: int, object_state_dim: int
 ) -> pathlib.Path:
     """Writes ``episodes`` (validated on the way) as the train split of ``root/name/VERSION``; returns that
-    dir.
+    dir. ``image_size`` 0: the episodes have no cameras. (Held-out episodes are marked by
+    ``episode_metadata/split``, not stored as a TFDS split, so one stream writes them in generation order.)
 
     Identical episodes give identical files (no timestamps, episode order kept).
     """
@@ -248,7 +275,8 @@ def write_dataset(
         raise FileExistsError(
             f"dataset {name!r} already exists at {dataset_dir}; remove it or choose another --out"
         )
-    writer = _EpisodeWriter(name=name, image_size=image_size, episodes=episodes, data_dir=root)
+    writer = _EpisodeWriter(name=name, image_size=image_size, object_state_dim=object_state_dim, episodes=episodes,
+                            data_dir=root)
     writer.download_and_prepare()
     return dataset_dir
 
@@ -260,6 +288,14 @@ def _nested_get(tree: dict, key: str, where: str) -> Any:
             raise DatasetError(f"{where}: missing key {key!r}")
         value = value[part]
     return value
+
+
+def _has_key(tree: dict, key: str) -> bool:
+    for part in key.split("/"):
+        if not isinstance(tree, dict) or part not in tree:
+            return False
+        tree = tree[part]
+    return True
 
 
 def _text(value: Any) -> str:
@@ -274,6 +310,8 @@ def _episode_from_example(example: dict, *, where: str) -> Episode:
     if not steps:
         raise DatasetError(f"{where}: key 'steps' is empty")
     columns = {key: [_nested_get(step, key, where) for step in steps] for key in REQUIRED_STEP_KEYS}
+    optional = {key: np.stack([_nested_get(step, key, where) for step in steps])
+                for key in OPTIONAL_STEP_KEYS if _has_key(steps[0], key)}
     metadata = {
         key: _text(value) if isinstance(value, bytes) else value
         for key, value in example.get("episode_metadata", {}).items()
@@ -284,8 +322,9 @@ def _episode_from_example(example: dict, *, where: str) -> Episode:
             f"{where}: key 'language_instruction' changes within the episode: {sorted(instructions)}"
         )
     return Episode(
-        image=np.stack(columns["observation/image"]),
-        wrist_image=np.stack(columns["observation/wrist_image"]),
+        image=optional.get("observation/image"),
+        wrist_image=optional.get("observation/wrist_image"),
+        object_state=optional.get("observation/object_state"),
         state=np.stack(columns["observation/state"]),
         action=np.stack(columns["action"]),
         reward=np.asarray(columns["reward"]),

@@ -1,13 +1,17 @@
 """Normalisation statistics of proprioception and actions, computed once over a training dataset.
 
-* State: z-score per dimension, ``(s - mean) / max(std, std_floor)`` (the floor keeps a dimension that is
-  constant in the demonstrations, e.g. a fixed orientation, from blowing up small deviations at evaluation).
+* State (proprioception) and object state: z-score per dimension, ``(s - mean) / max(std, std_floor)`` (the
+  floor keeps a dimension that is constant in the demonstrations, e.g. a fixed orientation, from blowing up small
+  deviations at evaluation).
 * Actions: OpenVLA's ``BOUNDS_Q99`` scheme: the per-dimension 1st and 99th percentiles map to -1 and 1. Unlike
   OpenVLA the result is *not clipped* to [-1, 1]: the map stays exactly invertible (``unnormalize_actions``
   is what evaluation uses), and the outliers of the noisy-action regimes stay the outliers the experiment is
   about instead of being capped at the percentile bounds. A dimension whose values are all exactly -1 or +1
-  (the gripper command) is passed through unchanged, and a near-constant dimension gets a floored half-range
-  so it maps to about 0 instead of dividing by ~0.
+  (the gripper command) is passed through unchanged, and a dimension whose half-range is below 0.1 (a tenth of
+  the action range) gets 0.1 instead. That floor matters: the experts keep the hand pointing down, so their roll
+  and pitch commands are tiny corrections (half-range ~0.01); divided by their own range they would become the
+  largest targets of the loss, and the policy would spend its capacity on that noise (seen in the held-out
+  error per dimension, ``mee_jax.training.validation``).
 
 Statistics are computed on the full clean training dataset and shared by every data regime of it, so runs that
 differ in regime see the same normalisation. They are saved as JSON next to the dataset and into checkpoints.
@@ -36,13 +40,17 @@ class NormalizationStats:
     action_q01: np.ndarray
     action_q99: np.ndarray
     action_passthrough: np.ndarray  # bool (D,): dimensions already in {-1, +1}, left unchanged
+    object_state_mean: np.ndarray | None = None  # (O,); None for datasets without object state
+    object_state_std: np.ndarray | None = None  # (O,), already floored
 
     def to_dict(self) -> dict:
-        return {field.name: getattr(self, field.name).tolist() for field in dataclasses.fields(self)}
+        return {field.name: getattr(self, field.name).tolist() for field in dataclasses.fields(self)
+                if getattr(self, field.name) is not None}
 
     @classmethod
     def from_dict(cls, data: dict) -> NormalizationStats:
-        missing = [field.name for field in dataclasses.fields(cls) if field.name not in data]
+        optional = ("object_state_mean", "object_state_std")
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in data and f.name not in optional]
         if missing:
             raise ValueError(f"normalisation statistics lack the keys {missing}")
         return cls(
@@ -51,6 +59,7 @@ class NormalizationStats:
                     data[field.name], bool if field.name == "action_passthrough" else np.float32
                 )
                 for field in dataclasses.fields(cls)
+                if field.name in data
             }
         )
 
@@ -65,12 +74,13 @@ class NormalizationStats:
 def compute_stats(
     states: Sequence[np.ndarray],
     actions: Sequence[np.ndarray],
+    object_states: Sequence[np.ndarray] | None = None,
     *,
     state_std_floor: float = 1e-2,
-    action_half_range_floor: float = 1e-3,
+    action_half_range_floor: float = 0.1,
 ) -> NormalizationStats:
     """Statistics over all steps of all episodes: ``states[i]`` is ``(N_i, S)``, ``actions[i]`` is ``(N_i,
-    D)``."""
+    D)``, ``object_states[i]`` (optional) is ``(N_i, O)``."""
     all_states = np.concatenate(states).astype(np.float64)
     all_actions = np.concatenate(actions).astype(np.float64)
     if len(all_actions) == 0:
@@ -79,7 +89,14 @@ def compute_stats(
     passthrough = np.all(np.abs(all_actions) == 1.0, axis=0)
     center = np.where(passthrough, 0.0, (q01 + q99) / 2)
     half_range = np.where(passthrough, 1.0, np.maximum((q99 - q01) / 2, action_half_range_floor))
+    object_mean = object_std = None
+    if object_states is not None:
+        all_objects = np.concatenate(object_states).astype(np.float64)
+        object_mean = all_objects.mean(0).astype(np.float32)
+        object_std = np.maximum(all_objects.std(0), state_std_floor).astype(np.float32)
     return NormalizationStats(
+        object_state_mean=object_mean,
+        object_state_std=object_std,
         state_mean=all_states.mean(0).astype(np.float32),
         state_std=np.maximum(all_states.std(0), state_std_floor).astype(np.float32),
         action_center=center.astype(np.float32),
@@ -93,6 +110,13 @@ def compute_stats(
 def normalize_state(state: np.ndarray, stats: NormalizationStats) -> np.ndarray:
     """``(..., S)`` raw proprioception -> z-scores, float32."""
     return ((state - stats.state_mean) / stats.state_std).astype(np.float32)
+
+
+def normalize_object_state(object_state: np.ndarray, stats: NormalizationStats) -> np.ndarray:
+    """``(..., O)`` raw object state -> z-scores, float32 (NumPy or JAX, like ``unnormalize_actions``)."""
+    if stats.object_state_mean is None:
+        raise ValueError("these normalisation statistics have no object state (the dataset has none)")
+    return ((object_state - stats.object_state_mean) / stats.object_state_std).astype(np.float32)
 
 
 def normalize_actions(actions: np.ndarray, stats: NormalizationStats) -> np.ndarray:

@@ -2,8 +2,9 @@
 
 At every control step the policy appends the observation to a T-step history (the first frame fills the
 padded steps, with ``obs_mask`` False, exactly as the data loader pads episode starts), predicts the action
-chunk at the last step, and executes its first action (closed loop, as LIBERO's BC policies do), mapped back
-from the normalised action space to the environment's.
+chunk at the last step, maps it back from the normalised action space to the environment's, and executes its
+first action (closed loop, as LIBERO's BC policies do) or, as configured, an open-loop or temporally ensembled
+one (:mod:`mee_jax.evaluation.execution`).
 """
 
 from __future__ import annotations
@@ -17,8 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mee_jax.data import noise
-from mee_jax.data.stats import NormalizationStats, normalize_state, unnormalize_actions
+from mee_jax.batch import STATE_DIM, observation_keys
+from mee_jax.data.stats import NormalizationStats, normalize_object_state, normalize_state, unnormalize_actions
 from mee_jax.data.tokenizer import InstructionTokenizer
+from mee_jax.evaluation.execution import ChunkExecution
 from mee_jax.models import Policy, example_batch, make_policy
 from mee_jax.training import checkpoint
 from mee_jax.training.config import TrainConfig
@@ -37,11 +40,18 @@ class TrainedRun:
     step: int
 
 
-def policy_for(config: TrainConfig, tokenizer: InstructionTokenizer) -> Policy:
-    """The policy a run of ``config`` trains (its vocabulary comes from the dataset's tokenizer)."""
-    return make_policy(
-        config.policy, config.model_preset, vocab_size=tokenizer.vocab_size, image_size=config.image_size
-    )
+def policy_for(config: TrainConfig, tokenizer: InstructionTokenizer, stats: NormalizationStats) -> Policy:
+    """The policy a run of ``config`` trains (its vocabulary comes from the dataset's tokenizer, the size of its
+    object state from the dataset's statistics)."""
+    object_state_dim = 0
+    if "low_dim" in config.observation:
+        if stats.object_state_mean is None:
+            raise ValueError(f"observation {config.observation!r} needs a dataset with an object state; this one "
+                             "has none (rebuild it with this version, or train with --observation rgb)")
+        object_state_dim = len(stats.object_state_mean)
+    return make_policy(config.policy, config.model_preset, vocab_size=tokenizer.vocab_size,
+                       image_size=config.image_size, observation=config.observation,
+                       object_state_dim=object_state_dim)
 
 
 def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun:
@@ -49,13 +59,13 @@ def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun
     step, meta = checkpoint.restore_meta(run_dir, step)
     config = TrainConfig.from_dict(meta["config"], source=f"{run_dir} checkpoint {step}")
     tokenizer = InstructionTokenizer.from_dict(meta["tokenizer"])
-    policy = policy_for(config, tokenizer)
+    stats = NormalizationStats.from_dict(meta["stats"])
+    policy = policy_for(config, tokenizer, stats)
     abstract_state = jax.eval_shape(
         lambda batch: init_state(policy, optimizer_for(config), jax.random.key(0), batch),
         example_batch(policy.config),
     )
     state, _ = checkpoint.restore(checkpoint.manager(run_dir), abstract_state, step)
-    stats = NormalizationStats.from_dict(meta["stats"])
     return TrainedRun(config, policy, state.params, stats, tokenizer, step)
 
 
@@ -63,7 +73,10 @@ def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun
 class CheckpointPolicy:
     """An ``envs.rollout`` policy (``init``/``step``) running a trained policy on a batch of environments.
 
-    The parameters travel in the rollout carry (``initial_carry``), not as compile-time constants.
+    The parameters travel in the rollout carry (``initial_carry``), not as compile-time constants. Which
+    action of the predicted chunks is executed (closed loop, ``replan_steps`` open loop,
+    ``temporal_ensemble``, a ``binarize_gripper`` sign) is decided by
+    :class:`mee_jax.evaluation.execution.ChunkExecution`.
     """
 
     policy: Policy
@@ -71,27 +84,41 @@ class CheckpointPolicy:
     instruction_tokens: np.ndarray  # (num_tasks, L) int32, row = task id
     image_size: int
     image_noise: str | None = None
+    binarize_gripper: bool = False
+    replan_steps: int = 1
+    temporal_ensemble: float = 0.0
+
+    def __post_init__(self):
+        self.chunk_execution()  # validates the execution fields against the policy's chunk length
+
+    def chunk_execution(self) -> ChunkExecution:
+        """How this policy's chunks are executed (static settings; their state is ``carry["execution"]``)."""
+        return ChunkExecution(
+            self.policy.chunk, self.replan_steps, self.temporal_ensemble, self.binarize_gripper
+        )
 
     def initial_carry(self, params: Any, num_envs: int) -> dict:
-        t, s = self.policy.history, self.image_size
-        return {
-            "params": params,
-            "image": jnp.zeros((num_envs, t, s, s, 3), jnp.uint8),
-            "wrist_image": jnp.zeros((num_envs, t, s, s, 3), jnp.uint8),
-            "state": jnp.zeros((num_envs, t, 8), jnp.float32),
-            "obs_mask": jnp.zeros((num_envs, t), bool),
-        }
+        """The parameters, an empty T-step history of the observation keys the policy reads, and the chunk
+        execution's state."""
+        t, s, config = self.policy.history, self.image_size, self.policy.config
+        shapes = {"image": ((s, s, 3), jnp.uint8), "wrist_image": ((s, s, 3), jnp.uint8),
+                  "state": ((STATE_DIM,), jnp.float32), "object_state": ((config.object_state_dim,), jnp.float32)}
+        history = {key: jnp.zeros((num_envs, t, *shapes[key][0]), shapes[key][1])
+                   for key in observation_keys(config.observation)}
+        execution = self.chunk_execution().initial_carry(num_envs, self.stats.action_center.shape[0])
+        return {"params": params, **history, "obs_mask": jnp.zeros((num_envs, t), bool),
+                "execution": execution}
 
     def init(self, num_envs: int) -> dict:
         raise TypeError("CheckpointPolicy needs its parameters: pass initial_carry(params, n) to the rollout")
 
     def step(self, carry: dict, state, rng: jax.Array) -> tuple[dict, jax.Array]:
         noise_rng, act_rng = jax.random.split(rng)
-        current = {
-            "image": state.obs["image"],
-            "wrist_image": state.obs["wrist_image"],
-            "state": normalize_state(state.obs["state"], self.stats),
-        }
+        keys = observation_keys(self.policy.config.observation)
+        current = {key: state.obs[key] for key in keys}
+        current["state"] = normalize_state(current["state"], self.stats)
+        if "object_state" in current:
+            current["object_state"] = normalize_object_state(current["object_state"], self.stats)
         if self.image_noise is not None:
             image_rng, wrist_rng = jax.random.split(noise_rng)
             current["image"] = noise.corrupt_images_jax(self.image_noise, current["image"], image_rng)
@@ -105,6 +132,9 @@ class CheckpointPolicy:
         mask = jnp.concatenate([carry["obs_mask"][:, 1:], jnp.ones_like(carry["obs_mask"][:, :1])], axis=1)
         history["obs_mask"] = jnp.where(started[:, None], mask, jnp.arange(self.policy.history) == self.policy.history - 1)
         observation = {**history, "instruction_tokens": jnp.asarray(self.instruction_tokens)[state.info["task_id"]]}
-        chunk = self.policy.act(carry["params"], observation, act_rng)  # (N, K, D), normalised
-        action = jnp.clip(unnormalize_actions(chunk[:, 0], self.stats), -1.0, 1.0)
-        return {"params": carry["params"], **history}, action
+
+        def predict() -> jax.Array:  # (N, K, D) in the env's action space
+            return unnormalize_actions(self.policy.act(carry["params"], observation, act_rng), self.stats)
+
+        execution, action = self.chunk_execution().step(carry["execution"], predict)
+        return {"params": carry["params"], **history, "execution": execution}, action

@@ -15,8 +15,11 @@ import jax
 import numpy as np
 
 from mee_jax.evaluation.policy import CheckpointPolicy, TrainedRun, load_run
+from mee_jax.training.config import TrainConfig
 
 SUITE_ORDER = ("spatial", "object", "goal", "long")
+# The fields of a run's config that say how predicted chunks are executed (mee_jax.evaluation.execution).
+EXECUTION_FIELDS = ("binarize_gripper", "replan_steps", "temporal_ensemble")
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> list[float]:
@@ -40,13 +43,38 @@ def add_intervals(report: dict) -> dict:
     return report
 
 
-def _suite_env_and_policy(run: TrainedRun, suite: str, image_noise: str | None) -> tuple[Any, CheckpointPolicy]:
-    """The suite's environment at the run's image size, and the run's policy for that suite's instructions."""
+def execution_settings(config: TrainConfig, overrides: dict | None = None) -> dict:
+    """The chunk-execution settings of a run (its config's :data:`EXECUTION_FIELDS`), with those in
+    ``overrides`` (a subset of them; None: none) replacing the config's."""
+    overrides = overrides or {}
+    unknown = sorted(set(overrides) - set(EXECUTION_FIELDS))
+    if unknown:
+        raise ValueError(f"unknown execution settings {unknown}; choose from {list(EXECUTION_FIELDS)}")
+    return {name: overrides.get(name, getattr(config, name)) for name in EXECUTION_FIELDS}
+
+
+def _suite_env_and_policy(run: TrainedRun, suite: str, image_noise: str | None,
+                          render: bool | None = None,
+                          execution: dict | None = None) -> tuple[Any, CheckpointPolicy]:
+    """The suite's environment at the run's image size, and the run's policy for that suite's instructions.
+
+    ``render``: whether the environment renders its cameras (default: only if the policy looks at them; videos
+    of a low-dim policy need them all the same). ``execution``: overrides of the run's chunk-execution
+    settings (:func:`execution_settings`)."""
     import envs
 
-    env = envs.make(suite, image_size=run.config.image_size)
+    if image_noise is not None and not run.policy.config.uses_cameras:
+        raise ValueError(f"--image-noise {image_noise}: the run's policy observes {run.config.observation!r}, "
+                         "no cameras to corrupt")
+    render = run.policy.config.uses_cameras if render is None else render
+    env = envs.make(suite, image_size=run.config.image_size, render=render)
+    expected = run.policy.config.object_state_dim
+    if expected and expected != env.object_state_dim:
+        raise ValueError(f"the run's policy reads an object state of size {expected} (its dataset's), but suite "
+                         f"{suite!r} has one of size {env.object_state_dim}: it was trained on another suite")
     policy = CheckpointPolicy(
-        run.policy, run.stats, run.tokenizer.encode(env.instructions), run.config.image_size, image_noise
+        run.policy, run.stats, run.tokenizer.encode(env.instructions), run.config.image_size, image_noise,
+        **execution_settings(run.config, execution),
     )
     return env, policy
 
@@ -59,15 +87,19 @@ def evaluate_run(
     seed: int | None = None,
     image_noise: str | None = None,
     rng_seed: int = 0,
+    execution: dict | None = None,
 ) -> dict:
-    """Rolls out a run's latest checkpoint on ``suites`` × tasks × ``trials`` fixed initial states."""
+    """Rolls out a run's latest checkpoint on ``suites`` × tasks × ``trials`` fixed initial states.
+
+    ``execution`` overrides the run's chunk-execution settings, e.g. ``{"replan_steps": 5}``
+    (:func:`execution_settings`; None: the run's config)."""
     from envs import evaluate
     from envs.core import EVALUATION_SEED
 
     run = load_run(run_dir)
     report = {}
     for name in suites:
-        env, policy = _suite_env_and_policy(run, name, image_noise)
+        env, policy = _suite_env_and_policy(run, name, image_noise, execution=execution)
         carry = policy.initial_carry(jax.device_put(run.params), env.num_tasks * trials)
         initial_seed = EVALUATION_SEED if seed is None else seed
         report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry)
@@ -84,9 +116,11 @@ def record_run_videos(
     seed: int | None = None,
     image_noise: str | None = None,
     rng_seed: int = 0,
+    execution: dict | None = None,
 ) -> list[pathlib.Path]:
     """GIFs of trial 0 of the first ``videos`` tasks of each suite, named ``{suite}_task{k}_{success|failure}``,
-    under ``video_dir`` (default ``RUN_DIR/videos``); returns their paths."""
+    under ``video_dir`` (default ``RUN_DIR/videos``); returns their paths. ``execution``: as in
+    :func:`evaluate_run`."""
     from envs.core import EVALUATION_SEED
     from mee_jax.evaluation.videos import record_episodes, write_gif
 
@@ -94,7 +128,7 @@ def record_run_videos(
     folder = pathlib.Path(video_dir) if video_dir is not None else pathlib.Path(run_dir) / "videos"
     paths = []
     for name in suites:
-        env, policy = _suite_env_and_policy(run, name, image_noise)
+        env, policy = _suite_env_and_policy(run, name, image_noise, render=True, execution=execution)
         episodes = record_episodes(env, policy, jax.device_put(run.params), range(min(videos, env.num_tasks)),
                                    seed=EVALUATION_SEED if seed is None else seed, rng_seed=rng_seed)
         for task, (frames, success) in enumerate(episodes):

@@ -20,7 +20,7 @@ _MODULES = {
     "flow_matching": flow_matching,
 }
 POLICY_NAMES = tuple(_MODULES)
-PRESET_NAMES = ("paper", "tiny")
+PRESET_NAMES = ("paper", "small", "tiny")
 
 
 def make_policy(name: str, preset: str = "tiny", **overrides) -> Policy:

@@ -30,6 +30,7 @@ PRESETS = {
     "paper": BCRNNConfig(
         **SHARED_PRESETS["paper"], rnn_hidden=1024, rnn_layers=2, head_hidden=1024, head_layers=2
     ),
+    "small": BCRNNConfig(**SHARED_PRESETS["small"], rnn_hidden=256, rnn_layers=2, head_hidden=256, head_layers=2),
     "tiny": BCRNNConfig(**SHARED_PRESETS["tiny"], rnn_hidden=64, rnn_layers=2, head_hidden=64, head_layers=2),
 }
 

@@ -32,6 +32,9 @@ PRESETS = {
     "paper": BCTransformerConfig(
         **SHARED_PRESETS["paper"], width=384, depth=4, heads=6, head_hidden=1024, head_layers=2
     ),
+    "small": BCTransformerConfig(
+        **SHARED_PRESETS["small"], width=128, depth=3, heads=4, head_hidden=256, head_layers=2
+    ),
     "tiny": BCTransformerConfig(
         **SHARED_PRESETS["tiny"], width=32, depth=2, heads=4, head_hidden=64, head_layers=2
     ),

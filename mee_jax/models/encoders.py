@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
+from mee_jax.batch import CAMERA_KEYS, observation_keys
 from mee_jax.models.language import LearnedInstructionEncoder
 from mee_jax.models.policy import Batch, PolicyConfig
 
@@ -93,12 +94,26 @@ class ImageEncoder(nn.Module):
         return nn.Dense(c.image_features)(SpatialSoftmax(c.keypoints)(x))
 
 
-class ObservationEncoder(nn.Module):
-    """An observation -> per-step features (B, T, F), F = 2 * image_features + state_features +
-    language_features.
+class ObjectStateEncoder(nn.Module):
+    """The object state (B, T, O) -> (B, T, features): a two-layer MLP whose hidden layer is FiLM-conditioned on
+    the instruction, as the image encoders are (which object matters depends on the task)."""
 
-    Each step concatenates the agent-view and wrist features (FiLM-conditioned on the instruction), the
-    proprioception features and the instruction embedding. Padded history steps (``obs_mask`` False) come out
+    features: int
+
+    @nn.compact
+    def __call__(self, object_state: jax.Array, language: jax.Array) -> jax.Array:
+        """object_state (B, T, O) float32, language (B, E) -> (B, T, features) float32."""
+        hidden = nn.gelu(nn.Dense(2 * self.features)(object_state))
+        gamma, beta = jnp.split(nn.Dense(4 * self.features, kernel_init=nn.initializers.zeros)(language), 2, axis=-1)
+        hidden = hidden * (1.0 + gamma[:, None, :]) + beta[:, None, :]
+        return nn.Dense(self.features)(nn.gelu(nn.Dense(2 * self.features)(hidden)))
+
+
+class ObservationEncoder(nn.Module):
+    """An observation -> per-step features (B, T, F): per step, the agent-view and wrist features (``rgb``; each
+    ``image_features`` wide, FiLM-conditioned on the instruction), the object-state features (``low_dim``;
+    ``image_features`` wide), the proprioception features (``state_features``) and the instruction embedding
+    (``language_features``), concatenated. Padded history steps (``obs_mask`` False) come out
     as zeros, so nothing downstream can depend on their content.
     """
 
@@ -115,18 +130,22 @@ class ObservationEncoder(nn.Module):
         language = LearnedInstructionEncoder(c.vocab_size, c.language_features, name="language")(
             observation["instruction_tokens"]
         )
-        condition = jnp.repeat(language, t, axis=0)  # (B * T, E), row b * T + t
-        cameras = [
-            ImageEncoder(c, name=key)(observation[key].reshape(b * t, *observation[key].shape[2:]), condition)
-            for key in ("image", "wrist_image")
-        ]
-        state = nn.Dense(c.state_features)(nn.gelu(nn.Dense(c.state_features)(observation["state"])))
-        features = jnp.concatenate(
-            [
-                *(camera.reshape(b, t, -1) for camera in cameras),
-                state,
-                jnp.broadcast_to(language[:, None, :], (b, t, c.language_features)),
-            ],
-            axis=-1,
-        )
+        missing = [key for key in observation_keys(c.observation) if key not in observation]
+        if missing:
+            raise ValueError(f"observation mode {c.observation!r} needs the keys {missing}, which the batch lacks "
+                             f"(it has {sorted(observation)})")
+        parts = []
+        if c.uses_cameras:
+            condition = jnp.repeat(language, t, axis=0)  # (B * T, E), row b * T + t
+            parts += [
+                ImageEncoder(c, name=key)(observation[key].reshape(b * t, *observation[key].shape[2:]),
+                                          condition).reshape(b, t, -1)
+                for key in CAMERA_KEYS
+            ]
+        if "object_state" in observation_keys(c.observation):
+            parts.append(ObjectStateEncoder(c.image_features, name="object_state")(observation["object_state"],
+                                                                                 language))
+        parts.append(nn.Dense(c.state_features)(nn.gelu(nn.Dense(c.state_features)(observation["state"]))))
+        parts.append(jnp.broadcast_to(language[:, None, :], (b, t, c.language_features)))
+        features = jnp.concatenate(parts, axis=-1)
         return jnp.where(obs_mask[..., None], features, 0.0)

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from mee_jax.batch import OBSERVATION_KEYS, STATE_DIM, TOKEN_LENGTH
+from mee_jax.batch import OBSERVATION_KEYS, OBSERVATION_MODES, STATE_DIM, TOKEN_LENGTH
 
 Params = Any
 Batch = dict[str, jax.Array]
@@ -48,6 +48,9 @@ class PolicyConfig:
         keypoints: spatial-softmax keypoints per camera.
         image_features: output width per camera.
         state_features: output width of the proprioception encoder.
+        observation: what the policy sees besides proprioception and the instruction (``mee_jax.batch.
+            OBSERVATION_MODES``): ``"rgb"`` the two cameras, ``"low_dim"`` the object state, ``"rgb_low_dim"`` both.
+        object_state_dim: size of the object state (the suite's; 0 when ``observation`` has no ``low_dim``).
     """
 
     history: int
@@ -63,6 +66,19 @@ class PolicyConfig:
     keypoints: int
     image_features: int
     state_features: int
+    observation: str
+    object_state_dim: int
+
+    def __post_init__(self):
+        if self.observation not in OBSERVATION_MODES:
+            raise ValueError(f"observation must be one of {OBSERVATION_MODES}, got {self.observation!r}")
+        if ("low_dim" in self.observation) != (self.object_state_dim > 0):
+            raise ValueError(f"observation {self.observation!r} needs object_state_dim > 0 exactly when it "
+                             f"includes low_dim, got {self.object_state_dim}")
+
+    @property
+    def uses_cameras(self) -> bool:
+        return "rgb" in self.observation
 
 
 ERROR_KINDS = ("target", "action")
@@ -96,6 +112,7 @@ class GenerativeConfig(PolicyConfig):
     error_kind: str
 
     def __post_init__(self):
+        super().__post_init__()
         if self.error_kind not in ERROR_KINDS:
             raise ValueError(f"error_kind must be one of {ERROR_KINDS}, got {self.error_kind!r}")
         if not 1 <= self.head_steps <= self.history:
@@ -118,6 +135,26 @@ SHARED_PRESETS: dict[str, dict[str, Any]] = {
         keypoints=32,
         image_features=64,
         state_features=64,
+        observation="rgb",
+        object_state_dim=0,
+    ),
+    # CPU demos that must learn in minutes: 4 steps of history, 8-step chunks, twice the tiny widths or more.
+    "small": dict(
+        history=4,
+        chunk=8,
+        action_dim=7,
+        image_size=64,
+        vocab_size=64,
+        language_features=32,
+        stem_width=16,
+        stage_widths=(32, 64),
+        blocks_per_stage=1,
+        norm_groups=8,
+        keypoints=16,
+        image_features=64,
+        state_features=64,
+        observation="rgb",
+        object_state_dim=0,
     ),
     "tiny": dict(
         history=2,
@@ -133,13 +170,16 @@ SHARED_PRESETS: dict[str, dict[str, Any]] = {
         keypoints=8,
         image_features=32,
         state_features=16,
+        observation="rgb",
+        object_state_dim=0,
     ),
 }
 
 
 def observation_of(batch: Batch) -> Batch:
-    """The keys of a batch a policy may read (never ``actions``, ``action_mask`` or ``task_id``)."""
-    return {key: batch[key] for key in OBSERVATION_KEYS}
+    """The keys of a batch a policy may read (never ``actions``, ``action_mask`` or ``task_id``); a batch may lack
+    some (a low-dim batch has no cameras), and the encoder asks for those its observation mode needs."""
+    return {key: batch[key] for key in OBSERVATION_KEYS if key in batch}
 
 
 def step_mask(batch: Batch) -> jax.Array:
@@ -163,9 +203,11 @@ def example_batch(config: PolicyConfig, batch_size: int = 1) -> Batch:
     """An abstract (``jax.ShapeDtypeStruct``) batch of the config's shapes, for ``jax.eval_shape`` and
     counting."""
     b, t, k, s = batch_size, config.history, config.chunk, config.image_size
+    cameras = {"image": ((b, t, s, s, 3), jnp.uint8), "wrist_image": ((b, t, s, s, 3), jnp.uint8)}
+    objects = {"object_state": ((b, t, config.object_state_dim), jnp.float32)}
     spec = {
-        "image": ((b, t, s, s, 3), jnp.uint8),
-        "wrist_image": ((b, t, s, s, 3), jnp.uint8),
+        **(cameras if config.uses_cameras else {}),
+        **(objects if config.object_state_dim else {}),
         "state": ((b, t, STATE_DIM), jnp.float32),
         "obs_mask": ((b, t), jnp.bool_),
         "instruction_tokens": ((b, TOKEN_LENGTH), jnp.int32),

@@ -18,6 +18,8 @@ from typing import Any
 from mee_jax.data.regimes import DataRegime
 from mee_jax.losses import Objective
 
+LR_SCHEDULES = ("constant", "cosine")
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -25,7 +27,12 @@ class TrainConfig:
 
     Data: the dataset of ``suite`` with ``demos_per_task`` expert demonstrations per task at ``image_size``
     pixels, built under the cache directory on first use (or read from ``dataset_dir``), shaped by the regime
-    fields (``few_shot_fraction``, ``imbalance_minority_demos``, ``image_noise``, ``action_noise``).
+    fields (``few_shot_fraction``, ``imbalance_minority_demos``, ``image_noise``, ``action_noise``) on its
+    training split. ``observation`` (``rgb``, ``low_dim``, ``rgb_low_dim``; see ``mee_jax.batch``) is what the
+    policy sees besides proprioception and the instruction; a ``low_dim`` run trains on the suite's camera-less
+    dataset and evaluates without rendering. The last ``validation_fraction`` of each task's demos are held out
+    when the dataset is built; every ``validate_every`` steps (0: never) the policy's action chunks on up to
+    ``validation_windows`` held-out windows are compared with the expert's (``val_mse``, per dimension).
 
     Objective: ``loss`` ∈ {mse, tmee, cw_tmee, ew_tmee}, MSE + ``alpha``·MEE after ``warmup_fraction`` of the
     steps, with bandwidths ``sigma``/``sigma_w`` and error ``granularity`` (see :class:`mee_jax.Objective`).
@@ -33,6 +40,19 @@ class TrainConfig:
     Optimisation: AdamW (``learning_rate``, ``b1``, ``b2``, ``weight_decay``), ``batch_size`` windows per step
     (global, split over all local devices), ``epochs`` over the dataset (or ``steps`` if set),
     ``grad_clip`` on the global norm (0 disables it).
+
+    Recipe options (all off by default):
+    ``augment_shift`` pads the camera images by that many pixels and crops them back at a random offset per
+    window (:func:`mee_jax.training.augment.random_shift`).
+    ``color_jitter`` scales brightness, contrast and saturation by random factors in [1 - it, 1 + it], drawn
+    per window (:func:`mee_jax.training.augment.color_jitter`).
+    ``lr_schedule`` ∈ {constant, cosine} is the learning rate after the warm-up, cosine decaying to 0 at the
+    last step (:func:`mee_jax.training.step.learning_rate_schedule`).
+    ``warmup_steps`` ramps the learning rate linearly from 0 to ``learning_rate`` over that many steps.
+    ``binarize_gripper`` executes the sign of the predicted gripper command at evaluation (as LIBERO's do).
+    ``replan_steps`` executes that many actions of each predicted chunk open loop before predicting the next.
+    ``temporal_ensemble`` averages every chunk's prediction for the current step with ACT's weights
+    exp(-m·i), i = 0 for the oldest, m = this value (0 disables it; needs ``replan_steps`` = 1).
     """
 
     # data
@@ -45,9 +65,11 @@ class TrainConfig:
     image_noise: str | None = None
     action_noise: str | None = None
     data_seed: int = 0
+    validation_fraction: float = 0.1
     # policy
     policy: str = "bc_transformer"
     model_preset: str = "paper"
+    observation: str = "rgb"
     # objective
     loss: str = "tmee"
     alpha: float = 0.1
@@ -64,9 +86,19 @@ class TrainConfig:
     b2: float = 0.999
     weight_decay: float = 1e-4
     grad_clip: float = 0.0
+    # recipe options (augmentation, schedule, chunk execution)
+    augment_shift: int = 0
+    color_jitter: float = 0.0
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    binarize_gripper: bool = False
+    replan_steps: int = 1
+    temporal_ensemble: float = 0.0
     seed: int = 0
     # bookkeeping
     log_every: int = 50
+    validate_every: int = 500
+    validation_windows: int = 1024
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     # evaluation after training (0 trials: none)
@@ -97,6 +129,18 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "log_every", "checkpoint_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("augment_shift", "color_jitter", "warmup_steps", "temporal_ensemble"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.replan_steps < 1:
+            raise ValueError(f"replan_steps must be >= 1, got {self.replan_steps}")
+        if self.temporal_ensemble > 0 and self.replan_steps != 1:
+            raise ValueError(
+                f"temporal_ensemble {self.temporal_ensemble} needs replan_steps 1 (it ensembles a prediction "
+                f"made at every step), got replan_steps {self.replan_steps}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -119,21 +163,50 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     # The appendix's small-model protocol (BC-Transformer; α per suite: 1.0 spatial/goal/long, 0.1 object).
-    "paper-small": TrainConfig(),
-    # CPU, minutes: a small Spatial dataset, a tiny BC-Transformer, T-MEE from one third of training.
+    "paper-small": TrainConfig(binarize_gripper=True),
+    # CPU, minutes: the low-dimensional Spatial dataset (no cameras: object poses + proprioception), a tiny
+    # BC-Transformer, T-MEE from one third of training; gripper binarised, chunks replanned every 2 steps.
+    # Held-out error bottoms out near 10k steps at this size (longer runs overfit the yaw of the rim grasp).
     "demo": TrainConfig(
         suite="spatial",
-        demos_per_task=6,
+        demos_per_task=50,
         image_size=32,
+        observation="low_dim",
+        model_preset="tiny",
+        alpha=0.1,
+        batch_size=64,
+        epochs=1,
+        steps=10000,
+        learning_rate=1e-3,
+        weight_decay=1e-4,
+        grad_clip=1.0,
+        binarize_gripper=True,
+        replan_steps=2,
+        log_every=100,
+        validate_every=1000,
+        checkpoint_every=2000,
+        eval_trials=5,
+    ),
+    # CPU, about an hour: the same recipe from pixels (both 32-px cameras + proprioception, no object state),
+    # with random-shift augmentation.
+    "demo-rgb": TrainConfig(
+        suite="spatial",
+        demos_per_task=20,
+        image_size=32,
+        observation="rgb",
         model_preset="tiny",
         alpha=0.1,
         batch_size=32,
         epochs=1,
-        steps=3000,
+        steps=20000,
         learning_rate=1e-3,
         weight_decay=1e-4,
         grad_clip=1.0,
-        log_every=50,
+        augment_shift=2,
+        binarize_gripper=True,
+        replan_steps=2,
+        log_every=100,
+        validate_every=1000,
         checkpoint_every=1000,
         eval_trials=5,
     ),
@@ -149,10 +222,17 @@ def _field_type(field: dataclasses.Field) -> tuple[type, bool]:
     return hint, False
 
 
+_BOOLEANS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+
+
 def _parse_value(base: type, optional: bool, name: str):
     def parse(text: str):
         if optional and text.lower() in ("none", ""):
             return None
+        if base is bool:  # bool("False") is True: booleans are spelled out
+            if text.lower() not in _BOOLEANS:
+                raise argparse.ArgumentTypeError(f"--{name}: expected true/false (1/0, yes/no), got {text!r}")
+            return _BOOLEANS[text.lower()]
         try:
             return base(text)
         except ValueError:

@@ -14,18 +14,18 @@ import signal
 import time
 
 import jax
-import optax
 import tqdm
 from flax import jax_utils
 
 from mee_jax.data import cache
-from mee_jax.data.loader import load_training_data, split_for_devices
-from mee_jax.data.tokenizer import InstructionTokenizer
+from mee_jax.data.loader import load_training_data, split_for_devices, validation_batches
+from mee_jax.models import make_policy
 from mee_jax.evaluation.policy import policy_for
 from mee_jax.training import checkpoint
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.metrics import MetricsWriter
-from mee_jax.training.step import init_state, make_train_step, optimizer_for
+from mee_jax.training.validation import Validator
+from mee_jax.training.step import init_state, learning_rate_schedule, make_train_step, optimizer_for
 
 CONFIG_FILE = "config.json"
 
@@ -42,12 +42,17 @@ def dataset_dir_for(config: TrainConfig) -> pathlib.Path:
         return pathlib.Path(config.dataset_dir)
     from mee_jax.data.build import BuildConfig, build_dataset
 
+    from mee_jax.data.rlds import VERSION
+
     root = cache.cache_dir() / "datasets" / f"{config.demos_per_task}_demos"
-    build = BuildConfig(suite=config.suite, demos_per_task=config.demos_per_task, image_size=config.image_size)
-    existing = sorted((root / build.name).glob("*/tokenizer.json"))
-    if existing:
-        return existing[-1].parent
-    print(f"building the {build.name} dataset ({config.demos_per_task} expert demos per task) under {root}")
+    build = BuildConfig(suite=config.suite, demos_per_task=config.demos_per_task, image_size=config.image_size,
+                        cameras="rgb" in config.observation, validation_fraction=config.validation_fraction)
+    if build.validation_fraction != 0.1:
+        root = root.with_name(f"{root.name}_val{build.validation_fraction:g}")
+    if (root / build.name / VERSION / "tokenizer.json").exists():
+        return root / build.name / VERSION
+    print(f"building the {build.name} dataset ({config.demos_per_task} expert demos per task, "
+          f"{build.validation_demos} of them held out) under {root}")
     dataset_dir, counts = build_dataset(build, root)
     print(f"kept {counts.kept} successful episodes, dropped {counts.failed} failed ones")
     return dataset_dir
@@ -85,22 +90,26 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     config.save(config_path)
 
     dataset_dir = dataset_dir_for(config)
-    tokenizer = InstructionTokenizer.load(dataset_dir / "tokenizer.json")
-    policy = policy_for(config, tokenizer)
+    window = make_policy(config.policy, config.model_preset).config  # history and chunk come from the preset
     data = load_training_data(
         dataset_dir,
         batch_size=config.batch_size,
-        history=policy.history,
-        chunk=policy.chunk,
+        history=window.history,
+        chunk=window.chunk,
         seed=config.seed,
         regime=config.regime(),
     )
+    policy = policy_for(config, data.tokenizer, data.stats)
+    validator = None
+    if data.validation is not None and config.validate_every > 0:
+        validator = Validator(policy, validation_batches(data.validation, policy.history, policy.chunk,
+                                                         min(config.batch_size, 256), config.validation_windows))
     total_steps = config.steps or config.epochs * data.loader.batches_per_epoch
     devices = jax.local_devices()
     if config.batch_size % len(devices):
         raise ValueError(f"batch_size {config.batch_size} does not split over {len(devices)} devices")
 
-    optimizer = optimizer_for(config)
+    optimizer = optimizer_for(config, total_steps)
     base_key = jax.random.key(config.seed)
     first_batch = next(data.loader.from_batch(0))
     state = init_state(policy, optimizer, base_key, {k: v[:1] for k, v in first_batch.items()})
@@ -124,8 +133,10 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         optimizer,
         config.objective(),
         total_steps,
-        optax.constant_schedule(config.learning_rate),
+        learning_rate_schedule(config, total_steps),
         entropy_every=config.log_every,
+        augment_shift=config.augment_shift,
+        color_jitter=config.color_jitter,
         devices=devices,
     )
     replicated = jax_utils.replicate(state, devices)
@@ -133,7 +144,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     stream = data.loader.from_batch(start_step)
     previous_handlers = {sig: signal.signal(sig, _raise_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     progress = tqdm.tqdm(total=total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
-    step, logged = start_step, {}
+    step, logged, held_out_shown = start_step, {}, "-"
     window_start, window_steps = time.perf_counter(), 0
     try:
         while step < total_steps:
@@ -143,14 +154,22 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             step += 1
             window_steps += 1
             progress.update(1)
+            held_out = {}
+            if validator is not None and (step % config.validate_every == 0 or step == total_steps):
+                held_out = validator(_first_replica(replicated).params)
+                held_out_shown = f"{held_out['val_mse']:.4f}"
             if step % config.log_every == 0 or step == total_steps:
                 logged = {key: float(value[0]) for key, value in jax.device_get(metrics).items()}
                 elapsed = time.perf_counter() - window_start
                 logged["examples_per_s"] = window_steps * config.batch_size / elapsed
+                logged |= held_out
                 writer.write(step - 1, logged)
                 progress.set_postfix(loss=f"{logged['loss']:.4f}", mse=f"{logged['mse']:.4f}",
-                                     ex_s=f"{logged['examples_per_s']:.0f}")
+                                     val_mse=held_out_shown, ex_s=f"{logged['examples_per_s']:.0f}")
                 window_start, window_steps = time.perf_counter(), 0
+            elif held_out:
+                writer.write(step - 1, held_out)
+                logged |= held_out
             if step % config.checkpoint_every == 0 or step == total_steps:
                 checkpoint.save(checkpoints, step, _first_replica(replicated), meta)
     except _StopRequested as stop:

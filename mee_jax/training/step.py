@@ -19,8 +19,11 @@ import optax
 from mee_jax import diagnostics
 from mee_jax.losses import Objective, error_samples
 from mee_jax.models import Policy
+from mee_jax.training.augment import augment_observation
 
 AXIS = "batch"
+# Folded into a device's key for the augmentation draws, apart from the policy's own noise draws.
+AUGMENT_STREAM = 0x617567
 
 Batch = dict[str, jax.Array]
 Metrics = dict[str, jax.Array]
@@ -43,10 +46,38 @@ def make_optimizer(
     return optax.chain(optax.clip_by_global_norm(grad_clip), adamw) if grad_clip > 0 else adamw
 
 
-def optimizer_for(config) -> optax.GradientTransformation:
-    """The optimizer of a :class:`~mee_jax.training.config.TrainConfig` (constant learning rate)."""
+def learning_rate_schedule(config, total_steps: int) -> optax.Schedule:
+    """The learning rate at each step of a ``total_steps``-step run of a
+    :class:`~mee_jax.training.config.TrainConfig`: what the optimizer applies and the train step logs.
+
+    ``constant``: ``learning_rate``, after a linear warm-up from 0 over ``warmup_steps`` (if > 0). ``cosine``:
+    optax's ``warmup_cosine_decay_schedule``, 0 -> ``learning_rate`` over ``warmup_steps``, then a cosine
+    decay that reaches 0 at ``total_steps``.
+    """
+    peak, warmup = config.learning_rate, config.warmup_steps
+    if config.lr_schedule == "cosine":
+        if warmup >= total_steps:
+            raise ValueError(f"lr_schedule cosine: warmup_steps {warmup} must be < total steps {total_steps}")
+        return optax.warmup_cosine_decay_schedule(0.0, peak, warmup, decay_steps=total_steps, end_value=0.0)
+    if warmup > 0:
+        return optax.linear_schedule(0.0, peak, warmup)  # then constant at the peak
+    return optax.constant_schedule(peak)
+
+
+def optimizer_for(config, total_steps: int | None = None) -> optax.GradientTransformation:
+    """The optimizer of a :class:`~mee_jax.training.config.TrainConfig` at :func:`learning_rate_schedule`.
+
+    A constant rate without warm-up is passed as a number, so the optimizer state (and the checkpoints) of
+    such runs stay those of runs from before schedules existed; a schedule adds a step count to the state.
+    The state's structure never depends on ``total_steps``, so restoring a checkpoint (which needs only the
+    structure) may leave it out: the schedule then gets a stand-in horizon.
+    """
+    if config.lr_schedule == "constant" and config.warmup_steps == 0:
+        rate = config.learning_rate
+    else:
+        rate = learning_rate_schedule(config, config.warmup_steps + 1 if total_steps is None else total_steps)
     return make_optimizer(
-        config.learning_rate, b1=config.b1, b2=config.b2, weight_decay=config.weight_decay, grad_clip=config.grad_clip
+        rate, b1=config.b1, b2=config.b2, weight_decay=config.weight_decay, grad_clip=config.grad_clip
     )
 
 
@@ -63,17 +94,25 @@ def train_step_fn(
     learning_rate: optax.Schedule,
     entropy_every: int,
     axis_name: str = AXIS,
+    *,
+    augment_shift: int = 0,
+    color_jitter: float = 0.0,
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The per-device step (to be ``pmap``ped with ``axis_name``; see :func:`make_train_step`).
 
     ``rng`` is the step's key, identical on every device; each device folds in its index for its own noise
-    draws (generative heads). The error entropy (``diagnostics.renyi_entropy`` of the global errors, the
-    paper's entropy curve) costs one more pairwise pass, so it is computed only at the steps the loop logs
-    (every ``entropy_every``-th completed step, and the last) and NaN in between.
+    draws (generative heads) and, when ``augment_shift`` or ``color_jitter`` is set, for the image
+    augmentation of its windows (:func:`mee_jax.training.augment.augment_observation`). The error
+    entropy (``diagnostics.renyi_entropy`` of the global errors, the paper's entropy curve) costs one more
+    pairwise pass, so it is computed only at the steps the loop logs (every ``entropy_every``-th completed
+    step, and the last) and NaN in between.
     """
 
     def step(state: TrainState, batch: Batch, rng: jax.Array) -> tuple[TrainState, Metrics]:
         device_rng = jax.random.fold_in(rng, jax.lax.axis_index(axis_name))
+        if augment_shift or color_jitter:
+            augment_rng = jax.random.fold_in(device_rng, AUGMENT_STREAM)
+            batch = augment_observation(batch, augment_rng, augment_shift, color_jitter)
 
         def loss_fn(params):
             errors, mask = policy.errors(params, batch, device_rng)

@@ -1,0 +1,120 @@
+"""Behaviour cloning learns, and low-dimensional runs never render: training on a synthetic low-dim dataset whose
+actions are a fixed function of the object state drives the held-out error far below a constant predictor's,
+and the low-dim paths (dataset build, evaluation) build their environments without cameras."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from mee_jax.batch import ACTION_DIM
+from mee_jax.data import build
+from mee_jax.data.loader import save_dataset_statistics
+from mee_jax.data.rlds import write_dataset
+from mee_jax.data.stats import NormalizationStats, normalize_actions
+from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
+from mee_jax.evaluation import report
+from mee_jax.training.config import PRESETS
+from mee_jax.training.loop import train
+from mee_jax.training.metrics import read_metrics
+
+# Only the first two object-state entries matter (80 demos pin a 2-D function down; 12-D would need far more).
+MIXING = np.zeros((SYNTHETIC_OBJECT_STATE_DIM, ACTION_DIM - 1))
+MIXING[:2] = np.random.default_rng(7).normal(size=(2, ACTION_DIM - 1)) / 2
+
+
+def _learnable_episode(seed: int, split: str):
+    """A camera-less episode whose objects stay where they were placed and whose every action is
+    tanh(object_state @ MIXING), gripper = sign of its first entry: a fixed function of what a low-dim policy
+    observes (held constant, so that the future actions of a chunk are as predictable as the first)."""
+    episode = synthetic_episode(seed, num_steps=10, image_size=0, task_id=seed % 2, split=split)
+    episode = dataclasses.replace(episode, object_state=np.repeat(episode.object_state[:1], 10, axis=0))
+    motion = np.tanh(episode.object_state @ MIXING)
+    gripper = np.where(episode.object_state[:, :1] >= 0, 1.0, -1.0)
+    return dataclasses.replace(episode, action=np.concatenate([motion, gripper], axis=1).astype(np.float32))
+
+
+@pytest.fixture(scope="module")
+def learnable_dataset(tmp_path_factory):
+    episodes = [_learnable_episode(seed, "train") for seed in range(80)]
+    episodes += [_learnable_episode(seed, "validation") for seed in range(100, 108)]
+    directory = write_dataset(episodes, root=tmp_path_factory.mktemp("datasets"), name="learnable_lowdim",
+                              image_size=0, object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
+    save_dataset_statistics(directory, [e for e in episodes if e.split == "train"])
+    return directory, episodes
+
+
+def test_low_dim_training_beats_a_constant_predictor_on_held_out_demos(learnable_dataset, tmp_path):
+    directory, episodes = learnable_dataset
+    config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(directory), observation="low_dim",
+                                 model_preset="tiny", loss="mse", batch_size=32, steps=600, log_every=100,
+                                 validate_every=600, checkpoint_every=600, eval_trials=0)
+    run_dir = train(config, tmp_path / "run")
+    held_out = [row for row in read_metrics(run_dir / "metrics.jsonl") if "val_mse" in row][-1]["val_mse"]
+
+    # The constant predictor: the mean normalised training action, scored on the held-out actions (NumPy).
+    stats = NormalizationStats.load(directory / "normalization.json")
+    train_actions = normalize_actions(np.concatenate([e.action for e in episodes if e.split == "train"]), stats)
+    test_actions = normalize_actions(np.concatenate([e.action for e in episodes if e.split == "validation"]), stats)
+    constant = float(np.mean((test_actions - train_actions.mean(axis=0)) ** 2))
+    assert held_out < 0.3 * constant, (held_out, constant)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final"]["val_mse"] == pytest.approx(held_out)
+
+
+def test_low_dim_dataset_build_makes_its_env_without_cameras(monkeypatch, tmp_path):
+    import envs
+
+    made = []
+
+    def refuse_to_build(*args, **kwargs):  # record the request, then stop before any simulation
+        made.append(kwargs)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(envs, "make", refuse_to_build)
+    with pytest.raises(RuntimeError, match="stop"):
+        build.build_dataset(build.BuildConfig(suite="spatial", demos_per_task=2, cameras=False), tmp_path)
+    assert made == [{"image_size": 64, "render": False}]
+    assert build.BuildConfig(suite="spatial", demos_per_task=2, cameras=False).name == "spatial_lowdim"
+
+
+def test_low_dim_evaluation_makes_its_env_without_cameras_but_videos_render(monkeypatch, learnable_dataset, tmp_path):
+    directory, _ = learnable_dataset
+    config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(directory), observation="low_dim",
+                                 model_preset="tiny", loss="mse", batch_size=8, steps=1, log_every=1,
+                                 validate_every=0, checkpoint_every=1, eval_trials=0)
+    run = train(config, tmp_path / "run")
+    import envs
+
+    made = []
+    monkeypatch.setattr(envs, "make", lambda suite, **kwargs: made.append(kwargs) or (_ for _ in ()).throw(
+        RuntimeError("stop")))
+    for call in (lambda: report.evaluate_run(run, suites=["spatial"], trials=1),
+                 lambda: report.record_run_videos(run, suites=["spatial"], videos=1)):
+        with pytest.raises(RuntimeError, match="stop"):
+            call()
+    assert [kwargs["render"] for kwargs in made] == [False, True]
+    with pytest.raises(ValueError, match="no cameras to corrupt"):
+        report.evaluate_run(run, suites=["spatial"], trials=1, image_noise="gaussian")
+
+
+def test_env_without_rendering_has_no_image_keys_and_never_calls_the_renderer(monkeypatch):
+    import jax
+
+    import envs
+    from envs import camera
+
+    monkeypatch.setattr(camera, "render", lambda *args, **kwargs: (_ for _ in ()).throw(AssertionError("rendered")))
+    env = envs.make("spatial", image_size=16, render=False)
+    state = env.reset(jax.random.PRNGKey(0), 3)
+    assert set(state.obs) == {"state", "object_state"}
+    assert state.obs["object_state"].shape == (env.object_state_dim,) == (2 * 7 + 5 * 3,)
+    layout = dict(env.object_state_layout)
+    assert list(layout)[:2] == ["bowl_target/position", "bowl_target/quaternion"]
+    # The object state is the MuJoCo state: the target bowl's position and (w >= 0) orientation, the plate's place.
+    data = state.data
+    np.testing.assert_allclose(state.obs["object_state"][:3], data.xpos[env.object_bodies[0]], atol=1e-6)
+    quaternion = np.asarray(data.xquat[env.object_bodies[0]])
+    np.testing.assert_allclose(state.obs["object_state"][3:7], quaternion * np.sign(quaternion[0]), atol=1e-6)
+    np.testing.assert_allclose(state.obs["object_state"][14:17], data.mocap_pos[env.fixture_mocap[0]], atol=1e-6)
