@@ -118,3 +118,26 @@ def test_env_without_rendering_has_no_image_keys_and_never_calls_the_renderer(mo
     quaternion = np.asarray(data.xquat[env.object_bodies[0]])
     np.testing.assert_allclose(state.obs["object_state"][3:7], quaternion * np.sign(quaternion[0]), atol=1e-6)
     np.testing.assert_allclose(state.obs["object_state"][14:17], data.mocap_pos[env.fixture_mocap[0]], atol=1e-6)
+
+
+def test_held_out_errors_per_dimension_and_phase_by_hand():
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    from mee_jax.training.validation import held_out_errors
+
+    # Two windows, K = 2, D = 7; the policy predicts zeros. Window 0 is holding (gripper +1), window 1 free (-1),
+    # and window 1's second chunk step is past the episode end (masked).
+    actions = np.zeros((2, 1, 2, 7), np.float32)
+    actions[0, 0, :, :] = [1, 0, 0, 0, 0, 0, 1]
+    actions[1, 0, :, :] = [0, 2, 0, 0, 0, 0, -1]
+    mask = np.array([[[True, True]], [[True, False]]])
+    policy = SimpleNamespace(act=lambda params, batch, rng: jnp.zeros((2, 2, 7)))
+    result = held_out_errors(policy, None, [{"actions": actions, "action_mask": mask}])
+    # Kept chunk steps: 3. Per dim: x (1 + 1 + 0) / 3, y (0 + 0 + 4) / 3, gripper (1 + 1 + 1) / 3.
+    assert result["val_mse_x"] == pytest.approx(2 / 3) and result["val_mse_y"] == pytest.approx(4 / 3)
+    assert result["val_mse_gripper"] == pytest.approx(1.0) and result["val_mse_z"] == 0.0
+    assert result["val_mse"] == pytest.approx((2 / 3 + 4 / 3 + 1) / 7)
+    assert result["val_mse_holding"] == pytest.approx((2 + 2) / (2 * 7))  # window 0: x 1 + gripper 1, twice
+    assert result["val_mse_free"] == pytest.approx((4 + 1) / 7)  # window 1's one kept step: y 4 + gripper 1

@@ -166,10 +166,11 @@ PRESETS: dict[str, TrainConfig] = {
     "paper-small": TrainConfig(binarize_gripper=True),
     # CPU, minutes: the low-dimensional Spatial dataset (no cameras: object poses + proprioception), a tiny
     # BC-Transformer, T-MEE from one third of training; gripper binarised, chunks replanned every 2 steps.
-    # Held-out error bottoms out near 10k steps at this size (longer runs overfit the yaw of the rim grasp).
+    # 100 demos per task (90 trained on): with 50, the held-out yaw error over-fits after ~5k steps; replanning
+    # every 2 steps beats closed-loop execution (28% -> 55% on seed-1 states) and 4 (48%).
     "demo": TrainConfig(
         suite="spatial",
-        demos_per_task=50,
+        demos_per_task=100,
         image_size=32,
         observation="low_dim",
         model_preset="tiny",

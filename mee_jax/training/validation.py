@@ -1,5 +1,7 @@
 """Held-out error during training: the policy's action chunks on held-out demonstration windows against the
-expert's, per action dimension (in the normalised action space the loss sees).
+expert's, per action dimension and per phase (in the normalised action space the loss sees). ``val_mse_free`` is
+the error of windows where the expert's gripper is open (reach, release, retreat), ``val_mse_holding`` where it
+is closed (grasp, lift, carry, lower).
 
 This is the open-loop check of behaviour cloning: a training loss that falls while the held-out error does not is
 memorisation; a held-out error that falls while success does not points at closed-loop effects (compounding
@@ -28,7 +30,13 @@ def _squared_errors(policy: Policy):
         chunk = policy.act(params, batch, rng)  # (B, K, D) at the last history step
         target, mask = batch["actions"][:, -1], batch["action_mask"][:, -1]  # (B, K, D), (B, K)
         squared = jnp.where(mask[..., None], (chunk - target) ** 2, 0.0)
-        return squared.sum(axis=(0, 1)), mask.sum()
+        # The phase of each window: the expert's gripper command at its first chunk step (> 0: holding, i.e.
+        # grasping, carrying, lowering; otherwise reaching, releasing, retreating).
+        holding = (target[:, :1, -1] > 0) & mask  # (B, K)
+        per_phase = jnp.stack([jnp.where(~holding[..., None], squared, 0.0).sum(),
+                               jnp.where(holding[..., None], squared, 0.0).sum()])
+        counts = jnp.stack([(mask & ~holding).sum(), holding.sum()])
+        return squared.sum(axis=(0, 1)), mask.sum(), per_phase, counts
 
     return sums
 
@@ -37,13 +45,18 @@ def held_out_errors(policy: Policy, params, batches: Sequence[dict], sums=None) 
     """{"val_mse": mean over kept chunk steps and dimensions, "val_mse_<dim>": per dimension} on ``batches``
     (from ``mee_jax.data.loader.validation_batches``). ``sums``: a cached ``_squared_errors(policy)``."""
     sums = sums or _squared_errors(policy)
-    total, count = 0.0, 0
+    total, count, phase_total, phase_count = 0.0, 0, 0.0, 0
     for index, batch in enumerate(batches):
-        squared, kept = sums(params, batch, jax.random.fold_in(jax.random.key(VALIDATION_SEED), index))
+        squared, kept, per_phase, counts = sums(params, batch,
+                                                jax.random.fold_in(jax.random.key(VALIDATION_SEED), index))
         total, count = total + np.asarray(squared, np.float64), count + int(kept)
+        phase_total, phase_count = phase_total + np.asarray(per_phase, np.float64), phase_count + np.asarray(counts)
     per_dim = total / max(count, 1)
-    names = ACTION_NAMES if len(per_dim) == len(ACTION_NAMES) else [str(d) for d in range(len(per_dim))]
-    return {"val_mse": float(per_dim.mean()), **{f"val_mse_{name}": float(v) for name, v in zip(names, per_dim)}}
+    dims = len(per_dim)
+    per_phase = phase_total / np.maximum(phase_count * dims, 1)
+    names = ACTION_NAMES if dims == len(ACTION_NAMES) else [str(d) for d in range(dims)]
+    return {"val_mse": float(per_dim.mean()), **{f"val_mse_{name}": float(v) for name, v in zip(names, per_dim)},
+            "val_mse_free": float(per_phase[0]), "val_mse_holding": float(per_phase[1])}
 
 
 class Validator:
