@@ -369,6 +369,11 @@ class Objective:
         skipped = jnp.zeros_like(errors, squared.dtype, shape=())
         if self.loss == "mse" or self.alpha == 0:
             mee_term = skipped
+        elif axis_name is not None:
+            # With an axis name the MEE term holds an all-gather; XLA's CPU backend crashed (segfault / abort)
+            # compiling a pmapped train step with that collective inside a lax.cond, so the data-parallel term is
+            # computed at every step and selected.
+            mee_term = jnp.where(weight > 0, self.mee(errors, where, axis_name), skipped)
         else:
             mee_term = jax.lax.cond(weight > 0, lambda: self.mee(errors, where, axis_name), lambda: skipped)
         total = squared + weight * mee_term
