@@ -255,10 +255,35 @@ def dataset_statistics(episodes: Sequence[Episode]) -> tuple[NormalizationStats,
 
 
 def save_dataset_statistics(dataset_dir: str | pathlib.Path, episodes: Sequence[Episode]) -> None:
-    """Writes ``normalization.json`` and ``tokenizer.json`` next to the dataset."""
+    """Writes ``normalization.json`` and then ``tokenizer.json`` next to the dataset, each atomically (a reader
+    that finds ``tokenizer.json`` finds both, complete)."""
     stats, tokenizer = dataset_statistics(episodes)
     stats.save(pathlib.Path(dataset_dir) / STATS_FILENAME)
     tokenizer.save(pathlib.Path(dataset_dir) / TOKENIZER_FILENAME)
+
+
+def saved_statistics(
+    dataset_dir: str | pathlib.Path, training: Sequence[Episode]
+) -> tuple[NormalizationStats, InstructionTokenizer]:
+    """The ``normalization.json`` and ``tokenizer.json`` saved next to the dataset, each computed from the
+    ``training`` episodes instead when it is missing (an external RLDS dataset has neither). Saved statistics are
+    validated (finite, divisors > 0) and must fit the episodes' state, action and object-state sizes; errors name
+    the file and the key."""
+    dataset_dir = pathlib.Path(dataset_dir)
+    stats_path, tokenizer_path = dataset_dir / STATS_FILENAME, dataset_dir / TOKENIZER_FILENAME
+    computed = None if stats_path.exists() and tokenizer_path.exists() else dataset_statistics(training)
+    if stats_path.exists():
+        stats = NormalizationStats.load(stats_path)
+        first = training[0]
+        stats.check_sizes(
+            state_dim=first.state.shape[1], action_dim=first.action.shape[1],
+            object_state_dim=None if first.object_state is None else first.object_state.shape[1],
+            source=str(stats_path), dataset=f"dataset {str(dataset_dir)!r}",
+        )
+    else:
+        stats = computed[0]
+    tokenizer = InstructionTokenizer.load(tokenizer_path) if tokenizer_path.exists() else computed[1]
+    return stats, tokenizer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,8 +311,8 @@ def load_training_data(
     """Reads the dataset, applies ``regime`` (default: the standard one) to its training split; returns the
     loader, the statistics and the held-out (``split == "validation"``) episodes as a store.
 
-    The statistics and tokenizer saved next to the dataset are used when present (our datasets); otherwise
-    (an external RLDS dataset) they are computed from all its training episodes.
+    The statistics and tokenizer saved next to the dataset are used when present (our datasets); a missing one
+    (an external RLDS dataset) is computed from all its training episodes (``saved_statistics``).
     """
     dataset_dir = pathlib.Path(dataset_dir)
     episodes = read_episodes(dataset_dir)
@@ -295,11 +320,7 @@ def load_training_data(
     held_out = [episode for episode in episodes if episode.split == "validation"]
     if not training:
         raise DatasetError(f"dataset {str(dataset_dir)!r}: every episode is in the validation split")
-    if (dataset_dir / STATS_FILENAME).exists() and (dataset_dir / TOKENIZER_FILENAME).exists():
-        stats = NormalizationStats.load(dataset_dir / STATS_FILENAME)
-        tokenizer = InstructionTokenizer.load(dataset_dir / TOKENIZER_FILENAME)
-    else:
-        stats, tokenizer = dataset_statistics(training)
+    stats, tokenizer = saved_statistics(dataset_dir, training)
     selected, record = apply_regime(training, regime or DataRegime(), dataset=str(dataset_dir))
     store = build_store(selected, stats, tokenizer, dataset=str(dataset_dir))
     validation = build_store(held_out, stats, tokenizer, dataset=str(dataset_dir)) if held_out else None

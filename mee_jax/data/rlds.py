@@ -15,7 +15,9 @@ beside them (see ``stats.py``, ``tokenizer.py``).
 from __future__ import annotations
 
 import dataclasses
+import math
 import pathlib
+import zlib
 from collections.abc import Iterable, Iterator
 from typing import Any
 
@@ -31,6 +33,10 @@ F = tfds.features
 
 class DatasetError(ValueError):
     """Bad data: the message names the dataset, the episode and the key."""
+
+
+class DatasetFileError(DatasetError, OSError):
+    """A dataset file that cannot be read (truncated or corrupt): a one-line message naming the file."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,7 +279,7 @@ def write_dataset(
     dataset_dir = root / name / VERSION
     if dataset_dir.exists():
         raise FileExistsError(
-            f"dataset {name!r} already exists at {dataset_dir}; remove it or choose another --out"
+            f"dataset {name!r} already exists at {dataset_dir}; remove that directory to write it again"
         )
     writer = _EpisodeWriter(name=name, image_size=image_size, object_state_dim=object_state_dim, episodes=episodes,
                             data_dir=root)
@@ -334,10 +340,185 @@ def _episode_from_example(example: dict, *, where: str) -> Episode:
     )
 
 
-def _examples(builder: tfds.core.DatasetBuilder, split: str) -> Iterator[dict]:
+# The per-step keys whose shape the batch contract (``mee_jax/batch.py``) fixes, whatever the dataset.
+CONTRACT_STEP_SHAPES = {"observation/state": (STATE_DIM,), "action": (ACTION_DIM,)}
+CAMERA_STEP_KEYS = ("observation/image", "observation/wrist_image")
+
+
+def step_tensor_features(features: F.FeaturesDict) -> dict[str, F.Tensor]:
+    """The plain ``Tensor`` features of one step as ``features.json`` declares them, by flat key
+    (``"observation/image"``); texts, images and other connectors are left out."""
+    flat: dict[str, F.Tensor] = {}
+
+    def walk(feature: Any, prefix: str) -> None:
+        if isinstance(feature, F.FeaturesDict):
+            for key, sub in feature.items():
+                walk(sub, f"{prefix}{key}/")
+        elif type(feature) is F.Tensor:
+            flat[prefix[:-1]] = feature
+
+    steps = features["steps"] if "steps" in features.keys() else None
+    if isinstance(steps, F.Dataset):
+        walk(steps.feature, "")
+    return flat
+
+
+def check_declared_shapes(features: F.FeaturesDict, *, dataset: str) -> None:
+    """Raises ``DatasetError`` naming ``dataset``, the feature and both shapes unless the step shapes declared
+    in ``features.json`` fit the batch contract (state and action sizes; cameras ``(H, W, 3)``, both alike).
+
+    Checked before decoding, so that an edited ``features.json`` is named instead of failing deep in TFDS.
+    """
+    tensors = step_tensor_features(features)
+    for key, expected in CONTRACT_STEP_SHAPES.items():
+        if key in tensors and tuple(tensors[key].shape) != expected:
+            raise DatasetError(
+                f"dataset {dataset!r}: features.json declares 'steps/{key}' with shape {tuple(tensors[key].shape)}, "
+                f"but the batch contract (mee_jax/batch.py) has {expected}"
+            )
+    cameras = {key: tuple(tensors[key].shape) for key in CAMERA_STEP_KEYS if key in tensors}
+    for key, shape in cameras.items():
+        if len(shape) != 3 or shape[-1] != 3:
+            raise DatasetError(
+                f"dataset {dataset!r}: features.json declares 'steps/{key}' with shape {shape}, "
+                "but the batch contract (mee_jax/batch.py) has (H, W, 3)"
+            )
+    if len(set(cameras.values())) > 1:
+        raise DatasetError(
+            f"dataset {dataset!r}: features.json declares 'steps/observation/image' with shape "
+            f"{cameras['observation/image']} but 'steps/observation/wrist_image' with {cameras['observation/wrist_image']}"
+        )
+
+
+def _proto_values(feature: Any) -> Any:
+    """The value list of one ``tf.train.Feature``."""
+    kind = feature.WhichOneof("kind")
+    return getattr(feature, kind).value if kind else []
+
+
+def check_stored_sizes(record: bytes, features: F.FeaturesDict, *, where: str) -> None:
+    """Raises ``DatasetError`` naming ``where`` (the dataset and episode), the feature, the declared shape and
+    the stored one unless the serialised episode ``record`` holds, for each fixed-shape step tensor, exactly as
+    many values per step as ``features.json`` declares; camera shapes must also be the square of the episode's
+    ``episode_metadata/image_size`` where it has one.
+
+    Without this, a declared shape with the right number of values (16x64 for 32x32 images) decodes into
+    scrambled data, and a wrong one fails inside TFDS with a bare reshape message.
+    """
+    from tensorflow_datasets.proto import tf_example_pb2
+
+    stored = tf_example_pb2.Example.FromString(record).features.feature
+    if "steps/language_instruction" not in stored:
+        return  # not an RLDS episode we can count steps in; the reader names the missing key
+    num_steps = len(_proto_values(stored["steps/language_instruction"]))
+    image_size = None
+    if "episode_metadata/image_size" in stored:
+        image_size = int(_proto_values(stored["episode_metadata/image_size"])[0]) or None
+    for key, tensor in step_tensor_features(features).items():
+        shape = tuple(tensor.shape)
+        if f"steps/{key}" not in stored or any(d is None for d in shape):
+            continue
+        size = math.prod(shape)
+        values = _proto_values(stored[f"steps/{key}"])
+        if tensor._encoding == F.Encoding.NONE:  # all steps' values in one flat list
+            stored_size = len(values) // num_steps if num_steps and len(values) % num_steps == 0 else None
+            found = f"{len(values)} values for its {num_steps} steps" + (
+                f" ({stored_size} per step)" if stored_size is not None else "")
+        elif len(values) != num_steps:  # one (compressed) blob per step
+            stored_size, found = None, f"{len(values)} blobs for its {num_steps} steps"
+        else:  # the first step's blob stands for all (the decoder checks the others)
+            blob = zlib.decompress(values[0]) if tensor._encoding == F.Encoding.ZLIB else values[0]
+            stored_size = len(blob) // np.dtype(tensor.np_dtype).itemsize
+            found = f"{stored_size} values per step"
+        if stored_size != size:
+            raise DatasetError(
+                f"{where}: features.json declares 'steps/{key}' with shape {shape} ({size} values per step), "
+                f"but the episode stores {found}"
+            )
+        if key in CAMERA_STEP_KEYS and image_size is not None and shape != (image_size, image_size, 3):
+            raise DatasetError(
+                f"{where}: features.json declares 'steps/{key}' with shape {shape}, but the episode's "
+                f"episode_metadata/image_size is {image_size}: {(image_size, image_size, 3)}"
+            )
+
+
+def step_feature(features: F.FeaturesDict, key: str) -> Any:
+    """The feature of step key ``key`` (``"observation/image"``) as ``features.json`` declares it, of any
+    type (a ``Tensor``, an ``Image``...), or None when the dataset has no such key."""
+    feature = features
+    for part in ("steps", *key.split("/")):
+        if isinstance(feature, F.Dataset):
+            feature = feature.feature
+        if not isinstance(feature, F.FeaturesDict) or part not in feature.keys():
+            return None
+        feature = feature[part]
+    return feature
+
+
+def first_episode_metadata(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
+    """The scalar ``episode_metadata`` fields of the dataset's first episode (texts as ``str``, numbers as
+    ``int``/``float``), read from its serialised record without decoding a step, so it costs one record even
+    for a large dataset. ``{}`` when the dataset is not stored as ``array_record`` or has no episodes."""
+    from tensorflow_datasets.proto import tf_example_pb2
+
+    builder = tfds.builder_from_directory(str(dataset_dir))
     file_format = builder.info.file_format
+    if file_format is None or file_format.value != "array_record" or "train" not in builder.info.splits:
+        return {}
+    paths = builder.info.splits["train"].filepaths
+    records = _read_records(pathlib.Path(str(paths[0])), first_only=True) if paths else []
+    declared = builder.info.features["episode_metadata"] if "episode_metadata" in builder.info.features.keys() else {}
+    if not records or not isinstance(declared, F.FeaturesDict):
+        return {}
+    stored = tf_example_pb2.Example.FromString(records[0]).features.feature
+    metadata = {}
+    for key, feature in declared.items():
+        scalar = isinstance(feature, F.Text) or (type(feature) is F.Tensor and tuple(feature.shape) == ())
+        values = _proto_values(stored[f"episode_metadata/{key}"]) if f"episode_metadata/{key}" in stored else []
+        if scalar and len(values) == 1:
+            metadata[key] = values[0].decode("utf-8", "replace") if isinstance(values[0], bytes) else values[0]
+    return metadata
+
+
+def _read_records(path: pathlib.Path, first_only: bool = False) -> list[bytes]:
+    """Every record of one ``array_record`` shard (or only its first); a missing, truncated or corrupt file is a
+    ``DatasetFileError`` whose one-line message names it."""
+    from array_record.python import array_record_module
+
+    if not path.exists():
+        raise DatasetFileError(f"{path}: missing array_record file of the dataset (deleted? rebuild the dataset)")
+    try:
+        reader = array_record_module.ArrayRecordReader(str(path))
+        try:
+            if first_only:
+                return list(reader.read([0])) if reader.num_records() else []
+            return list(reader.read_all())
+        finally:
+            reader.close()
+    except RuntimeError as error:  # riegeli's message: "Failed to read RiegeliPostscript", "hash mismatch", ...
+        reason = " ".join(str(error).split())
+        raise DatasetFileError(
+            f"{path}: unreadable array_record file, truncated or corrupt (rebuild the dataset): {reason}"
+        ) from None
+
+
+def _examples(builder: tfds.core.DatasetBuilder, split: str) -> Iterator[dict]:
+    """The decoded examples of ``split``; for ``array_record`` datasets each is checked against the declared
+    feature shapes (``check_stored_sizes``) before TFDS decodes it."""
+    file_format = builder.info.file_format
+    name = builder.info.full_name
     if file_format is not None and file_format.value == "array_record":
-        yield from builder.as_data_source(split=split)
+        features = builder.info.features
+        index = 0
+        for path in builder.info.splits[split].filepaths:
+            for record in _read_records(pathlib.Path(str(path))):
+                where = f"dataset {name!r}, episode {index}"
+                check_stored_sizes(record, features, where=where)
+                try:
+                    yield features.deserialize_example_np(record)
+                except ValueError as error:  # a shape mismatch check_stored_sizes could not see
+                    raise DatasetError(f"{where}: cannot decode the episode: {' '.join(str(error).split())}") from None
+                index += 1
         return
     try:
         import tensorflow  # noqa: F401  (only for its presence: as_dataset needs it)
@@ -360,6 +541,7 @@ def read_episodes(dataset_dir: str | pathlib.Path, split: str = "train") -> list
         raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
     builder = tfds.builder_from_directory(str(dataset_dir))
     name = builder.info.full_name
+    check_declared_shapes(builder.info.features, dataset=name)
     episodes = []
     for index, example in enumerate(_examples(builder, split)):
         where = f"dataset {name!r}, episode {index}"

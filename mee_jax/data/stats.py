@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 from collections.abc import Sequence
 
@@ -48,27 +49,105 @@ class NormalizationStats:
                 if getattr(self, field.name) is not None}
 
     @classmethod
-    def from_dict(cls, data: dict) -> NormalizationStats:
+    def from_dict(cls, data: dict, *, source: str = "normalisation statistics") -> NormalizationStats:
+        """The statistics of ``data`` (as ``to_dict`` writes them), validated (``validate``); errors name
+        ``source`` (the file) and the key."""
         optional = ("object_state_mean", "object_state_std")
+        if not isinstance(data, dict):
+            raise ValueError(f"{source}: expected a JSON object of statistics, got {type(data).__name__}")
         missing = [f.name for f in dataclasses.fields(cls) if f.name not in data and f.name not in optional]
         if missing:
-            raise ValueError(f"normalisation statistics lack the keys {missing}")
-        return cls(
-            **{
-                field.name: np.asarray(
-                    data[field.name], bool if field.name == "action_passthrough" else np.float32
-                )
-                for field in dataclasses.fields(cls)
-                if field.name in data
-            }
-        )
+            raise ValueError(f"{source}: normalisation statistics lack the keys {missing}")
+        arrays = {}
+        for field in dataclasses.fields(cls):
+            if field.name not in data:
+                continue
+            try:
+                value = np.asarray(data[field.name], np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"{source}: key {field.name!r} is not a vector of numbers") from None
+            if value.ndim != 1:
+                raise ValueError(f"{source}: key {field.name!r} must be a vector, got shape {value.shape}")
+            if field.name == "action_passthrough":
+                if not np.all((value == 0) | (value == 1)):
+                    raise ValueError(f"{source}: key 'action_passthrough' must hold booleans, got {value.tolist()}")
+                arrays[field.name] = value.astype(bool)
+            else:
+                arrays[field.name] = value.astype(np.float32)
+        stats = cls(**arrays)
+        stats.validate(source=source)
+        return stats
+
+    def validate(self, *, source: str = "normalisation statistics") -> None:
+        """Raises ``ValueError`` naming ``source`` and the key unless every value is finite, every divisor
+        (``state_std``, ``object_state_std``, ``action_half_range``) is > 0, and the vectors of one quantity
+        have one length. (A NaN here would train NaN parameters without a word.)"""
+        for name, value in self._vectors().items():
+            if value.dtype != bool and not np.all(np.isfinite(value)):
+                index = int(np.flatnonzero(~np.isfinite(value))[0])
+                raise ValueError(f"{source}: key {name!r} has a non-finite value {value[index]} at index {index}")
+        for name in ("state_std", "object_state_std", "action_half_range"):
+            value = getattr(self, name)
+            if value is not None and not np.all(value > 0):
+                index = int(np.flatnonzero(~(value > 0))[0])
+                raise ValueError(f"{source}: key {name!r} has {value[index]} at index {index}; it divides, so it "
+                                 "must be > 0")
+        for group in _GROUPS.values():
+            lengths = {name: len(getattr(self, name)) for name in group if getattr(self, name) is not None}
+            if len(set(lengths.values())) > 1:
+                raise ValueError(f"{source}: keys of one quantity have different lengths: {lengths}")
+        if (self.object_state_mean is None) != (self.object_state_std is None):
+            raise ValueError(f"{source}: keys 'object_state_mean' and 'object_state_std' come together")
+
+    def check_sizes(
+        self,
+        *,
+        state_dim: int,
+        action_dim: int,
+        object_state_dim: int | None = None,
+        source: str = "normalisation statistics",
+        dataset: str = "the dataset",
+    ) -> None:
+        """Raises ``ValueError`` naming ``source``, the key and both lengths unless the vectors fit the
+        dataset's feature sizes (``object_state_dim`` None: not compared)."""
+        expected = {"state": (state_dim, "observation/state"), "action": (action_dim, "action"),
+                    "object_state": (object_state_dim, "observation/object_state")}
+        for quantity, names in _GROUPS.items():
+            size, feature = expected[quantity]
+            for name in names:
+                value = getattr(self, name)
+                if size is not None and value is not None and len(value) != size:
+                    raise ValueError(f"{source}: key {name!r} has {len(value)} values, but {dataset}'s {feature!r} "
+                                     f"has {size}")
+
+    def _vectors(self) -> dict[str, np.ndarray]:
+        return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)
+                if getattr(self, field.name) is not None}
 
     def save(self, path: str | pathlib.Path) -> None:
-        pathlib.Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        """Writes the JSON file atomically (a temporary file renamed), so a killed writer leaves no partial file."""
+        path = pathlib.Path(path)
+        temporary = path.with_name(f".{path.name}.tmp")
+        temporary.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        os.replace(temporary, path)
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> NormalizationStats:
-        return cls.from_dict(json.loads(pathlib.Path(path).read_text()))
+        """Reads and validates ``path``; every error names the file."""
+        path = pathlib.Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: not valid JSON ({error})") from None
+        return cls.from_dict(data, source=str(path))
+
+
+# The vectors of each quantity, which share one length.
+_GROUPS = {
+    "state": ("state_mean", "state_std"),
+    "action": ("action_center", "action_half_range", "action_q01", "action_q99", "action_passthrough"),
+    "object_state": ("object_state_mean", "object_state_std"),
+}
 
 
 def compute_stats(

@@ -8,6 +8,7 @@ evaluation tokenizes the environment's instructions with exactly the training vo
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import re
 from collections.abc import Iterable, Sequence
@@ -71,7 +72,11 @@ class InstructionTokenizer:
         return cls(data["words"])
 
     def save(self, path: str | pathlib.Path) -> None:
-        pathlib.Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        """Writes the JSON file atomically (a temporary file renamed), so a killed writer leaves no partial file."""
+        path = pathlib.Path(path)
+        temporary = path.with_name(f".{path.name}.tmp")
+        temporary.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        os.replace(temporary, path)
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> InstructionTokenizer:
