@@ -139,3 +139,83 @@ def test_too_few_successes_is_an_error(tmp_path):
         match=r"dataset 'fake_8px': task \d \('.*'\) gave \d successful episodes out of 4 attempts",
     ):
         _build(tmp_path, attempts_factor=4 / 3)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"demos_per_task": 0}, "demos_per_task must be an integer >= 1, got 0"),
+        ({"demos_per_task": -2}, "demos_per_task must be an integer >= 1, got -2"),
+        ({"rollout_batch": 0}, "rollout_batch must be an integer >= 1, got 0"),
+        ({"image_size": 0}, "image_size must be an integer >= 1, got 0"),
+        ({"seed": -1}, "seed must be an integer >= 0, got -1"),
+        ({"expert_timing_jitter": -1}, "expert_timing_jitter must be an integer >= 0, got -1"),
+        ({"attempts_factor": 0.5}, "attempts_factor must be finite and >= 1, got 0.5"),
+        ({"attempts_factor": float("nan")}, "attempts_factor must be finite and >= 1, got nan"),
+        ({"expert_noise_scale": -0.1}, "expert_noise_scale must be finite and >= 0, got -0.1"),
+        ({"validation_fraction": 1.0}, r"validation_fraction must be in \[0, 1\), got 1.0"),
+    ],
+)
+def test_non_positive_counts_are_refused_naming_the_value(tmp_path, changes, message):
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        _build(tmp_path, **changes)
+    assert not any(tmp_path.iterdir())  # refused before anything was written
+
+
+def test_a_low_dim_build_needs_no_image_size():
+    build.BuildConfig(suite="fake", demos_per_task=1, image_size=0, cameras=False)
+
+
+def test_the_cli_refuses_a_bad_count_in_one_line_naming_the_flag(tmp_path, capsys):
+    with pytest.raises(SystemExit) as raised:
+        build.main(["--suite", "spatial", "--demos-per-task", "0", "--out", str(tmp_path)])
+    assert raised.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1].endswith(
+        ": error: --demos-per-task must be an integer >= 1, got 0")
+    assert not any(tmp_path.iterdir())
+
+
+def _files(directory):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(directory.iterdir())}
+
+
+@pytest.mark.parametrize("lost", [(STATS_FILENAME, TOKENIZER_FILENAME), (TOKENIZER_FILENAME,)])
+def test_a_build_killed_before_the_statistics_is_completed_by_the_next_build(tmp_path, monkeypatch, lost):
+    reference, _ = _build(tmp_path / "reference")
+    real_save = build.save_dataset_statistics
+
+    def killed(dataset_dir, episodes):  # TFDS has finalised the dataset; the statistics die half-written
+        if STATS_FILENAME not in lost:
+            real_save(dataset_dir, episodes)
+            (dataset_dir / TOKENIZER_FILENAME).unlink()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build, "save_dataset_statistics", killed)
+    with pytest.raises(KeyboardInterrupt):
+        _build(tmp_path / "killed")
+    dataset_dir = tmp_path / "killed" / "fake_8px" / rlds.VERSION
+    assert (dataset_dir / "dataset_info.json").exists() and not (dataset_dir / TOKENIZER_FILENAME).exists()
+    monkeypatch.setattr(build, "save_dataset_statistics", real_save)
+
+    completed, counts = _build(tmp_path / "killed")  # what train.py's dataset_dir_for calls
+    assert completed == dataset_dir and counts.kept == 6
+    assert _files(completed) == _files(reference)  # the statistics an uninterrupted build writes
+
+
+def test_completing_a_dataset_built_with_other_settings_is_refused(tmp_path):
+    dataset_dir, _ = _build(tmp_path)
+    (dataset_dir / TOKENIZER_FILENAME).unlink()
+    with pytest.raises(rlds.DatasetError, match=f"^{dataset_dir} lacks its statistics and was built with seed 0, "
+                                                 "not 1: remove that directory to rebuild it$"):
+        _build(tmp_path, seed=1)
+    with pytest.raises(rlds.DatasetError, match=r"holds 3 demos of task 0 \(1 held out\), not 2 \(1 held out\)"):
+        _build(tmp_path, demos_per_task=2)
+    assert not (dataset_dir / TOKENIZER_FILENAME).exists()
+
+
+def test_a_complete_dataset_is_not_overwritten_and_the_advice_names_no_missing_flag(tmp_path):
+    dataset_dir, _ = _build(tmp_path)
+    with pytest.raises(FileExistsError) as raised:
+        _build(tmp_path)
+    assert str(raised.value) == (f"dataset 'fake_8px' already exists at {dataset_dir}; remove that directory "
+                                 "to write it again")

@@ -199,3 +199,19 @@ def test_regime_is_applied_before_loading(tmp_path):
     )
     assert data.loader.store.num_steps == 4 * 4  # 2 of 5 demos of each of 2 tasks
     assert data.regime_record["few_shot_fraction"] == 0.4
+
+
+@pytest.mark.parametrize(
+    "batch_size, max_windows, message",
+    [(0, 4, "got 0 and 4"), (2, 0, "got 2 and 0"), (-1, 4, "got -1 and 4")],
+)
+def test_validation_batches_refuse_non_positive_counts(batch_size, max_windows, message):
+    store, _ = _store(_labelled_episodes())
+    with pytest.raises(ValueError, match=f"batch_size and max_windows must be >= 1, {message}"):
+        loader.validation_batches(store, history=2, chunk=2, batch_size=batch_size, max_windows=max_windows)
+
+
+def test_a_negative_loader_seed_is_refused():
+    store, _ = _store(_labelled_episodes())
+    with pytest.raises(ValueError, match="^seed must be >= 0, got -3$"):
+        loader.BatchLoader(store, batch_size=2, history=1, chunk=1, seed=-3)

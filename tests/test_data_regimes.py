@@ -92,6 +92,9 @@ def test_selection_does_not_depend_on_the_noise():
         ({"imbalance_minority_demos": 41}, r"must be in \[1, 40\]"),
         ({"image_noise": "fog"}, "unknown image_noise 'fog'"),
         ({"action_noise": "gauss"}, "unknown action_noise 'gauss'"),
+        ({"imbalance_minority_demos": 1, "imbalance_majority_demos": 0}, r"^imbalance_majority_demos must be >= 1, got 0$"),
+        ({"imbalance_majority_tasks": 0}, r"^imbalance_majority_tasks must be >= 1, got 0$"),
+        ({"seed": -1}, r"^seed must be >= 0, got -1$"),
     ],
 )
 def test_invalid_regimes(fields, message):

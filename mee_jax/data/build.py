@@ -25,8 +25,9 @@ import numpy as np
 import tqdm
 
 from mee_jax.data.cache import cache_dir
-from mee_jax.data.loader import save_dataset_statistics
-from mee_jax.data.rlds import DatasetError, Episode, write_dataset
+from mee_jax.data.loader import TOKENIZER_FILENAME, save_dataset_statistics
+from mee_jax.data.rlds import VERSION, DatasetError, Episode, read_episodes, write_dataset
+from mee_jax.data.stats import STATS_FILENAME
 
 SPLIT_TRAIN, SPLIT_VALIDATION = "train", "validation"
 
@@ -48,10 +49,22 @@ class BuildConfig:
     validation_fraction: float = 0.1  # the last round(fraction * demos_per_task) demos of each task are held out
 
     def __post_init__(self):
-        if self.demos_per_task < 1:
-            raise ValueError(f"demos_per_task must be >= 1, got {self.demos_per_task}")
+        """Refuses counts and scales that cannot build a dataset, naming the field and the value (before any
+        rollout, so nothing is written)."""
+        at_least = {"demos_per_task": 1, "rollout_batch": 1, "expert_timing_jitter": 0, "seed": 0}
+        if self.cameras:
+            at_least["image_size"] = 1
+        for name, low in at_least.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        # fewer initial states than demos could never give demos_per_task successes
+        if not (np.isfinite(self.attempts_factor) and self.attempts_factor >= 1):
+            raise ValueError(f"attempts_factor must be finite and >= 1, got {self.attempts_factor!r}")
+        if not (np.isfinite(self.expert_noise_scale) and self.expert_noise_scale >= 0):
+            raise ValueError(f"expert_noise_scale must be finite and >= 0, got {self.expert_noise_scale!r}")
         if not 0.0 <= self.validation_fraction < 1.0:
-            raise ValueError(f"validation_fraction must be in [0, 1), got {self.validation_fraction}")
+            raise ValueError(f"validation_fraction must be in [0, 1), got {self.validation_fraction!r}")
 
     @property
     def name(self) -> str:
@@ -206,7 +219,13 @@ def build_dataset(
     """Generates, writes and summarises the dataset; returns its directory and the counts.
 
     ``env``, ``expert_policy`` and ``rollout`` default to the ``envs`` package's (tests pass stand-ins).
+
+    A dataset directory that TFDS finalised but whose statistics were never written (the build was killed in
+    between) is completed instead (``complete_dataset``); a complete one is not overwritten.
     """
+    existing = pathlib.Path(out) / config.name / VERSION
+    if existing.exists() and not is_complete(existing):
+        return complete_dataset(config, existing)
     if env is None or expert_policy is None or rollout is None:
         import envs
         import envs.experts
@@ -235,6 +254,51 @@ def build_dataset(
     return dataset_dir, counts
 
 
+def is_complete(dataset_dir: pathlib.Path) -> bool:
+    """Whether a built dataset has its statistics and tokenizer (written last, each atomically)."""
+    return (dataset_dir / STATS_FILENAME).exists() and (dataset_dir / TOKENIZER_FILENAME).exists()
+
+
+def complete_dataset(config: BuildConfig, dataset_dir: pathlib.Path) -> tuple[pathlib.Path, BuildCounts]:
+    """Writes the missing ``normalization.json`` / ``tokenizer.json`` of a dataset whose build was killed after
+    TFDS finalised it; returns its directory and the counts (failures are not recorded, so 0).
+
+    The statistics come from its training episodes, so they equal those an uninterrupted build writes. The
+    episodes must be those ``config`` builds (suite, image size, seed, expert noise, demos per task and held-out
+    ones); otherwise it is a ``DatasetError`` naming the directory and the field, and nothing is written.
+    """
+    print(f"{dataset_dir}: the dataset lacks its statistics (an interrupted build?); completing it")
+    episodes = read_episodes(dataset_dir)
+    wanted = {
+        "suite": config.suite,
+        "image_size": config.image_size if config.cameras else 0,
+        "seed": config.seed,
+        "expert_noise_scale": np.float32(config.expert_noise_scale),
+        "expert_timing_jitter": config.expert_timing_jitter,
+    }
+    for episode in episodes:
+        for key, value in wanted.items():
+            if episode.metadata.get(key) != value:
+                raise DatasetError(
+                    f"{dataset_dir} lacks its statistics and was built with {key} {episode.metadata.get(key)!r}, "
+                    f"not {value!r}: remove that directory to rebuild it"
+                )
+    tasks = sorted({episode.task_id for episode in episodes})
+    for task in tasks:
+        splits = [episode.split for episode in episodes if episode.task_id == task]
+        held_out = splits.count(SPLIT_VALIDATION)
+        if len(splits) != config.demos_per_task or held_out != config.validation_demos:
+            raise DatasetError(
+                f"{dataset_dir} lacks its statistics and holds {len(splits)} demos of task {task} "
+                f"({held_out} held out), not {config.demos_per_task} ({config.validation_demos} held out): remove "
+                "that directory to rebuild it"
+            )
+    training = [dataclasses.replace(episode, image=None, wrist_image=None)
+                for episode in episodes if episode.split == SPLIT_TRAIN]
+    save_dataset_statistics(dataset_dir, training)
+    return dataset_dir, BuildCounts(kept=len(episodes))
+
+
 def _directory_size(path: pathlib.Path) -> int:
     return sum(file.stat().st_size for file in path.rglob("*") if file.is_file())
 
@@ -261,24 +325,33 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--validation-fraction", type=float, default=0.1,
                         help="fraction of each task's demos held out from training (episode_metadata/split)")
     args = parser.parse_args(argv)
-    from envs import platform
+    from envs import SUITES, platform
 
+    try:
+        config = BuildConfig(
+            suite=args.suite,
+            demos_per_task=args.demos_per_task,
+            image_size=args.image_size,
+            seed=args.seed,
+            expert_noise_scale=args.expert_noise_scale,
+            expert_timing_jitter=args.expert_timing_jitter,
+            filter_noops=args.filter_noops,
+            attempts_factor=args.attempts_factor,
+            rollout_batch=args.rollout_batch,
+            cameras=not args.low_dim,
+            validation_fraction=args.validation_fraction,
+        )
+    except ValueError as error:  # a value out of range: one line naming its flag and value, before anything runs
+        field, _, rest = str(error).partition(" ")
+        parser.error(f"--{field.replace('_', '-')} {rest}")
+    if args.suite not in SUITES:
+        parser.error(f"--suite must be one of {tuple(SUITES)}, got {args.suite!r}")
     platform.configure(compilation_cache=cache_dir() / "xla")
-    config = BuildConfig(
-        suite=args.suite,
-        demos_per_task=args.demos_per_task,
-        image_size=args.image_size,
-        seed=args.seed,
-        expert_noise_scale=args.expert_noise_scale,
-        expert_timing_jitter=args.expert_timing_jitter,
-        filter_noops=args.filter_noops,
-        attempts_factor=args.attempts_factor,
-        rollout_batch=args.rollout_batch,
-        cameras=not args.low_dim,
-        validation_fraction=args.validation_fraction,
-    )
     began = time.perf_counter()
-    dataset_dir, counts = build_dataset(config, args.out)
+    try:
+        dataset_dir, counts = build_dataset(config, args.out)
+    except (DatasetError, FileExistsError) as error:  # bad data, a damaged or existing dataset: one line
+        parser.exit(1, f"{parser.prog}: error: {error}\n")
     print(
         f"{dataset_dir}: kept {counts.kept} successful episodes, dropped {counts.failed} failed ones"
         + (f" and {counts.noop_steps_dropped} no-op steps" if config.filter_noops else "")

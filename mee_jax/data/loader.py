@@ -161,6 +161,8 @@ class BatchLoader:
             raise ValueError(
                 f"batch_size, history, chunk must be >= 1, got {self.batch_size, self.history, self.chunk}"
             )
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.drop_remainder and self.batches_per_epoch == 0:
             raise DatasetError(
                 f"batch_size {self.batch_size} exceeds the {self.store.num_steps} samples of the dataset "
@@ -333,6 +335,8 @@ def validation_batches(store: EpisodeStore, history: int, chunk: int, batch_size
     """A fixed set of held-out windows, at most ``max_windows`` steps evenly spaced over all held-out steps, in
     batches of ``batch_size`` (the last one padded by repeating its first window, with ``action_mask`` False, so
     every batch has one shape)."""
+    if batch_size < 1 or max_windows < 1:
+        raise ValueError(f"batch_size and max_windows must be >= 1, got {batch_size} and {max_windows}")
     steps = np.unique(np.linspace(0, store.num_steps - 1, min(max_windows, store.num_steps)).round().astype(np.int64))
     batches = []
     for first in range(0, len(steps), batch_size):

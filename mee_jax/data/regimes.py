@@ -46,6 +46,11 @@ class DataRegime:
     seed: int = 0
 
     def __post_init__(self):
+        for name in ("imbalance_majority_demos", "imbalance_majority_tasks"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.few_shot_fraction is not None and not 0 < self.few_shot_fraction <= 1:
             raise ValueError(f"few_shot_fraction must be in (0, 1], got {self.few_shot_fraction}")
         if self.few_shot_fraction is not None and self.imbalance_minority_demos is not None:
