@@ -38,7 +38,8 @@ class State:
 
     ``info``: ``success`` bool, ``step`` int32 (control steps taken), ``task_id`` int32, ``invalid_action`` bool
     (the last action had a NaN/inf and was replaced by a no-op), ``physics_error`` bool (the simulation diverged;
-    the episode ends), ``gripper_command`` float32 (last valid gripper action, the no-op's gripper value).
+    the episode ends), ``gripper_command`` float32 (last valid gripper action, the no-op's gripper value),
+    ``invalid_task`` bool (a traced ``task_id`` outside the suite was passed to ``reset``).
     """
 
     data: mjx.Data
@@ -164,8 +165,28 @@ class Env:
     def num_tasks(self) -> int:
         return len(self.suite.tasks)
 
+    def check_task_id(self, task_id) -> None:
+        """Raises ``ValueError`` naming the value unless a concrete ``task_id`` (Python/NumPy int, concrete
+        array, any shape) is an integer in ``[0, num_tasks)``. A traced one (under jit/vmap) has no value to check
+        here; ``reset`` flags it in ``info["invalid_task"]`` instead. (Indexing the task tables with an id outside
+        the suite would clamp or wrap it: the episode would silently be another task's.)"""
+        if isinstance(task_id, jax.core.Tracer):
+            return
+        values = np.asarray(task_id)
+        if values.dtype.kind not in "iu":
+            raise ValueError(f"task_id must be an integer, got {task_id!r} ({values.dtype})")
+        outside = values[(values < 0) | (values >= self.num_tasks)]
+        if outside.size:
+            raise ValueError(f"task_id {int(outside.flat[0])} is outside the {self.suite.name!r} suite, whose tasks "
+                             f"are 0..{self.num_tasks - 1}")
+
     def reset(self, rng: jax.Array, task_id: jax.Array) -> State:
-        """A fresh episode of task ``task_id`` with a layout drawn from ``rng``."""
+        """A fresh episode of task ``task_id`` with a layout drawn from ``rng``.
+
+        A concrete ``task_id`` outside the suite is a ``ValueError`` (``check_task_id``); a traced one sets
+        ``info["invalid_task"]`` (the episode is then meaningless: the tables clamp the id).
+        """
+        self.check_task_id(task_id)
         task_id = jnp.asarray(task_id, jnp.int32)
         layout = self.suite.sample_layout(rng, task_id)
         data = mjx.make_data(self.mjx_model)
@@ -193,6 +214,7 @@ class Env:
             "invalid_action": jnp.zeros((), bool),
             "physics_error": jnp.zeros((), bool),
             "gripper_command": jnp.full((), -1.0, jnp.float32),
+            "invalid_task": (task_id < 0) | (task_id >= self.num_tasks),
         }
         return State(data, self._observe(data), jnp.zeros(()), jnp.zeros((), bool), info)
 
@@ -213,6 +235,7 @@ class Env:
 
     def initial_states(self, task_id: int, num: int = 50, seed: int = EVALUATION_SEED) -> State:
         """``num`` initial states of task ``task_id``, batched; a pure function of (task_id, num, seed)."""
+        self.check_task_id(task_id)
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), task_id), num)
         return self._initial_states(keys, jnp.full((num,), task_id, jnp.int32))
 
