@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mee_jax.data import rlds
-from mee_jax.data.checks import check_dataset_matches
+from mee_jax.data.checks import check_dataset_matches, describe_dataset
 from mee_jax.data.loader import load_training_data, save_dataset_statistics
 from mee_jax.data.stats import STATS_FILENAME
 from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
@@ -53,6 +53,33 @@ def test_a_low_dim_dataset_cannot_feed_a_camera_run(tmp_path):
     check_dataset_matches(dataset_dir, suite="spatial", image_size=32, needs_cameras=False)
     with pytest.raises(ValueError, match=re.escape(f"dataset {dataset_dir} has no cameras (a low-dim dataset)")):
         check_dataset_matches(dataset_dir, suite="spatial", image_size=32, needs_cameras=True)
+
+
+def test_an_external_dataset_is_compared_on_what_it_records(tmp_path):
+    from test_data_rlds import ExternalRlds  # no suite recorded, 4x4 images, maybe no wrist camera
+
+    with_wrist = ExternalRlds(with_wrist=True, data_dir=str(tmp_path / "a"), file_format="array_record")
+    with_wrist.download_and_prepare()
+    check_dataset_matches(with_wrist.data_dir, suite="object", image_size=4, needs_cameras=True)
+    with pytest.raises(ValueError, match="has image_size 4, but the run asks for --image-size 8$"):
+        check_dataset_matches(with_wrist.data_dir, suite="object", image_size=8, needs_cameras=True)
+    without = ExternalRlds(with_wrist=False, data_dir=str(tmp_path / "b"), file_format="array_record")
+    without.download_and_prepare()
+    with pytest.raises(ValueError, match=re.escape("has no 'steps/observation/wrist_image' camera, but the run's "
+                                                   "observation needs cameras")):
+        check_dataset_matches(without.data_dir, suite="object", image_size=4, needs_cameras=True)
+
+
+def test_the_description_a_run_records(tmp_path):
+    cameras = describe_dataset(_write(tmp_path / "rgb"))
+    low_dim = describe_dataset(_write(tmp_path / "low", image_size=0))
+    assert cameras["suite"] == low_dim["suite"] == "spatial"
+    assert (cameras["cameras"], cameras["image_size"], low_dim["cameras"], low_dim["image_size"]) == (True, 16, False, 0)
+    assert cameras["step_shapes"]["observation/image"] == cameras["step_shapes"]["observation/wrist_image"] == [16, 16, 3]
+    assert cameras["step_shapes"]["action"] == [7] and cameras["step_shapes"]["observation/state"] == [8]
+    assert cameras["step_shapes"]["observation/object_state"] == [SYNTHETIC_OBJECT_STATE_DIM]
+    assert "observation/image" not in low_dim["step_shapes"]
+    json.dumps(cameras)  # recordable as is
 
 
 # ------------------------------------------------------------------------------------ edited features.json

@@ -1,18 +1,60 @@
 """Does a dataset fit the run that wants to train on it? Checked before anything is loaded or trained.
 
 A run names its suite, image size and observation mode; a dataset records its own in ``features.json`` (the
-camera shapes) and in every episode's ``episode_metadata`` (``suite``, ``image_size``; see ``rlds.py``). Training a
-64-px run on a 32-px dataset, or an Object run on Spatial demonstrations, would otherwise train and then be
-evaluated on another size or suite without a word.
+step shapes, the cameras) and in every episode's ``episode_metadata`` (``suite``, ``image_size``; see
+``rlds.py``). Training a 64-px run on a 32-px dataset, or an Object run on Spatial demonstrations, would otherwise
+train and then be evaluated on another size or suite without a word.
 """
 
 from __future__ import annotations
 
 import pathlib
+from typing import Any
 
 import tensorflow_datasets as tfds
 
 from mee_jax.data.rlds import CAMERA_STEP_KEYS, first_episode_metadata, step_feature
+
+
+def describe_dataset(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
+    """What a run records of its dataset (JSON-serialisable), read from ``features.json`` and the first episode's
+    metadata without decoding any step:
+
+    * ``suite``: ``episode_metadata/suite``, or None where the dataset records none (an external RLDS dataset);
+    * ``cameras``: whether both ``observation/image`` and ``observation/wrist_image`` are stored;
+    * ``image_size``: the side of the square camera images (``episode_metadata/image_size``, else the declared
+      shape), 0 without cameras, None where unknown (undeclared or non-square sizes);
+    * ``step_shapes``: the declared per-step shape of every step feature that has one (``{"action": [7], ...}``,
+      None for an unknown dimension).
+    """
+    dataset_dir = pathlib.Path(dataset_dir)
+    if not (dataset_dir / "dataset_info.json").exists():
+        raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
+    features = tfds.builder_from_directory(str(dataset_dir)).info.features
+    metadata = first_episode_metadata(dataset_dir)
+    steps = features["steps"].feature if "steps" in features.keys() else None
+    step_shapes: dict[str, list] = {}
+
+    def walk(feature: Any, prefix: str) -> None:
+        if isinstance(feature, tfds.features.FeaturesDict):
+            for key, sub in feature.items():
+                walk(sub, f"{prefix}{key}/")
+        elif isinstance(getattr(feature, "shape", None), tuple):
+            step_shapes[prefix[:-1]] = list(feature.shape)
+
+    walk(steps, "")
+    cameras = all(step_feature(features, key) is not None for key in CAMERA_STEP_KEYS)
+    image_size = None
+    if not cameras:
+        image_size = 0
+    elif int(metadata.get("image_size") or 0):
+        image_size = int(metadata["image_size"])
+    else:
+        shape = tuple(step_feature(features, "observation/image").shape)
+        if len(shape) == 3 and shape[0] == shape[1] and shape[0] is not None:
+            image_size = shape[0]
+    suite = metadata.get("suite")
+    return {"suite": suite, "cameras": cameras, "image_size": image_size, "step_shapes": step_shapes}
 
 
 def check_dataset_matches(
@@ -26,35 +68,28 @@ def check_dataset_matches(
       (an external RLDS dataset) is not compared.
     * With ``needs_cameras``, the dataset must have both cameras (a low-dim dataset has none) of
       ``image_size`` x ``image_size`` pixels (``episode_metadata/image_size``, else the shape in
-      ``features.json``; not compared where neither says). Without it the image size is not compared: a camera-less run reads no image.
+      ``features.json``; not compared where neither tells). Without it the image size is not compared: a
+      camera-less run reads no image.
     """
-    dataset_dir = pathlib.Path(dataset_dir)
-    if not (dataset_dir / "dataset_info.json").exists():
-        raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
-    features = tfds.builder_from_directory(str(dataset_dir)).info.features
-    metadata = first_episode_metadata(dataset_dir)
-    where = f"dataset {dataset_dir}"
-    stored_suite = metadata.get("suite")
-    if stored_suite is not None and stored_suite != suite:
-        raise ValueError(f"{where} has suite {stored_suite!r}, but the run asks for --suite {suite}")
+    dataset = describe_dataset(dataset_dir)
+    where = f"dataset {pathlib.Path(dataset_dir)}"
+    if dataset["suite"] is not None and dataset["suite"] != suite:
+        raise ValueError(f"{where} has suite {dataset['suite']!r}, but the run asks for --suite {suite}")
     if not needs_cameras:
         return
-    shapes = {key: step_feature(features, key) for key in CAMERA_STEP_KEYS}
-    missing = [f"steps/{key}" for key, feature in shapes.items() if feature is None]
-    if missing:
-        kind = "no cameras (a low-dim dataset)" if len(missing) == len(shapes) else f"no {missing[0]!r} camera"
+    if not dataset["cameras"]:
+        missing = [f"steps/{key}" for key in CAMERA_STEP_KEYS if key not in dataset["step_shapes"]]
+        kind = ("no cameras (a low-dim dataset)" if len(missing) == len(CAMERA_STEP_KEYS)
+                else f"no {missing[0]!r} camera")
         raise ValueError(
             f"{where} has {kind}, but the run's observation needs cameras (--observation rgb or rgb_low_dim); "
             "train a camera-less policy (--observation low_dim) or use a dataset with cameras"
         )
-    shape = tuple(shapes["observation/image"].shape)
-    stored_size = int(metadata.get("image_size") or 0) or None
-    if stored_size is None and None in shape[:2]:
-        return  # sizes not declared (an external dataset of varying sizes): nothing to compare before reading
-    if stored_size is None and len(shape) == 3 and shape[0] == shape[1]:
-        stored_size = shape[0]
-    if stored_size is None:
-        raise ValueError(f"{where} has images of shape {shape}, but the run asks for --image-size {image_size} "
-                         f"({image_size}x{image_size})")
-    if stored_size != image_size:
-        raise ValueError(f"{where} has image_size {stored_size}, but the run asks for --image-size {image_size}")
+    if dataset["image_size"] is None:
+        shape = dataset["step_shapes"]["observation/image"]
+        if None not in shape[:2]:
+            raise ValueError(f"{where} has images of shape {tuple(shape)}, but the run asks for --image-size "
+                             f"{image_size} ({image_size}x{image_size})")
+    elif dataset["image_size"] != image_size:
+        raise ValueError(f"{where} has image_size {dataset['image_size']}, but the run asks for --image-size "
+                         f"{image_size}")
