@@ -414,7 +414,7 @@ def check_stored_sizes(record: bytes, features: F.FeaturesDict, *, where: str) -
     image_size = None
     if "episode_metadata/image_size" in stored:
         image_size = int(_proto_values(stored["episode_metadata/image_size"])[0]) or None
-    for key, tensor in step_tensor_features(features).items():
+    for key, tensor in sorted(step_tensor_features(features).items()):  # a fixed order: one error for one file
         shape = tuple(tensor.shape)
         if f"steps/{key}" not in stored or any(d is None for d in shape):
             continue
