@@ -28,6 +28,11 @@ from envs.suites.base import (AT, CLOSE, IN, JOINT_KINDS, NO_GOAL, ON, OPEN, TUR
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
 EVALUATION_SEED = 0
+# Divergence bound (m/s for slide and free-joint linear dofs, rad/s for hinge and angular ones): no motion of this
+# tabletop scene comes near it (random actions peak at about 60 rad/s: a small box spun by a finger, see
+# bench/results/physics_stability_cpu.md), while a diverging solve grows ~2× per control step, so it crosses the bound
+# within a few steps of its start, long before values stop being finite.
+MAX_SPEED = 200.0
 
 
 @functools.partial(jax.tree_util.register_dataclass,
@@ -37,8 +42,11 @@ class State:
     """One environment's state (add leading axes when batched).
 
     ``info``: ``success`` bool, ``step`` int32 (control steps taken), ``task_id`` int32, ``invalid_action`` bool
-    (the last action had a NaN/inf and was replaced by a no-op), ``physics_error`` bool (the simulation diverged;
-    the episode ends), ``gripper_command`` float32 (last valid gripper action, the no-op's gripper value),
+    (the last action had a NaN/inf and was replaced by a no-op), ``physics_error`` bool (the simulation diverged:
+    a velocity passed ``MAX_SPEED`` at some physics step, or a value stopped being finite; the state stays the last
+    good one and the episode ends), ``max_speed`` float32 (the largest |qvel| component over the last control
+    step's physics steps; inf if it was not finite), ``gripper_command`` float32 (last valid gripper action, the
+    no-op's gripper value),
     ``invalid_task`` bool (a traced ``task_id`` outside the suite was passed to ``reset``).
     """
 
@@ -213,6 +221,7 @@ class Env:
             "task_id": task_id,
             "invalid_action": jnp.zeros((), bool),
             "physics_error": jnp.zeros((), bool),
+            "max_speed": jnp.zeros((), jnp.float32),
             "gripper_command": jnp.full((), -1.0, jnp.float32),
             "invalid_task": (task_id < 0) | (task_id >= self.num_tasks),
         }
@@ -222,15 +231,16 @@ class Env:
         """One 20 Hz control step with a (7,) action in [-1, 1] (clipped; non-finite -> no-op)."""
         action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
         data = robot.apply_action(state.data, action, self.gripper_body, self.gripper_mocap)
-        data = jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
-        physics_error = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
-        # A diverged simulation keeps its last finite state, so NaNs never reach observations or batch mates.
+        data, max_speed = self._simulate(data)
+        physics_error = ~(max_speed <= MAX_SPEED) | ~jnp.all(jnp.isfinite(data.qpos))  # NaN fails the <=
+        # A diverged simulation keeps its last good state, so neither runaway nor non-finite values reach
+        # observations, predicates or batch mates.
         data = jax.tree.map(lambda new, old: jnp.where(physics_error, old, new), data, state.data)
         success = self.goal_reached(data, state.info["task_id"])
         step = state.info["step"] + 1
         done = success | physics_error | (step >= self.max_steps)
         info = dict(state.info, success=success, step=step, invalid_action=invalid, physics_error=physics_error,
-                    gripper_command=action[6])
+                    max_speed=jnp.where(jnp.isnan(max_speed), jnp.inf, max_speed), gripper_command=action[6])
         return State(data, self._observe(data), success.astype(jnp.float32), done, info)
 
     def initial_states(self, task_id: int, num: int = 50, seed: int = EVALUATION_SEED) -> State:
@@ -240,6 +250,16 @@ class Env:
         return self._initial_states(keys, jnp.full((num,), task_id, jnp.int32))
 
     # ------------------------------------------------------------------------------------------- internals
+    def _simulate(self, data: mjx.Data) -> tuple[mjx.Data, jax.Array]:
+        """``substeps`` physics steps; also the largest |qvel| component seen after any of them (NaN if one was
+        NaN), so a blow-up inside a control step is seen even if the last physics step looks calmer."""
+        def physics_step(_, carry):
+            data, speed = carry
+            data = mjx.step(self.mjx_model, data)
+            return data, jnp.maximum(speed, jnp.max(jnp.abs(data.qvel)))  # jnp.maximum propagates NaN
+
+        return jax.lax.fori_loop(0, self.substeps, physics_step, (data, jnp.zeros((), data.qvel.dtype)))
+
     def goal_reached(self, data: mjx.Data, task_id: jax.Array) -> jax.Array:
         """The task's success predicate on ``data`` (bool scalar): the conjunction of its goals."""
         return jnp.all(jnp.stack([self.predicate(data, task_id, g) for g in range(self.num_goals)]))
