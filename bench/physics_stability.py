@@ -40,6 +40,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs  # noqa: E402
+from envs import scene  # noqa: E402
 from envs.core import MAX_SPEED  # noqa: E402
 
 SPEED_THRESHOLDS = (20.0, 50.0, 100.0)
@@ -75,7 +76,8 @@ def make_chunk(env, chunk: int, record: bool):
     return run
 
 
-def bench_suite(name: str, batch: int, steps: int, chunk: int, seed: int, dump: str | None, history: int) -> dict:
+def bench_suite(name: str, batch: int, steps: int, chunk: int, seed: int, dump: str | None, history: int,
+                budget_s: float = float("inf")) -> dict:
     env = envs.make(name, render=False)
     tasks = jnp.arange(batch, dtype=jnp.int32) % env.num_tasks
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), batch), tasks)
@@ -115,6 +117,9 @@ def bench_suite(name: str, batch: int, steps: int, chunk: int, seed: int, dump: 
             events.append(event)
             print(f"  divergence: {event}", flush=True)
         previous = out if dump is not None else None
+        if time.perf_counter() - start > budget_s and k + 1 < n_chunks:
+            print(f"  {name}: time budget spent after {(k + 1) * chunk} steps", flush=True)
+            break
         if (k + 1) % max(1, n_chunks // 10) == 0:
             print(f"  {name}: {(k + 1) * chunk} / {n_chunks * chunk} steps, {len(events)} divergences, "
                   f"{time.perf_counter() - start:.0f} s", flush=True)
@@ -122,7 +127,7 @@ def bench_suite(name: str, batch: int, steps: int, chunk: int, seed: int, dump: 
     speed = np.concatenate(speeds)
     finite = speed[np.isfinite(speed) & ~np.concatenate(errors)]
     return {
-        "suite": name, "batch": batch, "steps": n_chunks * chunk, "env_steps": speed.size,
+        "suite": name, "batch": batch, "steps": speed.shape[0], "env_steps": speed.size,
         "compile_s": compile_seconds, "run_s": run_seconds, "divergences": len(events), "events": events,
         "episodes": int(np.concatenate(dones).sum()), "successes": int(np.concatenate(successes).sum()),
         "speed_median": float(np.median(finite)), "speed_p999": float(np.quantile(finite, 0.999)),
@@ -166,26 +171,33 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--dump", help="folder for per-divergence replay files")
     parser.add_argument("--history", type=int, default=20, help="control steps kept before each divergence")
+    parser.add_argument("--geom-inertia", action="store_true",
+                        help="free bodies keep the inertia their geoms give (the scenes before the isotropic-inertia "
+                             "fix, envs.scene.isotropic_inertia), to show the divergence it removes")
+    parser.add_argument("--budget-s", type=float, default=float("inf"),
+                        help="stop a suite after this many seconds of stepping (the table says how many were run)")
     parser.add_argument("--out", help="markdown file to write")
     args = parser.parse_args()
     if args.dump:
         os.makedirs(args.dump, exist_ok=True)
+    if args.geom_inertia:
+        scene.isotropic_inertia = lambda mjcf, free_bodies_xml: mjcf
 
     device = jax.devices()[0]
     header = (f"Device: {device.platform} — {device.device_kind} ({len(jax.devices())} device(s) visible, one used; "
               f"jax {jax.__version__}, mujoco {mujoco.__version__}, {platform.processor() or platform.machine()}, "
-              f"{os.cpu_count()} CPUs). Command: `python bench/physics_stability.py {' '.join(sys.argv[1:])}`")
+              f"{os.cpu_count()} CPUs){'; GEOM INERTIA (before the fix)' if args.geom_inertia else ''}. Command: `python bench/physics_stability.py {' '.join(sys.argv[1:])}`")
     print(header, flush=True)
     results = []
     for name in args.suites.split(","):
-        results.append(bench_suite(name, args.batch, args.steps, args.chunk, args.seed, args.dump, args.history))
-        print(format_results(results[-1:], ""), flush=True)
-    text = format_results(results, header)
-    print(text)
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            f.write(text)
+        results.append(bench_suite(name, args.batch, args.steps, args.chunk, args.seed, args.dump, args.history,
+                                   args.budget_s))
+        text = format_results(results, header)
+        print(text, flush=True)
+        if args.out:  # rewritten after each suite, so a run stopped part-way keeps what it measured
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            with open(args.out, "w") as f:
+                f.write(text)
 
 
 if __name__ == "__main__":

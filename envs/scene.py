@@ -28,7 +28,9 @@ Length unit: metres. The table surface is the plane z = 0.
 from __future__ import annotations
 
 import dataclasses
+import re
 
+import mujoco
 import numpy as np
 
 RGBA = tuple[float, float, float, float]
@@ -183,6 +185,34 @@ _DEFAULTS = """
 </default>
 """
 
+_FREE_BODY = re.compile(r'<body name="([^"]+)"><freejoint name="[^"]+"/>')
+
+
+def isotropic_inertia(mjcf: str, free_bodies_xml: str) -> str:
+    """``mjcf`` with every free body of ``free_bodies_xml`` given an explicit *isotropic* inertia: the mass and
+    centre of mass its geoms give, and all three principal moments set to their mean.
+
+    Why: MJX's integrators (``implicitfast`` included) apply the gyroscopic force ω × Iω explicitly, which pumps
+    energy into a body spinning about a non-principal axis of an unequal inertia; for these small objects
+    (moments ~1e-4 kg·m²) at the 5 ms step, a spin of ≳ 30 rad/s — what a random swipe of the gripper gives a box —
+    grows exponentially (×10 per ~0.1 s) until the state is non-finite. MuJoCo C integrates the same model stably,
+    so this is the MJX integrator, not the contact model. With equal moments ω × Iω = 0: nothing to pump, whatever
+    the spin. Mass and centre of mass (what grasps, pushes and resting contacts feel most) are unchanged; the
+    moments change by at most a factor ~2 (tests/test_envs_stability.py).
+    """
+    model = mujoco.MjModel.from_xml_string(mjcf)
+    for name in _FREE_BODY.findall(free_bodies_xml):
+        body = model.body(name)
+        moment = float(np.mean(body.inertia))
+        inertial = (f'<inertial pos="{" ".join(f"{v:.9g}" for v in body.ipos)}" mass="{float(body.mass[0]):.9g}" '
+                    f'diaginertia="{moment:.9g} {moment:.9g} {moment:.9g}"/>')
+        head = f'<body name="{name}"><freejoint name="{name}_joint"/>'
+        if head not in mjcf:
+            raise ValueError(f"free body {name!r}: expected {head!r} in the model")
+        mjcf = mjcf.replace(head, head + inertial, 1)
+    return mjcf
+
+
 AGENTVIEW_CAMERA = '<camera name="agentview" pos="0.8 0 0.65" xyaxes="0 1 0 -0.607 0 0.794" fovy="45"/>'
 
 
@@ -192,7 +222,14 @@ def assemble(name: str, static_xml: str, free_bodies_xml: str, gripper_xml: str,
 
     ``max_geom_pairs``/``max_contact_points`` bound how many candidate pairs/contacts MJX processes per
     collision function (it keeps the closest): this is what keeps many-object scenes fast. MuJoCo C ignores them.
+    The free bodies of ``free_bodies_xml`` get isotropic inertias (`isotropic_inertia`: MJX stability).
     """
+    return isotropic_inertia(_mjcf(name, static_xml, free_bodies_xml, gripper_xml, mocap_xml, equality_xml,
+                                   actuator_xml, timestep), free_bodies_xml)
+
+
+def _mjcf(name: str, static_xml: str, free_bodies_xml: str, gripper_xml: str, mocap_xml: str,
+          equality_xml: str, actuator_xml: str, timestep: float) -> str:
     return f"""
 <mujoco model="{name}">
   <compiler angle="radian" autolimits="true"/>
