@@ -197,8 +197,9 @@ def isotropic_inertia(mjcf: str, free_bodies_xml: str) -> str:
     (moments ~1e-4 kg·m²) at the 5 ms step, a spin of ≳ 30 rad/s — what a random swipe of the gripper gives a box —
     grows exponentially (×10 per ~0.1 s) until the state is non-finite. MuJoCo C integrates the same model stably,
     so this is the MJX integrator, not the contact model. With equal moments ω × Iω = 0: nothing to pump, whatever
-    the spin. Mass and centre of mass (what grasps, pushes and resting contacts feel most) are unchanged; the
-    moments change by at most a factor ~2 (tests/test_envs_stability.py).
+    the spin. Mass and centre of mass (what grasps, pushes and resting contacts feel most) are unchanged; each
+    moment becomes the mean of the three (for the slimmest item, a bottle, its axial moment grows ~6×, the others
+    shrink ~0.7×), which the scripted experts do not notice (bench/results/physics_stability_cpu.md).
     """
     model = mujoco.MjModel.from_xml_string(mjcf)
     for name in _FREE_BODY.findall(free_bodies_xml):
