@@ -171,6 +171,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--dump", help="folder for per-divergence replay files")
     parser.add_argument("--history", type=int, default=20, help="control steps kept before each divergence")
+    parser.add_argument("--experts", help="comma-separated suites whose scripted-expert success on the 50 fixed "
+                        "initial states per task is measured first (the scene change must not move it)")
     parser.add_argument("--geom-inertia", action="store_true",
                         help="free bodies keep the inertia their geoms give (the scenes before the isotropic-inertia "
                              "fix, envs.scene.isotropic_inertia), to show the divergence it removes")
@@ -188,8 +190,20 @@ def main() -> None:
               f"jax {jax.__version__}, mujoco {mujoco.__version__}, {platform.processor() or platform.machine()}, "
               f"{os.cpu_count()} CPUs){'; GEOM INERTIA (before the fix)' if args.geom_inertia else ''}. Command: `python bench/physics_stability.py {' '.join(sys.argv[1:])}`")
     print(header, flush=True)
+    if args.experts:
+        from envs import evaluate, experts
+
+        for name in args.experts.split(","):
+            start = time.perf_counter()
+            report = evaluate.evaluate_suites(experts.expert_policy, [name], trials=50, render=False)
+            text = (f"Scripted expert, 50 fixed initial states per task ({time.perf_counter() - start:.0f} s):\n\n"
+                    + evaluate.format_report(report) + "\n")
+            print(text, flush=True)
+            if args.out:
+                with open(args.out + f".experts_{name}.txt", "w") as f:
+                    f.write(header + "\n\n" + text)
     results = []
-    for name in args.suites.split(","):
+    for name in (args.suites.split(",") if args.suites else []):
         results.append(bench_suite(name, args.batch, args.steps, args.chunk, args.seed, args.dump, args.history,
                                    args.budget_s))
         text = format_results(results, header)

@@ -28,9 +28,9 @@ from envs.suites.base import (AT, CLOSE, IN, JOINT_KINDS, NO_GOAL, ON, OPEN, TUR
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
 EVALUATION_SEED = 0
-# Divergence bound (m/s for slide and free-joint linear dofs, rad/s for hinge and angular ones): no motion of this
-# tabletop scene comes near it (random actions peak at about 60 rad/s: a small box spun by a finger, see
-# bench/results/physics_stability_cpu.md), while a diverging solve grows ~2× per control step, so it crosses the bound
+# Divergence bound (m/s for slide and free-joint linear dofs, rad/s for hinge and angular ones), twice the fastest
+# ordinary motion seen (random actions: a small box spun by a finger, ~100 rad/s at the very most, median control
+# step ~8; bench/results/physics_stability_cpu.md). A blow-up grows ~2× per control step, so it passes the bound
 # within a few steps of its start, long before values stop being finite.
 MAX_SPEED = 200.0
 

@@ -83,6 +83,7 @@ def _spin_speeds(model: mujoco.MjModel, steps: int) -> tuple[np.ndarray, np.ndar
     return np.asarray(mjx_speeds), np.asarray(c_speeds)
 
 
+@pytest.mark.slow
 def test_the_cause_mjx_pumps_energy_into_an_asymmetric_spinning_box_and_isotropic_inertia_removes_it():
     """The Long suite's cream cheese box (on the table of task 2, the issue's task) spun at 60 rad/s: with the
     inertia its geom gives, MJX's spin grows past MAX_SPEED while MuJoCo C's stays bounded; with the scene's
@@ -108,6 +109,7 @@ def spatial():
     return envs.make("spatial", render=False)
 
 
+@pytest.mark.slow
 def test_a_velocity_over_the_bound_ends_the_episode_on_the_last_good_state(spatial):
     """Three envs: an ordinary one, one whose free object moves at 2·MAX_SPEED (a runaway, still finite), one with
     a NaN velocity. The last two are flagged (physics_error, done, max_speed reported) and keep their pre-step
