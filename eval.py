@@ -47,7 +47,8 @@ def main() -> None:
     source.add_argument("--checkpoint", help="a training run directory (its latest checkpoint)")
     parser.add_argument("--image-noise", choices=("motion_blur", "salt_and_pepper", "gaussian"), default=None)
     parser.add_argument("--suites", default="spatial,object", help="comma-separated suite names")
-    parser.add_argument("--trials", type=int, default=50, help="initial states per task")
+    parser.add_argument("--step", type=_at_least(0, int), help="--checkpoint: evaluate this saved step (default: the latest)")
+    parser.add_argument("--trials", type=_at_least(1, int), default=50, help="initial states per task")
     parser.add_argument("--seed", type=int, default=0, help="initial-state seed (0 = the fixed evaluation set)")
     parser.add_argument("--out", help="JSON report path")
     parser.add_argument("--videos", type=int, default=0,
@@ -80,7 +81,7 @@ def main() -> None:
     if args.checkpoint:
         try:
             report = evaluate_run(args.checkpoint, suites=suites, trials=args.trials, seed=args.seed,
-                                  image_noise=args.image_noise, execution=execution)
+                                  image_noise=args.image_noise, execution=execution, step=args.step)
         except (FileNotFoundError, ValueError) as error:  # no run there; settings the run cannot take
             parser.error(str(error))
         print(format_table({args.checkpoint: report}))

@@ -8,12 +8,15 @@ Every field of mee_jax.training.config.TrainConfig is a flag (--field-name value
 per host with --distributed (jax.distributed.initialize() reads the coordinator from the cluster environment).
 """
 
+import os
+import sys
+
 import jax
 
 from envs import platform
 from mee_jax.data.cache import cache_dir
 from mee_jax.training.config import parse_args
-from mee_jax.training.loop import train
+from mee_jax.training.loop import NonFiniteTrainingError, train
 
 
 def main() -> None:
@@ -21,7 +24,12 @@ def main() -> None:
     platform.configure(compilation_cache=cache_dir() / "xla")
     if args.distributed:
         jax.distributed.initialize()
-    run_dir = train(config, args.workdir, resume=args.resume)
+    try:
+        run_dir = train(config, args.workdir, resume=args.resume)
+    except (ValueError, OSError, NonFiniteTrainingError) as error:  # bad input or a diverged run: one line
+        if os.environ.get("MEE_JAX_TRACEBACK"):
+            raise
+        sys.exit(f"train.py: error: {error}\n(set MEE_JAX_TRACEBACK=1 for the traceback)")
     print(f"run directory: {run_dir}")
     if config.eval_trials > 0:
         from mee_jax.evaluation.report import evaluate_run, format_table

@@ -369,12 +369,8 @@ class Objective:
         skipped = jnp.zeros_like(errors, squared.dtype, shape=())
         if self.loss == "mse" or self.alpha == 0:
             mee_term = skipped
-        elif axis_name is not None:
-            # With an axis name the MEE term holds an all-gather; XLA's CPU backend crashed (segfault / abort)
-            # compiling a pmapped train step with that collective inside a lax.cond, so the data-parallel term is
-            # computed at every step and selected.
-            mee_term = jnp.where(weight > 0, self.mee(errors, where, axis_name), skipped)
         else:
+            # Under pmap/shard_map every device takes the same branch: the step is replicated.
             mee_term = jax.lax.cond(weight > 0, lambda: self.mee(errors, where, axis_name), lambda: skipped)
         total = squared + weight * mee_term
         return total, {"loss": total, "mse": squared, "mee": mee_term, "mee_weight": weight}

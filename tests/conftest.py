@@ -1,7 +1,7 @@
 """Test-session setup that must happen before JAX is imported anywhere.
 
 * Four fake host devices, so data-parallel code (pmap / shard_map) is tested on a CPU.
-* The XLA CPU scheduler flag without which some MJX programs hang on small CPUs (see DESIGN.md).
+* The XLA CPU scheduler flag without which some MJX programs hang on small CPUs (see docs/architecture.md).
 """
 
 import os

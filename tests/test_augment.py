@@ -114,6 +114,7 @@ def test_augment_observation_off_or_without_cameras():
     assert augmented.keys() == batch.keys() and all(augmented[k] is batch[k] for k in batch)
 
 
+@pytest.mark.slow
 def test_the_train_step_augments_only_when_asked():
     policy = make_policy("bc_transformer", "tiny", image_size=16)
     batch = synthetic_batch(0, batch_size=4, history=policy.history, chunk=policy.chunk, image_size=16)

@@ -67,6 +67,7 @@ def test_registry_and_task_tables(goal_env, long_env):
 
 
 # ----------------------------------------------------------------------------------------------- fixtures
+@pytest.mark.slow
 def test_moving_parts_stand_at_their_fixture(goal_env, goal_start):
     """MJX poses a mocap body's children from the model, so the drawers and the knob are world bodies placed by
     their placement joints: at reset they must sit exactly where their fixture's mocap body is."""
@@ -79,6 +80,7 @@ def test_moving_parts_stand_at_their_fixture(goal_env, goal_start):
     np.testing.assert_allclose(xpos[:, _body(goal_env, "stove_knob")], stove + knob_offset, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_long_tasks_start_with_their_joints_and_park_unused_fixtures(long_env, long_start):
     qpos, xpos = np.asarray(long_start.data.qpos), np.asarray(long_start.data.xpos)
     # LONG_TASKS = (2, 3, 6): the bottom drawer starts open in task 3, the microwave door in task 6.
@@ -132,6 +134,7 @@ def test_a_drawer_slides_only_along_its_joint_in_mujoco_c(goal_env, goal_start):
 
 
 # ----------------------------------------------------------------------------------------------- experts
+@pytest.mark.slow
 @pytest.mark.parametrize("suite, tasks", [("goal", GOAL_TASKS), ("long", LONG_TASKS)])
 def test_expert_succeeds_on_representative_tasks(suite, tasks, request):
     """The experts open drawers (hooking the handle), push the plate, turn the knob, place objects in drawers and

@@ -62,9 +62,10 @@ def run_dir(tmp_path_factory):
     return train(config, tmp_path_factory.mktemp("runs") / "run")
 
 
+@pytest.mark.slow
 def test_evaluate_run_report_schema(run_dir):
     report = evaluate_run(run_dir, suites=["spatial"], trials=1)
-    assert set(report) == {"suites", "average"}
+    assert set(report) == {"suites", "average", "checkpoint_step"}
     suite = report["suites"]["spatial"]
     assert len(suite["tasks"]) == 10
     for task in suite["tasks"]:
@@ -78,6 +79,7 @@ def test_evaluate_run_report_schema(run_dir):
     json.dumps(report)  # the report is plain JSON
 
 
+@pytest.mark.slow
 def test_videos_are_gifs_of_both_cameras_up_to_the_episode_end(run_dir, tmp_path):
     paths = record_run_videos(run_dir, suites=["spatial"], videos=2, video_dir=tmp_path)
     assert [path.name.rsplit("_", 1)[0] for path in paths] == ["spatial_task00", "spatial_task01"]

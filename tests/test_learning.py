@@ -45,6 +45,7 @@ def learnable_dataset(tmp_path_factory):
     return directory, episodes
 
 
+@pytest.mark.slow
 def test_low_dim_training_beats_a_constant_predictor_on_held_out_demos(learnable_dataset, tmp_path):
     directory, episodes = learnable_dataset
     config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(directory), observation="low_dim",
@@ -79,6 +80,7 @@ def test_low_dim_dataset_build_makes_its_env_without_cameras(monkeypatch, tmp_pa
     assert build.BuildConfig(suite="spatial", demos_per_task=2, cameras=False).name == "spatial_lowdim"
 
 
+@pytest.mark.slow
 def test_low_dim_evaluation_makes_its_env_without_cameras_but_videos_render(monkeypatch, learnable_dataset, tmp_path):
     directory, _ = learnable_dataset
     config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(directory), observation="low_dim",
@@ -99,6 +101,7 @@ def test_low_dim_evaluation_makes_its_env_without_cameras_but_videos_render(monk
         report.evaluate_run(run, suites=["spatial"], trials=1, image_noise="gaussian")
 
 
+@pytest.mark.slow
 def test_env_without_rendering_has_no_image_keys_and_never_calls_the_renderer(monkeypatch):
     import jax
 

@@ -369,6 +369,7 @@ def test_16_bit_mse_is_computed_in_float32(dtype_name):
     np.testing.assert_allclose(mixed, np_mse(reference_predictions, reference_targets), rtol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype_name", LOW_PRECISION)
 @pytest.mark.parametrize("name", LOSSES)
 @pytest.mark.parametrize("scale", [1e-6, 1.0, 1e4])
@@ -418,6 +419,7 @@ error_sets = hnp.arrays(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None)
 @given(error_sets, st.randoms(use_true_random=False))
 def test_permutation_invariance(errors, random):

@@ -74,12 +74,12 @@ def test_optimizer_state_structure_does_not_depend_on_the_horizon():
 @pytest.mark.parametrize(
     "changes,message",
     [
-        ({"augment_shift": -1}, "augment_shift must be >= 0, got -1"),
-        ({"color_jitter": -0.5}, "color_jitter must be >= 0, got -0.5"),
-        ({"warmup_steps": -3}, "warmup_steps must be >= 0, got -3"),
-        ({"temporal_ensemble": -0.1}, "temporal_ensemble must be >= 0, got -0.1"),
+        ({"augment_shift": -1}, "augment_shift must be an integer >= 0, got -1"),
+        ({"color_jitter": -0.5}, r"color_jitter must be a finite number in \[0, inf\), got -0.5"),
+        ({"warmup_steps": -3}, "warmup_steps must be an integer >= 0, got -3"),
+        ({"temporal_ensemble": -0.1}, r"temporal_ensemble must be a finite number in \[0, inf\), got -0.1"),
         ({"lr_schedule": "linear"}, "lr_schedule must be one of .*'linear'"),
-        ({"replan_steps": 0}, "replan_steps must be >= 1, got 0"),
+        ({"replan_steps": 0}, "replan_steps must be an integer >= 1, got 0"),
         ({"temporal_ensemble": 0.1, "replan_steps": 5}, "temporal_ensemble 0.1 needs replan_steps 1.*5"),
     ],
 )

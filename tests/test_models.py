@@ -66,6 +66,7 @@ def expected_layout(policy, batch_size):
     return (batch_size, c.history)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", POLICY_NAMES)
 def test_paper_preset_shapes_and_size(name):
     policy = make_policy(name, "paper")
@@ -90,6 +91,7 @@ def test_tiny_preset_is_small(name):
     assert count(name, "tiny") < 1_000_000
 
 
+@pytest.mark.slow
 def test_tiny_shapes(tiny, batch):
     errors, mask = tiny.errors(tiny.params, batch, KEY)
     assert errors.shape == (*expected_layout(tiny.policy, 4), 4, 7) and errors.dtype == jnp.float32
@@ -105,6 +107,7 @@ def test_init_is_deterministic(tiny, batch):
     assert not all(np.array_equal(a, b) for a, b in zip(leaves, other_leaves))
 
 
+@pytest.mark.slow
 def test_overfits_a_tiny_batch(tiny, batch):
     """Adam on the masked MSE of the errors; generative heads draw the same noise and times at every step."""
     optimizer = optax.adam(3e-3)

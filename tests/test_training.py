@@ -21,12 +21,12 @@ from mee_jax.data.rlds import write_dataset
 from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
 from mee_jax.evaluation.policy import load_run
 from mee_jax.losses import Objective
-from mee_jax.models import make_policy
+from mee_jax.models import example_batch, make_policy
 from mee_jax.training import checkpoint
 from mee_jax.training.config import PRESETS, TrainConfig, parse_args
-from mee_jax.training.loop import train
+from mee_jax.training.loop import NonFiniteTrainingError, train
 from mee_jax.training.metrics import plot_curves, read_metrics
-from mee_jax.training.step import init_state, make_train_step
+from mee_jax.training.step import init_state, make_train_step, optimizer_for
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -56,6 +56,7 @@ def tiny_config(dataset_dir, **changes) -> TrainConfig:
     return dataclasses.replace(base, **changes)
 
 
+@pytest.mark.slow
 def test_one_device_and_four_devices_take_the_same_step():
     policy = make_policy("bc_transformer", "tiny", image_size=16)
     batch = synthetic_batch(0, batch_size=8, history=policy.history, chunk=policy.chunk, image_size=16)
@@ -94,6 +95,7 @@ def test_config_round_trip_and_flags(tmp_path):
         parse_args(["--batch-size", "many"])
 
 
+@pytest.mark.slow
 def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
     run_dir = train(tiny_config(dataset_dir), tmp_path / "run")
     assert TrainConfig.load(run_dir / "config.json") == tiny_config(dataset_dir)
@@ -116,12 +118,80 @@ def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
     assert png.stat().st_size > 10_000
 
 
+@pytest.mark.parametrize("field, value", [
+    ("learning_rate", float("nan")), ("learning_rate", 0.0), ("learning_rate", -1e-3), ("sigma", float("nan")),
+    ("sigma_w", 0.0), ("alpha", float("nan")), ("alpha", -1.0), ("b1", 1.0), ("b2", -0.1),
+    ("weight_decay", float("inf")), ("grad_clip", -1.0), ("color_jitter", float("nan")),
+    ("validation_fraction", 1.0), ("steps", 0), ("steps", -5), ("demos_per_task", 0), ("batch_size", 0),
+    ("image_size", 4), ("eval_trials", -1), ("suite", "kitchen"), ("policy", "bc_mlp"), ("model_preset", "huge"),
+    ("observation", "depth"), ("granularity", "nope"), ("warmup_fraction", float("nan")),
+])
+def test_config_refuses_out_of_range_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(PRESETS["demo"], **{field: value})
+    flag = "--" + field.replace("_", "-")
+    with pytest.raises(SystemExit) as exit_info:  # the command line refuses it at parsing: exit code 2
+        parse_args([flag, str(value)])
+    assert exit_info.value.code == 2
+
+
+@pytest.mark.slow
 def test_refuses_to_overwrite_a_run(dataset_dir, tmp_path):
+    # Nothing is written before the inputs are checked: a missing dataset leaves no run directory behind.
+    with pytest.raises(FileNotFoundError):
+        train(tiny_config(tmp_path / "no_dataset", steps=3), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    # An empty checkpoints/ (a run that failed before its first save) does not block a new run.
+    (tmp_path / "run" / checkpoint.CHECKPOINT_DIR).mkdir(parents=True)
     train(tiny_config(dataset_dir, steps=3), tmp_path / "run")
     with pytest.raises(FileExistsError, match="--resume"):
         train(tiny_config(dataset_dir, steps=3), tmp_path / "run")
     with pytest.raises(ValueError, match="differs"):
         train(tiny_config(dataset_dir, steps=4, alpha=0.3), tmp_path / "run", resume=True)
+    # Resuming a finished run changes nothing (its summary keeps the final metrics).
+    summary = (tmp_path / "run" / "summary.json").read_text()
+    assert json.loads(summary)["final"]["loss"] > 0
+    train(tiny_config(dataset_dir, steps=3), tmp_path / "run", resume=True)
+    assert (tmp_path / "run" / "summary.json").read_text() == summary
+
+
+def test_refuses_a_dataset_of_another_image_size_before_writing(dataset_dir, tmp_path):
+    with pytest.raises(ValueError, match="has image_size 16, but the run asks for --image-size 32"):
+        train(tiny_config(dataset_dir, image_size=32), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_training_stops_at_the_first_non_finite_loss(dataset_dir, tmp_path):
+    # A learning rate of 1e38 makes the parameters huge after the first update and the loss infinite after.
+    config = tiny_config(dataset_dir, steps=6, learning_rate=1e38, grad_clip=0.0, checkpoint_every=1)
+    with pytest.raises(NonFiniteTrainingError, match=r"training stopped at step \d+: non-finite") as stop:
+        train(config, tmp_path / "run")
+    failed_step = int(stop.value.args[0].split("step ")[1].split(":")[0])
+    saved = checkpoint.manager(tmp_path / "run").all_steps()
+    assert saved and max(saved) <= failed_step < 6  # nothing saved after the failure
+    assert f"last good checkpoint is step {max(saved)}" in stop.value.args[0]
+    rows = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    assert all(np.isfinite(row["loss"]) for row in rows if row["step"] < failed_step)
+    # Every checkpoint holds finite parameters, so the latest one evaluates.
+    run = load_run(tmp_path / "run")
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(run.params))
+
+
+@pytest.mark.slow
+def test_evaluation_refuses_non_finite_parameters(dataset_dir, tmp_path):
+    run_dir = train(tiny_config(dataset_dir, steps=3), tmp_path / "run")
+    step, meta = checkpoint.restore_meta(run_dir)
+    run = load_run(run_dir)
+    like = jax.eval_shape(lambda batch: init_state(run.policy, optimizer_for(run.config), jax.random.key(0), batch),
+                          example_batch(run.policy.config))
+    state, _ = checkpoint.restore(checkpoint.manager(run_dir), like)
+    poisoned = state.replace(params=jax.tree.map(lambda x: np.full_like(x, np.nan), state.params))
+    checkpoint.save(checkpoint.manager(run_dir), step + 1, poisoned, meta)
+    with pytest.raises(ValueError, match="non-finite values"):
+        load_run(run_dir)
+    assert load_run(run_dir, step).step == step  # the earlier checkpoint still loads
+
 
 
 def _training_process(config: TrainConfig, run_dir: pathlib.Path, resume: bool = False) -> subprocess.Popen:
@@ -139,6 +209,7 @@ def _finish(process: subprocess.Popen) -> None:
     assert process.returncode == 0, errors[-3000:]
 
 
+@pytest.mark.slow
 def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_path):
     """A run SIGKILLed after a checkpoint and resumed logs the same losses as an uninterrupted one, bit for bit.
 
@@ -172,6 +243,7 @@ def test_train_cli_help_runs():
     assert json.dumps(PRESETS["demo"].to_dict())
 
 
+@pytest.mark.slow
 def test_run_with_the_recipe_options_logs_its_schedule_and_restores(dataset_dir, tmp_path):
     config = tiny_config(dataset_dir, lr_schedule="cosine", warmup_steps=3, augment_shift=2, color_jitter=0.2)
     run_dir = train(config, tmp_path / "run")

@@ -13,6 +13,8 @@ from typing import Any
 
 import tensorflow_datasets as tfds
 
+from envs import SUITES
+
 from mee_jax.data.rlds import CAMERA_STEP_KEYS, first_episode_metadata, step_feature
 
 
@@ -64,8 +66,9 @@ def check_dataset_matches(
     unless the dataset at ``dataset_dir`` (the directory holding ``dataset_info.json``) fits a run of ``suite``
     at ``image_size`` pixels whose observation does (``needs_cameras``) or does not use the cameras.
 
-    * ``suite`` is compared with the first episode's ``episode_metadata/suite``; a dataset that records none
-      (an external RLDS dataset) is not compared.
+    * ``suite`` is compared with the first episode's ``episode_metadata/suite`` where that names one of the MJX
+      suites; a dataset that records none (an external RLDS dataset) or another (a synthetic test dataset) is
+      not compared.
     * With ``needs_cameras``, the dataset must have both cameras (a low-dim dataset has none) of
       ``image_size`` x ``image_size`` pixels (``episode_metadata/image_size``, else the shape in
       ``features.json``; not compared where neither tells). Without it the image size is not compared: a
@@ -73,7 +76,7 @@ def check_dataset_matches(
     """
     dataset = describe_dataset(dataset_dir)
     where = f"dataset {pathlib.Path(dataset_dir)}"
-    if dataset["suite"] is not None and dataset["suite"] != suite:
+    if dataset["suite"] in SUITES and dataset["suite"] != suite:
         raise ValueError(f"{where} has suite {dataset['suite']!r}, but the run asks for --suite {suite}")
     if not needs_cameras:
         return

@@ -66,7 +66,17 @@ def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun
         example_batch(policy.config),
     )
     state, _ = checkpoint.restore(checkpoint.manager(run_dir), abstract_state, step)
+    _check_finite_parameters(state.params, f"{run_dir} checkpoint {step}")
     return TrainedRun(config, policy, state.params, stats, tokenizer, step)
+
+
+def _check_finite_parameters(params, source: str) -> None:
+    """Refuses parameters holding NaN or infinity (a diverged run): the environment would execute their NaN
+    actions as no-ops and report 0% without a word."""
+    for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+        if not np.all(np.isfinite(leaf)):
+            raise ValueError(f"{source}: parameter {jax.tree_util.keystr(path)} holds non-finite values "
+                             "(the run diverged; evaluate an earlier checkpoint with --step)")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -88,15 +88,17 @@ def evaluate_run(
     image_noise: str | None = None,
     rng_seed: int = 0,
     execution: dict | None = None,
+    step: int | None = None,
 ) -> dict:
-    """Rolls out a run's latest checkpoint on ``suites`` × tasks × ``trials`` fixed initial states.
+    """Rolls out a run's checkpoint ``step`` (default: the latest) on ``suites`` × tasks × ``trials`` fixed
+    initial states.
 
     ``execution`` overrides the run's chunk-execution settings, e.g. ``{"replan_steps": 5}``
     (:func:`execution_settings`; None: the run's config)."""
     from envs import evaluate
     from envs.core import EVALUATION_SEED
 
-    run = load_run(run_dir)
+    run = load_run(run_dir, step)
     report = {}
     for name in suites:
         env, policy = _suite_env_and_policy(run, name, image_noise, execution=execution)
@@ -104,7 +106,7 @@ def evaluate_run(
         initial_seed = EVALUATION_SEED if seed is None else seed
         report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
-    return add_intervals({"suites": report, "average": average})
+    return add_intervals({"suites": report, "average": average, "checkpoint_step": run.step})
 
 
 def record_run_videos(

@@ -10,13 +10,17 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import pathlib
 import types
 import typing
 from typing import Any
 
+from envs import SUITES
+from mee_jax.batch import OBSERVATION_MODES
 from mee_jax.data.regimes import DataRegime
 from mee_jax.losses import Objective
+from mee_jax.models import POLICY_NAMES, PRESET_NAMES
 
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -124,18 +128,30 @@ class TrainConfig:
         )
 
     def __post_init__(self):
+        """Refuses any field out of its range, before anything is built or written (every message names the
+        field and the value): a NaN learning rate or bandwidth would otherwise train to NaN parameters."""
         self.objective()  # validates the objective fields
         self.regime()  # validates the regime fields
-        for name in ("batch_size", "epochs", "log_every", "checkpoint_every", "keep_checkpoints"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("augment_shift", "color_jitter", "warmup_steps", "temporal_ensemble"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        if self.replan_steps < 1:
-            raise ValueError(f"replan_steps must be >= 1, got {self.replan_steps}")
+        _check_choice("suite", self.suite, SUITES)
+        _check_choice("policy", self.policy, POLICY_NAMES)
+        _check_choice("model_preset", self.model_preset, PRESET_NAMES)
+        _check_choice("observation", self.observation, OBSERVATION_MODES)
+        _check_choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        for name in ("demos_per_task", "batch_size", "epochs", "log_every", "checkpoint_every", "keep_checkpoints",
+                     "validation_windows", "replan_steps"):
+            _check_at_least(name, getattr(self, name), 1)
+        for name in ("augment_shift", "warmup_steps", "validate_every", "eval_trials"):
+            _check_at_least(name, getattr(self, name), 0)
+        _check_at_least("image_size", self.image_size, 8)
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps} (leave it unset, or pass --steps none, to train "
+                             f"for `epochs` epochs)")
+        _check_number("learning_rate", self.learning_rate, low=0.0, low_open=True)
+        _check_number("b1", self.b1, low=0.0, high=1.0)
+        _check_number("b2", self.b2, low=0.0, high=1.0)
+        for name in ("weight_decay", "grad_clip", "color_jitter", "temporal_ensemble"):
+            _check_number(name, getattr(self, name), low=0.0)
+        _check_number("validation_fraction", self.validation_fraction, low=0.0, high=1.0)
         if self.temporal_ensemble > 0 and self.replan_steps != 1:
             raise ValueError(
                 f"temporal_ensemble {self.temporal_ensemble} needs replan_steps 1 (it ensembles a prediction "
@@ -159,6 +175,29 @@ class TrainConfig:
     @classmethod
     def load(cls, path: str | pathlib.Path) -> TrainConfig:
         return cls.from_dict(json.loads(pathlib.Path(path).read_text()), source=str(path))
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+
+
+def _check_at_least(name: str, value: int, low: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def _check_number(name: str, value: float, *, low: float, high: float | None = None, low_open: bool = False) -> None:
+    """Refuses a value that is not a finite number in [low, high) (or (low, high) with ``low_open``)."""
+    in_range = (
+        isinstance(value, (int, float))
+        and math.isfinite(value)
+        and (value > low if low_open else value >= low)
+        and (high is None or value < high)
+    )
+    if not in_range:
+        bounds = f"{'(' if low_open else '['}{low:g}, {'inf' if high is None else f'{high:g}'})"
+        raise ValueError(f"{name} must be a finite number in {bounds}, got {value!r}")
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -252,11 +291,31 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Nam
     for field in dataclasses.fields(TrainConfig):
         base, optional = _field_type(field)
         flag = "--" + field.name.replace("_", "-")
-        parser.add_argument(flag, dest=field.name, type=_parse_value(base, optional, field.name), default=None)
+        parser.add_argument(flag, dest=field.name, type=_parse_value(base, optional, field.name), default=argparse.SUPPRESS,
+                            choices=_flag_choices().get(field.name), metavar=field.name.upper())
     args = parser.parse_args(argv)
-    overrides = {
-        field.name: getattr(args, field.name)
-        for field in dataclasses.fields(TrainConfig)
-        if getattr(args, field.name) is not None
+    # Only the flags given (``--steps none`` sets None: train for ``epochs`` epochs).
+    overrides = {field.name: getattr(args, field.name) for field in dataclasses.fields(TrainConfig)
+                 if hasattr(args, field.name)}
+    try:
+        return dataclasses.replace(PRESETS[args.preset], **overrides), args
+    except ValueError as error:  # a value out of range: one line naming it, and nothing written yet
+        parser.error(str(error))
+
+
+def _flag_choices() -> dict[str, tuple[str, ...]]:
+    """The flags that take one of a few names (so that ``--help`` lists them and a typo fails at parsing)."""
+    from mee_jax.data.noise import ACTION_NOISES, IMAGE_NOISES
+    from mee_jax.losses import MEE_LOSSES
+
+    return {
+        "suite": SUITES,
+        "policy": POLICY_NAMES,
+        "model_preset": PRESET_NAMES,
+        "observation": OBSERVATION_MODES,
+        "loss": ("mse", *MEE_LOSSES),
+        "granularity": ("step", "chunk"),
+        "lr_schedule": LR_SCHEDULES,
+        "image_noise": tuple(IMAGE_NOISES),
+        "action_noise": tuple(ACTION_NOISES),
     }
-    return dataclasses.replace(PRESETS[args.preset], **overrides), args

@@ -9,6 +9,8 @@ losses an uninterrupted run logs from there on. SIGINT/SIGTERM save a checkpoint
 from __future__ import annotations
 
 import json
+import math
+import os
 import pathlib
 import signal
 import time
@@ -18,6 +20,7 @@ import tqdm
 from flax import jax_utils
 
 from mee_jax.data import cache
+from mee_jax.data.checks import check_dataset_matches, describe_dataset
 from mee_jax.data.loader import load_training_data, split_for_devices, validation_batches
 from mee_jax.models import make_policy
 from mee_jax.evaluation.policy import policy_for
@@ -58,6 +61,42 @@ def dataset_dir_for(config: TrainConfig) -> pathlib.Path:
     return dataset_dir
 
 
+class NonFiniteTrainingError(FloatingPointError):
+    """Training stopped because a step's loss or gradient norm was NaN or infinite."""
+
+
+def _stop_if_not_finite(step: int, metrics: dict, checkpoints) -> None:
+    """Raises :class:`NonFiniteTrainingError` naming ``step`` and its non-finite terms, if it had any.
+
+    The train step leaves the state unchanged at such a step, and no checkpoint is written after it, so the
+    run's last checkpoint is the last good state."""
+    if bool(metrics["finite"][0]):
+        return
+    terms = {key: float(metrics[key][0]) for key in ("loss", "mse", "mee", "grad_norm") if key in metrics}
+    bad = ", ".join(f"{key}={value}" for key, value in terms.items() if not math.isfinite(value))
+    latest = checkpoints.latest_step()
+    kept = f"the last good checkpoint is step {latest}" if latest is not None else "no checkpoint was written"
+    raise NonFiniteTrainingError(
+        f"training stopped at step {step}: non-finite {bad or 'loss'} ({kept}, in {checkpoints.directory}). "
+        "Common causes: a learning rate too high for the batch, a very small --sigma, or NaN in the dataset or "
+        "its normalization.json."
+    )
+
+
+def _has_checkpoints(run_dir: pathlib.Path) -> bool:
+    """Whether ``run_dir`` holds at least one saved checkpoint (an empty checkpoints/ left by a run that failed
+    before its first save does not count)."""
+    directory = run_dir / checkpoint.CHECKPOINT_DIR
+    return directory.is_dir() and any(directory.iterdir())
+
+
+def _check_writable(run_dir: pathlib.Path) -> None:
+    """Refuses a run directory that cannot be created or written, before any work is done."""
+    existing = next(parent for parent in (run_dir, *run_dir.parents) if parent.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise PermissionError(f"cannot write the run directory {run_dir}: {existing} is not a writable directory")
+
+
 def _first_replica(tree):
     """Device 0's copy of a pmapped (replicated) pytree."""
     return jax.tree.map(lambda x: x[0], tree)
@@ -84,12 +123,13 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         if saved != config:
             changed = {k: (v, getattr(config, k)) for k, v in saved.to_dict().items() if getattr(config, k) != v}
             raise ValueError(f"--resume: {config_path} differs from the given config: {changed}")
-    elif (run_dir / checkpoint.CHECKPOINT_DIR).exists():
+    elif _has_checkpoints(run_dir):
         raise FileExistsError(f"{run_dir} already holds a run: pass --resume, or choose another --workdir")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config.save(config_path)
+    _check_writable(run_dir)
 
     dataset_dir = dataset_dir_for(config)
+    check_dataset_matches(dataset_dir, suite=config.suite, image_size=config.image_size,
+                          needs_cameras="rgb" in config.observation)
     window = make_policy(config.policy, config.model_preset).config  # history and chunk come from the preset
     data = load_training_data(
         dataset_dir,
@@ -109,6 +149,9 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     if config.batch_size % len(devices):
         raise ValueError(f"batch_size {config.batch_size} does not split over {len(devices)} devices")
 
+    # Everything above only reads; the run directory is written from here on.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config.save(config_path)
     optimizer = optimizer_for(config, total_steps)
     base_key = jax.random.key(config.seed)
     first_batch = next(data.loader.from_batch(0))
@@ -119,6 +162,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         "tokenizer": data.tokenizer.to_dict(),
         "regime": data.regime_record,
         "dataset_dir": str(dataset_dir),
+        "dataset": describe_dataset(dataset_dir),
         "total_steps": total_steps,
     }
     checkpoints = checkpoint.manager(run_dir, keep=config.keep_checkpoints)
@@ -126,6 +170,9 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     if resume and checkpoints.latest_step() is not None:
         state, _ = checkpoint.restore(checkpoints, state)
         start_step = int(state.step)
+        if start_step >= total_steps:
+            print(f"{run_dir} finished all {total_steps} steps already: nothing to resume")
+            return run_dir
         print(f"resuming {run_dir} at step {start_step}")
 
     train_step = make_train_step(
@@ -146,11 +193,15 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     progress = tqdm.tqdm(total=total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
     step, logged, held_out_shown = start_step, {}, "-"
     window_start, window_steps = time.perf_counter(), 0
+    unchecked = None  # (step, metrics) of the last step, checked for non-finite numbers one step late
     try:
         while step < total_steps:
             batch = split_for_devices(next(stream), len(devices))
             step_key = jax_utils.replicate(jax.random.fold_in(base_key, step), devices)
             replicated, metrics = train_step(replicated, batch, step_key)
+            if unchecked is not None:  # the previous step has finished computing by now, or soon will
+                _stop_if_not_finite(*unchecked, checkpoints)
+            unchecked = (step, metrics)
             step += 1
             window_steps += 1
             progress.update(1)
@@ -159,7 +210,8 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
                 held_out = validator(_first_replica(replicated).params)
                 held_out_shown = f"{held_out['val_mse']:.4f}"
             if step % config.log_every == 0 or step == total_steps:
-                logged = {key: float(value[0]) for key, value in jax.device_get(metrics).items()}
+                _stop_if_not_finite(*unchecked, checkpoints)
+                logged = {key: float(value[0]) for key, value in jax.device_get(metrics).items() if key != "finite"}
                 elapsed = time.perf_counter() - window_start
                 logged["examples_per_s"] = window_steps * config.batch_size / elapsed
                 logged |= held_out
@@ -171,6 +223,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
                 writer.write(step - 1, held_out)
                 logged |= held_out
             if step % config.checkpoint_every == 0 or step == total_steps:
+                _stop_if_not_finite(*unchecked, checkpoints)
                 checkpoint.save(checkpoints, step, _first_replica(replicated), meta)
     except _StopRequested as stop:
         progress.write(f"{stop}: saving a checkpoint at step {step} before exiting")

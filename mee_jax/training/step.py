@@ -119,10 +119,17 @@ def train_step_fn(
             total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name)
             return total, (terms, errors, mask)
 
-        (_, (terms, errors, mask)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        (total, (terms, errors, mask)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         grads = jax.lax.psum(grads, axis_name)
+        grad_norm = optax.tree.norm(grads)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
+        # A non-finite loss or gradient leaves the state as it was (the loop then stops with an error), so that
+        # NaN never reaches the parameters or a checkpoint.
+        finite = jnp.isfinite(total) & jnp.isfinite(grad_norm)
+        params, opt_state = jax.tree.map(
+            lambda new, old: jnp.where(finite, new, old), (params, opt_state), (state.params, state.opt_state)
+        )
 
         def entropy(_):
             samples, sample_mask = error_samples(errors, mask, granularity=objective.granularity)
@@ -134,7 +141,8 @@ def train_step_fn(
         is_logged_step = (completed % entropy_every == 0) | (completed == total_steps)
         metrics = {
             **terms,
-            "grad_norm": optax.tree.norm(grads),
+            "grad_norm": grad_norm,
+            "finite": finite,
             "learning_rate": jnp.asarray(learning_rate(state.step), jnp.float32),
             "error_entropy": jax.lax.cond(
                 is_logged_step, entropy, lambda _: jnp.float32(jnp.nan), None
