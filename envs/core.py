@@ -28,11 +28,12 @@ from envs.suites.base import (AT, CLOSE, IN, JOINT_KINDS, NO_GOAL, ON, OPEN, TUR
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
 EVALUATION_SEED = 0
-# Divergence bound (m/s for slide and free-joint linear dofs, rad/s for hinge and angular ones), twice the fastest
-# ordinary motion seen (random actions: a small box spun by a finger, ~100 rad/s at the very most, median control
-# step ~8; bench/results/physics_stability_cpu.md). A blow-up grows ~2× per control step, so it passes the bound
-# within a few steps of its start, long before values stop being finite.
-MAX_SPEED = 200.0
+# Divergence bound (m/s for slide and free-joint linear dofs, rad/s for hinge and angular ones), ~5× the fastest
+# ordinary motion seen: in MJX random-action runs a control step's largest |qvel| has median ~8 (the gripper
+# turning), 99.9th percentile 17–35, and brief spikes up to 190 (one step in 28,800, Goal; MuJoCo C on the same
+# scenes peaks at ~30); bench/results/physics_stability_cpu.md. A blow-up grows ~2× per control step, so it passes
+# the bound within a few steps of its start, long before values stop being finite.
+MAX_SPEED = 1000.0
 
 
 @functools.partial(jax.tree_util.register_dataclass,
