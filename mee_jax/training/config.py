@@ -227,11 +227,13 @@ PRESETS: dict[str, TrainConfig] = {
         checkpoint_every=2000,
         eval_trials=5,
     ),
-    # CPU, about an hour: the same recipe from pixels (both 32-px cameras + proprioception, no object state),
-    # with random-shift augmentation.
+    # CPU, under an hour: the same recipe from pixels (both 32-px cameras + proprioception, no object state),
+    # 50 demos per task, random-shift augmentation. Measured (bench/results/learning_cpu.md): success on the fixed
+    # states rises from 8% at 5k steps to 48% (24/50) at 20k; checkpoints every 2,500 steps are kept for
+    # `python -m mee_jax.evaluation.curve`.
     "demo-rgb": TrainConfig(
         suite="spatial",
-        demos_per_task=20,
+        demos_per_task=50,
         image_size=32,
         observation="rgb",
         model_preset="tiny",
@@ -247,7 +249,8 @@ PRESETS: dict[str, TrainConfig] = {
         replan_steps=2,
         log_every=100,
         validate_every=1000,
-        checkpoint_every=1000,
+        checkpoint_every=2500,
+        keep_checkpoints=8,
         eval_trials=5,
     ),
 }
