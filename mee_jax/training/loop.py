@@ -90,11 +90,16 @@ def _has_checkpoints(run_dir: pathlib.Path) -> bool:
     return directory.is_dir() and any(directory.iterdir())
 
 
-def _check_writable(run_dir: pathlib.Path) -> None:
-    """Refuses a run directory that cannot be created or written, before any work is done."""
-    existing = next(parent for parent in (run_dir, *run_dir.parents) if parent.exists())
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-        raise PermissionError(f"cannot write the run directory {run_dir}: {existing} is not a writable directory")
+def _make_run_dir(run_dir: pathlib.Path) -> bool:
+    """Creates ``run_dir`` (and its parents) and checks it is writable; returns whether it was created."""
+    created = not run_dir.exists()
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise OSError(f"cannot create the run directory {run_dir}: {error.strerror or error}") from None
+    if not os.access(run_dir, os.W_OK | os.X_OK):
+        raise PermissionError(f"the run directory {run_dir} is not writable")
+    return created
 
 
 def _first_replica(tree):
@@ -110,23 +115,9 @@ def _raise_stop(signum, frame):
     raise _StopRequested(signal.Signals(signum).name)
 
 
-def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
-    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl)."""
-    if workdir is None and resume:
-        raise ValueError("--resume needs the --workdir of the run to continue")
-    run_dir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
-    config_path = run_dir / CONFIG_FILE
-    if resume:
-        if not config_path.exists():
-            raise FileNotFoundError(f"--resume: {config_path} does not exist (nothing to resume)")
-        saved = TrainConfig.load(config_path)
-        if saved != config:
-            changed = {k: (v, getattr(config, k)) for k, v in saved.to_dict().items() if getattr(config, k) != v}
-            raise ValueError(f"--resume: {config_path} differs from the given config: {changed}")
-    elif _has_checkpoints(run_dir):
-        raise FileExistsError(f"{run_dir} already holds a run: pass --resume, or choose another --workdir")
-    _check_writable(run_dir)
-
+def _prepare(config: TrainConfig):
+    """Everything a run reads before it writes: its dataset (built on first use), the batches, the policy, the
+    held-out validator, the number of steps and the devices."""
     dataset_dir = dataset_dir_for(config)
     check_dataset_matches(dataset_dir, suite=config.suite, image_size=config.image_size,
                           needs_cameras="rgb" in config.observation)
@@ -148,9 +139,32 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     devices = jax.local_devices()
     if config.batch_size % len(devices):
         raise ValueError(f"batch_size {config.batch_size} does not split over {len(devices)} devices")
+    return dataset_dir, data, policy, validator, total_steps, devices
 
-    # Everything above only reads; the run directory is written from here on.
-    run_dir.mkdir(parents=True, exist_ok=True)
+
+def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
+    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl)."""
+    if workdir is None and resume:
+        raise ValueError("--resume needs the --workdir of the run to continue")
+    run_dir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
+    config_path = run_dir / CONFIG_FILE
+    if resume:
+        if not config_path.exists():
+            raise FileNotFoundError(f"--resume: {config_path} does not exist (nothing to resume)")
+        saved = TrainConfig.load(config_path)
+        if saved != config:
+            changed = {k: (v, getattr(config, k)) for k, v in saved.to_dict().items() if getattr(config, k) != v}
+            raise ValueError(f"--resume: {config_path} differs from the given config: {changed}")
+    elif _has_checkpoints(run_dir):
+        raise FileExistsError(f"{run_dir} already holds a run: pass --resume, or choose another --workdir")
+    created = _make_run_dir(run_dir)  # before any work, so that a path that cannot be written fails at once
+    try:
+        dataset_dir, data, policy, validator, total_steps, devices = _prepare(config)
+    except BaseException:
+        if created and not any(run_dir.iterdir()):  # nothing written: leave no directory behind
+            run_dir.rmdir()
+        raise
+
     config.save(config_path)
     optimizer = optimizer_for(config, total_steps)
     base_key = jax.random.key(config.seed)
