@@ -140,7 +140,9 @@ def bowl(name: str, rgba: RGBA, base_class: str = "object") -> str:
 
 def free_plate(name: str) -> str:
     """A plate that can be pushed (class ``support``); the body origin is the centre of its bottom face."""
-    return (f'<body name="{name}"><freejoint name="{name}_joint"/>'
+    # KEEP_INERTIA: the pushed plate keeps its geom inertia (with the isotropic one, the Goal expert's push failed
+    # 1 of 5 states); a flat 0.2 kg disc is not what random swipes spin up.
+    return (f'<body name="{name}">{KEEP_INERTIA}<freejoint name="{name}_joint"/>'
             + round_solid(f"{name}_geom", (0, 0, PLATE_HALF_HEIGHT), PLATE_RADIUS, PLATE_HALF_HEIGHT,
                           (0.93, 0.93, 0.9, 1), "support", mass=0.2)
             + '</body>')
@@ -185,6 +187,7 @@ _DEFAULTS = """
 </default>
 """
 
+KEEP_INERTIA = "<!-- keep geom inertia -->"  # right after a free body's <body> tag: `isotropic_inertia` skips it
 _FREE_BODY = re.compile(r'<body name="([^"]+)"><freejoint name="[^"]+"/>')
 
 

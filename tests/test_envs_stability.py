@@ -45,6 +45,9 @@ def test_free_bodies_get_isotropic_inertia_with_their_mass_and_centre_of_mass(su
     bodies = _free_bodies(fixed)
     assert bodies and bodies == _free_bodies(original)
     for b in bodies:
+        if fixed.body(b).name == "plate":  # scene.KEEP_INERTIA
+            np.testing.assert_array_equal(fixed.body_inertia[b], original.body_inertia[b])
+            continue
         np.testing.assert_allclose(fixed.body_mass[b], original.body_mass[b], rtol=1e-6)
         np.testing.assert_allclose(fixed.body_ipos[b], original.body_ipos[b], atol=1e-8)
         np.testing.assert_allclose(fixed.body_inertia[b], np.mean(original.body_inertia[b]), rtol=1e-6)
