@@ -200,6 +200,27 @@ def _check_number(name: str, value: float, *, low: float, high: float | None = N
         raise ValueError(f"{name} must be a finite number in {bounds}, got {value!r}")
 
 
+_DEMO = TrainConfig(
+    suite="spatial",
+    demos_per_task=100,
+    image_size=32,
+    observation="low_dim",
+    model_preset="tiny",
+    alpha=0.1,
+    batch_size=64,
+    epochs=1,
+    steps=10000,
+    learning_rate=1e-3,
+    weight_decay=1e-4,
+    grad_clip=1.0,
+    binarize_gripper=True,
+    replan_steps=2,
+    log_every=100,
+    validate_every=1000,
+    checkpoint_every=2000,
+    eval_trials=5,
+)
+
 PRESETS: dict[str, TrainConfig] = {
     # The appendix's small-model protocol (BC-Transformer; α per suite: 1.0 spatial/goal/long, 0.1 object).
     "paper-small": TrainConfig(binarize_gripper=True),
@@ -207,51 +228,20 @@ PRESETS: dict[str, TrainConfig] = {
     # BC-Transformer, T-MEE from one third of training; gripper binarised, chunks replanned every 2 steps.
     # 100 demos per task (90 trained on): with 50, the held-out yaw error over-fits after ~5k steps; replanning
     # every 2 steps beats closed-loop execution (28% -> 55% on seed-1 states) and 4 (48%).
-    "demo": TrainConfig(
-        suite="spatial",
-        demos_per_task=100,
-        image_size=32,
-        observation="low_dim",
-        model_preset="tiny",
-        alpha=0.1,
-        batch_size=64,
-        epochs=1,
-        steps=10000,
-        learning_rate=1e-3,
-        weight_decay=1e-4,
-        grad_clip=1.0,
-        binarize_gripper=True,
-        replan_steps=2,
-        log_every=100,
-        validate_every=1000,
-        checkpoint_every=2000,
-        eval_trials=5,
-    ),
+    "demo": _DEMO,
     # CPU, under an hour: the same recipe from pixels (both 32-px cameras + proprioception, no object state),
     # 50 demos per task, random-shift augmentation. Measured (bench/results/learning_cpu.md): success on the fixed
     # states rises from 8% at 5k steps to 48% (24/50) at 20k; checkpoints every 2,500 steps are kept for
     # `python -m mee_jax.evaluation.curve`.
-    "demo-rgb": TrainConfig(
-        suite="spatial",
+    "demo-rgb": dataclasses.replace(
+        _DEMO,
         demos_per_task=50,
-        image_size=32,
         observation="rgb",
-        model_preset="tiny",
-        alpha=0.1,
         batch_size=32,
-        epochs=1,
         steps=20000,
-        learning_rate=1e-3,
-        weight_decay=1e-4,
-        grad_clip=1.0,
         augment_shift=2,
-        binarize_gripper=True,
-        replan_steps=2,
-        log_every=100,
-        validate_every=1000,
         checkpoint_every=2500,
         keep_checkpoints=8,
-        eval_trials=5,
     ),
 }
 
@@ -291,11 +281,12 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Nam
     parser.add_argument("--workdir", default=None, help="run directory (default: under the cache directory)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --workdir from its last checkpoint")
     parser.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize()")
+    choices = _flag_choices()
     for field in dataclasses.fields(TrainConfig):
         base, optional = _field_type(field)
         flag = "--" + field.name.replace("_", "-")
         parser.add_argument(flag, dest=field.name, type=_parse_value(base, optional, field.name), default=argparse.SUPPRESS,
-                            choices=_flag_choices().get(field.name), metavar=field.name.upper())
+                            choices=choices.get(field.name), metavar=field.name.upper())
     args = parser.parse_args(argv)
     # Only the flags given (``--steps none`` sets None: train for ``epochs`` epochs).
     overrides = {field.name: getattr(args, field.name) for field in dataclasses.fields(TrainConfig)
