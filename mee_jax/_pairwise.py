@@ -6,10 +6,15 @@ Every MEE objective in :mod:`mee_jax.losses` is one instance of
 
 with x: (N, D), y: (M, D), and log-weights a: (N,), b: (M,) (−inf drops a point). Two evaluations:
 
-* ``dense``: builds the (N, M) logit matrix and lets JAX differentiate it. Exact, simple, O(N·M) memory.
+* ``dense``: builds the (N, M) logit matrix and lets JAX differentiate it. Exact, simple, O(N·M) memory: the
+  reference the streamed form is tested against.
 * ``blockwise``: streams over row blocks of x; the value keeps one (block, M) matrix alive at a time, and a
   custom VJP recomputes the blocks in the backward pass instead of storing them, so value and gradient need
   O(block·M + (N + M)·D) memory. This is what makes N = 10⁶ errors fit on one GPU.
+
+``auto`` (the default) is the streamed form at every size, in one block while N·M ≤ 2²²: its analytic gradient
+(two matrix products with the pair weights) is several times faster than autodiff through the (N, M, D) differences
+of the dense form even where everything fits (``bench/losses.py``), and it is the same sum.
 
 The gradient used by the custom VJP, with P_ij = exp(a_i + b_j − d_ij/2σ² − L) (the pair weights, Σ P = 1),
 r = P·1 and c = Pᵀ·1:
@@ -33,8 +38,6 @@ Method = Literal["auto", "dense", "blockwise"]
 
 # Pairs held in memory at once by the blockwise form (rows × columns of one logit block): 2²² float32 = 16 MiB.
 _PAIRS_PER_BLOCK = 1 << 22
-# "auto" switches to blockwise above this many pairs (N·M): 2048² float32 logits = 16 MiB.
-_DENSE_MAX_PAIRS = 2048 * 2048
 
 _HIGHEST = jax.lax.Precision.HIGHEST
 
@@ -109,7 +112,9 @@ def _blockwise_bwd(block_rows, residuals, cotangent):
         )
         return carry, (row_sum, p_y)
 
-    zeros = (jnp.zeros(y.shape[0], y.dtype), jnp.zeros_like(y), jnp.zeros((), x.dtype))
+    # Zeros derived from the inputs, so that inside shard_map they vary over the same mesh axes as the
+    # accumulated sums (scan demands equal carry types).
+    zeros = (jnp.zeros_like(y[:, 0]), jnp.zeros_like(y), jnp.zeros_like(x[0, 0]))
     (col_sum, pt_x, weighted_sq_dist), (row_sum, p_y) = jax.lax.scan(
         accumulate, zeros, (x_blocks, a_blocks)
     )
@@ -125,13 +130,11 @@ def _blockwise_bwd(block_rows, residuals, cotangent):
 _blockwise.defvjp(_blockwise_fwd, _blockwise_bwd)
 
 
-def resolve_method(method: Method, num_rows: int, num_cols: int) -> Literal["dense", "blockwise"]:
-    """The evaluation ``auto`` picks: dense while the N×M logit matrix is small, blockwise beyond."""
+def resolve_method(method: Method) -> Literal["dense", "blockwise"]:
+    """The evaluation a ``method`` names: ``auto`` is the streamed form (module docstring)."""
     if method not in ("auto", "dense", "blockwise"):
         raise ValueError(f"method must be 'auto', 'dense' or 'blockwise', got {method!r}")
-    if method == "auto":
-        return "dense" if num_rows * num_cols <= _DENSE_MAX_PAIRS else "blockwise"
-    return method
+    return "blockwise" if method == "auto" else method
 
 
 def log_kernel_sum(
@@ -150,7 +153,8 @@ def log_kernel_sum(
       x: (N, D) points. y: (M, D) points (pass the same array twice for a self-sum).
       log_weight_x: (N,) log-weights, −inf drops a point. log_weight_y: (M,) likewise.
       sigma: kernel bandwidth, > 0.
-      method: "dense", "blockwise", or "auto" (dense for N·M ≤ 2048², else blockwise).
+      method: "dense" (autodiff, the reference), "blockwise", or "auto" (= "blockwise"; one block while
+        N·M ≤ 2²²).
       block_rows: rows of x per block for the blockwise form, ≥ 1 (default: about 2²² pairs per block).
 
     Returns:
@@ -162,8 +166,11 @@ def log_kernel_sum(
     if block_rows is not None and block_rows <= 0:
         raise ValueError(f"block_rows must be >= 1, got {block_rows!r}")
     sigma = jnp.asarray(sigma, x.dtype)
-    if resolve_method(method, x.shape[0], y.shape[0]) == "dense":
+    if resolve_method(method) == "dense":
         return _dense(x, y, log_weight_x, log_weight_y, sigma)
     if block_rows is None:
         block_rows = max(1, min(x.shape[0], _PAIRS_PER_BLOCK // max(1, y.shape[0])))
+    # Inside shard_map the points vary over the mesh axes and a scalar σ does not; the custom VJP's cotangent of σ
+    # is computed from the points, so σ is given their type first (a no-op outside shard_map).
+    sigma = sigma + jnp.zeros_like(x[0, 0])
     return _blockwise(x, y, log_weight_x, log_weight_y, sigma, int(block_rows))

@@ -187,7 +187,8 @@ def tmee(
         scalar, unchecked when a ``jax.Array``.
       where: (...) bool, samples to keep; default all.
       axis_name: compute the loss of the global batch over this ``pmap``/``shard_map`` axis.
-      method: "dense" (N×N logits, plain autodiff), "blockwise" (O(N·block) memory, custom VJP) or "auto".
+      method: "dense" (N×N logits, plain autodiff: the reference), "blockwise" (O(N·block) memory, custom VJP)
+        or "auto" (the default: blockwise, in one block while N² ≤ 2²²).
       block_rows: rows per block for the blockwise form, ≥ 1.
 
     Returns:

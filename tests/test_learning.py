@@ -144,3 +144,27 @@ def test_held_out_errors_per_dimension_and_phase_by_hand():
     assert result["val_mse"] == pytest.approx((2 / 3 + 4 / 3 + 1) / 7)
     assert result["val_mse_holding"] == pytest.approx((2 + 2) / (2 * 7))  # window 0: x 1 + gripper 1, twice
     assert result["val_mse_free"] == pytest.approx((4 + 1) / 7)  # window 1's one kept step: y 4 + gripper 1
+
+
+def test_held_out_entropy_is_the_renyi_entropy_of_the_kept_error_vectors_at_the_fixed_bandwidth():
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    from mee_jax.training.validation import ENTROPY_SIGMA, held_out_errors
+
+    actions = np.zeros((2, 1, 2, 7), np.float32)
+    actions[0, 0, :, :] = [1, 0, 0, 0, 0, 0, 1]
+    actions[1, 0, :, :] = [0, 2, 0, 0, 0, 0, -1]
+    mask = np.array([[[True, True]], [[True, False]]])  # window 1's second step is dropped, whatever it holds
+    actions[1, 0, 1, :] = 1e6
+    policy = SimpleNamespace(act=lambda params, batch, rng: jnp.zeros((2, 2, 7)))
+    vectors = []
+    result = held_out_errors(policy, None, [{"actions": actions, "action_mask": mask}], vectors_out=vectors)
+    kept = -np.array([[1, 0, 0, 0, 0, 0, 1], [1, 0, 0, 0, 0, 0, 1], [0, 2, 0, 0, 0, 0, -1]], np.float64)
+    np.testing.assert_array_equal(vectors[0], kept)
+    # H2 = -log( 1/N^2 sum_ij N(e_i - e_j; 0, 2 sigma^2 I) ), the D-dim Gaussian density, in float64.
+    variance, dims = 2 * ENTROPY_SIGMA**2, kept.shape[1]
+    squared = ((kept[:, None] - kept[None]) ** 2).sum(-1)
+    density = np.exp(-squared / (2 * variance)) / (2 * np.pi * variance) ** (dims / 2)
+    assert result["val_entropy"] == pytest.approx(-np.log(density.mean()), rel=1e-5)

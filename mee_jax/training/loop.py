@@ -16,6 +16,7 @@ import signal
 import time
 
 import jax
+import numpy as np
 import tqdm
 from flax import jax_utils
 
@@ -31,6 +32,10 @@ from mee_jax.training.validation import Validator
 from mee_jax.training.step import init_state, learning_rate_schedule, make_train_step, optimizer_for
 
 CONFIG_FILE = "config.json"
+# The final policy's action errors on the held-out windows, (N, D) float32 in normalised units.
+HELD_OUT_ERRORS_FILE = "held_out_errors.npy"
+# What the data regime did: its fields, the episodes kept, the demonstrations per task, the majority tasks.
+REGIME_FILE = "data_regime.json"
 
 
 def default_workdir(config: TrainConfig) -> pathlib.Path:
@@ -143,7 +148,8 @@ def _prepare(config: TrainConfig):
 
 
 def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
-    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl)."""
+    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl,
+    summary.json when finished, :data:`REGIME_FILE`, and :data:`HELD_OUT_ERRORS_FILE` when it validates)."""
     if workdir is None and resume:
         raise ValueError("--resume needs the --workdir of the run to continue")
     run_dir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
@@ -166,6 +172,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         raise
 
     config.save(config_path)
+    (run_dir / REGIME_FILE).write_text(json.dumps(data.regime_record, indent=2) + "\n")
     optimizer = optimizer_for(config, total_steps)
     base_key = jax.random.key(config.seed)
     first_batch = next(data.loader.from_batch(0))
@@ -221,8 +228,11 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             progress.update(1)
             held_out = {}
             if validator is not None and (step % config.validate_every == 0 or step == total_steps):
-                held_out = validator(_first_replica(replicated).params)
+                vectors = [] if step == total_steps else None
+                held_out = validator(_first_replica(replicated).params, vectors)
                 held_out_shown = f"{held_out['val_mse']:.4f}"
+                if vectors:  # the final policy's held-out errors, for the study's error-distribution figure
+                    np.save(run_dir / HELD_OUT_ERRORS_FILE, vectors[0].astype(np.float32))
             if step % config.log_every == 0 or step == total_steps:
                 _stop_if_not_finite(*unchecked, checkpoints)
                 logged = {key: float(value[0]) for key, value in jax.device_get(metrics).items() if key != "finite"}

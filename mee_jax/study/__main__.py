@@ -1,0 +1,73 @@
+"""``python -m mee_jax.study``: train and evaluate objectives × regimes × seeds, then write the report.
+
+    python -m mee_jax.study --out studies/spatial --objectives mse tmee --seeds 5 \\
+        --regimes standard action_noise=cauchy action_noise=impulse few_shot=0.2 imbalance=10
+
+    # the σ × α sensitivity grid of T-MEE against MSE, 3 seeds, 6,000 steps per run
+    python -m mee_jax.study --out studies/grid --objectives mse "tmee:alpha=0.1|1:sigma=0.25|0.5|1" --seeds 3 \\
+        --set steps=6000
+
+Started again with the same flags, a study skips the runs it finished and resumes an interrupted one. Writes
+``OUT/study.json``, ``OUT/study.md`` (tables, figures linked), ``OUT/*.png`` and ``OUT/runs/<regime>/<arm>/seed<N>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from mee_jax.study.spec import StudySpec, StudySpecError, base_config, parse_objectives, parse_regimes, parse_seeds
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m mee_jax.study", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, help="study directory (created; reused to resume)")
+    parser.add_argument("--preset", default="demo", help="train.py preset every run starts from (default demo)")
+    parser.add_argument("--set", dest="assignments", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a train.py flag for every run, e.g. --set steps=6000 (repeatable)")
+    parser.add_argument("--objectives", nargs="+", default=["mse", "tmee"],
+                        help="objective tokens: loss[:field=v1|v2...], fields alpha, sigma, sigma_w, granularity, "
+                             "warmup_fraction (default: mse tmee)")
+    parser.add_argument("--regimes", nargs="+", default=["standard"],
+                        help="regime tokens: standard, few_shot=R, imbalance=M, action_noise=cauchy|impulse, "
+                             "image_noise=gaussian|salt_and_pepper|motion_blur, joined with + (default standard)")
+    parser.add_argument("--seeds", default="3", help="a count (0..N-1) or a comma-separated list (default 3)")
+    parser.add_argument("--vary-data-seed", action="store_true",
+                        help="draw the regime's data (few-shot picks, noise) with each run's seed, not data seed 0")
+    parser.add_argument("--trials", type=int, default=50, help="evaluation initial states per task (default 50)")
+    parser.add_argument("--eval-seed", type=int, default=None, help="initial-state seed (default: the fixed set)")
+    parser.add_argument("--jobs", type=int, default=1, help="runs at once, each in its own process (default 1)")
+    parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished runs")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    from envs import platform
+    from mee_jax.data.cache import cache_dir
+
+    compilation_cache = cache_dir() / "xla"
+    platform.configure(compilation_cache=compilation_cache)
+    from mee_jax.study.report import write_report
+    from mee_jax.study.runner import run_study
+
+    try:
+        spec = StudySpec(base=base_config(args.preset, args.assignments), arms=parse_objectives(args.objectives),
+                         regimes=parse_regimes(args.regimes), seeds=parse_seeds(args.seeds),
+                         vary_data_seed=args.vary_data_seed)
+        if args.report_only:
+            study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed)
+        else:
+            study = run_study(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, jobs=args.jobs,
+                              compilation_cache=compilation_cache)
+    except (StudySpecError, ValueError, OSError) as error:
+        if os.environ.get("MEE_JAX_TRACEBACK"):
+            raise
+        sys.exit(f"mee_jax.study: error: {error}")
+    print(f"{study['progress']}; report: {os.path.join(args.out, 'study.md')}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,393 @@
+"""The paper's figures for a study of objectives: error distributions, training curves, a radar chart of success,
+a σ×α sensitivity grid.
+
+* :func:`plot_error_distributions` — held-out action errors of each arm in one shared PCA plane (the paper's
+  Figure "PCA visualization of action error distributions"), with each arm's quadratic Rényi entropy, and the
+  per-dimension marginals beneath.
+* :func:`plot_training_curves` — logged metrics against the training step, mean and min–max band over seeds.
+* :func:`plot_radar` — success rate per suite (or data regime) of each arm, as in the paper's few-shot radar plots.
+* :func:`plot_sensitivity_grid` — one number per (σ, α) as an annotated heat map (the hyperparameter sensitivity).
+
+Every plot function writes a PNG (dpi 120), closes its figure and returns the path. Matplotlib is imported only
+when a figure is drawn, with the non-interactive Agg backend, so that headless jobs and tests need no display.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+from collections.abc import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+from mee_jax.diagnostics import renyi_entropy
+
+_DPI = 120
+_BINS = 40
+_RADIAL_TICKS = (0.25, 0.5, 0.75, 1.0)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# PCA of error sets
+
+
+def pca_fit(errors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The top two principal directions of an error set, for projecting several arms onto one common plane.
+
+    Uses the SVD of the centred matrix (no covariance matrix is formed). The sign of each direction is made
+    deterministic, so that figures of reruns are not mirrored: each row's entry of largest magnitude is positive.
+    With fewer than two directions (D == 1), the missing rows are zeros with variance 0.
+
+    Args:
+      errors: (N, D) float, N ≥ 1 samples.
+
+    Returns:
+      mean: (D,). components: (2, D), unit rows (or zero rows past min(N, D)). variance: (2,), the variance
+      along each direction with ddof=1 (0 when N == 1).
+    """
+    errors = np.asarray(errors, np.float64)  # (N, D)
+    if errors.ndim != 2 or errors.shape[0] < 1 or errors.shape[1] < 1:
+        raise ValueError(f"errors must be (N, D) with N, D >= 1, got shape {errors.shape}")
+    count, dim = errors.shape
+    mean = errors.mean(axis=0)  # (D,)
+    _, singular, right = np.linalg.svd(errors - mean, full_matrices=False)  # singular (K,), right (K, D)
+    kept = min(2, singular.shape[0])
+    components = np.zeros((2, dim))  # (2, D)
+    components[:kept] = right[:kept]
+    variance = np.zeros(2)  # (2,)
+    variance[:kept] = singular[:kept] ** 2 / max(count - 1, 1)
+    for row in components[:kept]:
+        if row[np.argmax(np.abs(row))] < 0:
+            row *= -1.0
+    return mean, components, variance
+
+
+def pca_project(errors: np.ndarray, mean: np.ndarray, components: np.ndarray) -> np.ndarray:
+    """Coordinates (N, 2) of errors (N, D) along components (2, D) about mean (D,)."""
+    return (np.asarray(errors, np.float64) - mean) @ np.asarray(components).T
+
+
+def renyi_entropies(errors_by_arm: dict[str, np.ndarray], sigma: float) -> dict[str, float]:
+    """Quadratic Rényi entropy H₂ (nats) of each arm's error set (N_arm, D), with Parzen kernel width sigma.
+
+    A lower H₂ means a more compact error distribution, which is what the MEE objectives aim for; the value is
+    a differential entropy (see :func:`mee_jax.diagnostics.renyi_entropy`), so it may be negative.
+    """
+    return {arm: float(renyi_entropy(jnp.asarray(errors), sigma=sigma)) for arm, errors in errors_by_arm.items()}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Shared plotting helpers
+
+
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend, imported only when a figure is drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(figure, out: str | pathlib.Path) -> pathlib.Path:
+    """Writes the figure as a PNG (creating the folder), closes it, and returns the path."""
+    plt = _pyplot()
+    out = pathlib.Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=_DPI)
+    plt.close(figure)
+    return out
+
+
+def _no_data(out: str | pathlib.Path, title: str) -> pathlib.Path:
+    """A figure that says "no data", so that a report always has an image where it expects one."""
+    plt = _pyplot()
+    figure, axis = plt.subplots(figsize=(5, 3))
+    axis.text(0.5, 0.5, "no data", ha="center", va="center", fontsize=14, transform=axis.transAxes)
+    axis.set_axis_off()
+    axis.set_title(title)
+    return _save(figure, out)
+
+
+def _padded_limits(values: np.ndarray, pad: float = 0.1) -> tuple[float, float]:
+    """The 1st–99th percentile range of values (M,), widened by pad of its span on each side (0.5 if empty span).
+
+    Percentiles rather than the extremes keep a few outliers from shrinking the bulk to a dot.
+    """
+    low, high = np.percentile(values, [1.0, 99.0])
+    span = high - low
+    margin = pad * span if span > 0 else 0.5
+    return float(low - margin), float(high + margin)
+
+
+def _display(name: str, labels: dict[str, str] | None) -> str:
+    """The display name of a metric key or an arm: labels[name] when given, else the name itself."""
+    return (labels or {}).get(name, name)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Error distributions
+
+
+def _checked_error_sets(errors_by_arm: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The arms' error sets as float64 (N_arm, D) arrays, checked non-empty and of one common D."""
+    if not errors_by_arm:
+        raise ValueError("errors_by_arm is empty")
+    arrays = {arm: np.asarray(errors, np.float64) for arm, errors in errors_by_arm.items()}
+    dims = {arm: errors.shape[-1] if errors.ndim == 2 else None for arm, errors in arrays.items()}
+    bad = {arm: errors.shape for arm, errors in arrays.items() if errors.ndim != 2 or errors.shape[0] < 1}
+    if bad:
+        raise ValueError(f"each arm's errors must be (N, D) with N >= 1; got {bad}")
+    if len(set(dims.values())) != 1:
+        raise ValueError(f"all arms must have the same action dimension, got {dims}")
+    return arrays
+
+
+def plot_error_distributions(
+    errors_by_arm: dict[str, np.ndarray],
+    out: str | pathlib.Path,
+    *,
+    sigma: float,
+    dim_names: Sequence[str] | None = None,
+    title: str = "",
+) -> pathlib.Path:
+    """Each arm's held-out action errors in one shared PCA plane (top row), and per-dimension marginals (bottom).
+
+    The PCA is fitted once on all arms' errors together, so that every panel shows the same plane and the
+    arms' shapes can be compared directly. Top panels are 2-D densities on common axis limits (the 1st–99th
+    percentiles of all projected points, padded; the outer tails fall outside) and one shared log colour scale,
+    each titled with the arm's quadratic Rényi entropy H₂ at Parzen width sigma. Bottom panels overlay the arms'
+    density histograms of each action dimension on common bins, with a log count axis that shows the tails.
+
+    Args:
+      errors_by_arm: arm → (N_arm, D) action errors (prediction − expert, normalised units).
+      out: the PNG to write. sigma: Parzen kernel width for H₂. dim_names: D names (default "0".."D-1").
+    """
+    from matplotlib.colors import LogNorm
+
+    plt = _pyplot()
+    arrays = _checked_error_sets(errors_by_arm)
+    arms = list(arrays)
+    dim = next(iter(arrays.values())).shape[1]
+    names = [str(index) for index in range(dim)] if dim_names is None else [str(name) for name in dim_names]
+    if len(names) != dim:
+        raise ValueError(f"dim_names has {len(names)} names for {dim} action dimensions")
+
+    pooled = np.concatenate(list(arrays.values()))  # (ΣN, D)
+    mean, components, variance = pca_fit(pooled)
+    total = float(np.var(pooled, axis=0, ddof=1).sum()) if pooled.shape[0] > 1 else 0.0
+    share = 100.0 * variance / total if total > 0 else np.zeros(2)  # (2,) % of all variance
+    projected = {arm: pca_project(errors, mean, components) for arm, errors in arrays.items()}  # arm → (N, 2)
+    everything = np.concatenate(list(projected.values()))  # (ΣN, 2)
+    limits = [_padded_limits(everything[:, axis]) for axis in range(2)]
+    densities = {arm: np.histogram2d(points[:, 0], points[:, 1], bins=_BINS, range=limits, density=True)
+                 for arm, points in projected.items()}  # arm → ((bins, bins) density, x edges, y edges)
+    positive = np.concatenate([hist[0][hist[0] > 0] for hist in densities.values()])
+    low, high = (positive.min(), positive.max()) if positive.size else (1e-3, 1.0)
+    norm = LogNorm(vmin=low, vmax=high if high > low else low * 10.0)
+    entropies = renyi_entropies(arrays, sigma)
+
+    width = max(3.2 * len(arms) + 1.0, 1.9 * dim, 6.0)
+    figure = plt.figure(figsize=(width, 6.8), layout="constrained")
+    top, bottom = figure.subfigures(2, 1, height_ratios=[1.35, 1.0])
+    plane_axes = np.atleast_1d(top.subplots(1, len(arms), sharex=True, sharey=True))
+    for axis, arm in zip(plane_axes, arms):
+        hist, x_edges, y_edges = densities[arm]
+        mesh = axis.pcolormesh(x_edges, y_edges, np.ma.masked_equal(hist.T, 0.0), norm=norm, cmap="viridis")
+        axis.set(xlim=limits[0], ylim=limits[1], title=f"{arm}\nH₂ = {entropies[arm]:.3f}",
+                 xlabel=f"PC1 ({share[0]:.0f}% var)")
+    plane_axes[0].set_ylabel(f"PC2 ({share[1]:.0f}%)")
+    top.colorbar(mesh, ax=list(plane_axes), label="density", shrink=0.9)
+
+    dim_axes = np.atleast_1d(bottom.subplots(1, dim))
+    colours = {arm: f"C{index % 10}" for index, arm in enumerate(arms)}
+    for index, (axis, name) in enumerate(zip(dim_axes, names)):
+        edges = np.linspace(*_padded_limits(pooled[:, index], pad=0.05), _BINS + 1)
+        for arm, errors in arrays.items():
+            axis.hist(errors[:, index], bins=edges, density=True, histtype="step", log=True,
+                      color=colours[arm], label=arm)
+        axis.set_title(name, fontsize=9)
+        axis.tick_params(labelsize=7)
+    dim_axes[0].set_ylabel("density")
+    bottom.supxlabel("action error per dimension (normalised)", fontsize=9)
+    handles, names_shown = dim_axes[0].get_legend_handles_labels()
+    bottom.legend(handles, names_shown, loc="outside right center", fontsize=8)  # beside, not over, the bins
+    if title:
+        figure.suptitle(title)
+    return _save(figure, out)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Training curves
+
+
+def _seed_band(seeds: list[list[dict]], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, min and max over seeds of metric key at the steps that every seed logged it (rows without it skipped).
+
+    Only common steps are used so that the mean at a step is never over a changing subset of seeds. A step
+    logged twice by one seed (a resumed run) takes the later row. Returns (steps, mean, low, high), each (T,),
+    T = 0 when some seed never logged the key.
+    """
+    per_seed = []
+    for rows in seeds:
+        logged = {int(row["step"]): float(row[key]) for row in rows if row.get(key) is not None}
+        per_seed.append(logged)
+    if not per_seed:
+        empty = np.zeros(0)
+        return empty, empty, empty, empty
+    steps = sorted(set.intersection(*(set(logged) for logged in per_seed)))
+    values = np.array([[logged[step] for step in steps] for logged in per_seed]).reshape(len(per_seed), -1)
+    return np.asarray(steps, np.int64), values.mean(axis=0), values.min(axis=0), values.max(axis=0)
+
+
+def plot_training_curves(
+    curves: dict[str, list[list[dict]]],
+    out: str | pathlib.Path,
+    *,
+    keys: Sequence[str] = ("val_mse", "val_entropy"),
+    labels: dict[str, str] | None = None,
+    title: str = "",
+) -> pathlib.Path:
+    """One panel per metric key: each arm's mean over seeds against the step, with the min–max band of the seeds.
+
+    Args:
+      curves: arm → one list per seed of metric rows (dicts with "step" and some of the keys, as in metrics.jsonl).
+      keys: metrics to draw; a key that no arm logged is left out, and a figure saying "no data" is written when
+        none was logged.
+      labels: display names, looked up for both the metric keys (a panel's y label) and the arms (the legend);
+        a name not in it is shown as it is.
+    """
+    plt = _pyplot()
+    bands = {key: {arm: band for arm, seeds in curves.items() if (band := _seed_band(seeds, key))[0].size}
+             for key in keys}
+    drawn = [key for key in keys if bands[key]]
+    if not drawn:
+        return _no_data(out, title)
+    figure, axes = plt.subplots(1, len(drawn), figsize=(4.8 * len(drawn), 3.6), squeeze=False, layout="constrained")
+    colours = {arm: f"C{index % 10}" for index, arm in enumerate(curves)}
+    for axis, key in zip(axes[0], drawn):
+        for arm, (steps, mean, low, high) in bands[key].items():
+            axis.plot(steps, mean, color=colours[arm], label=_display(arm, labels))
+            axis.fill_between(steps, low, high, color=colours[arm], alpha=0.2, linewidth=0)
+        axis.set(xlabel="training step", ylabel=_display(key, labels))
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+    if title:
+        figure.suptitle(title)
+    return _save(figure, out)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Radar chart of success
+
+
+def _radar_axes(rates: dict[str, dict[str, float]]) -> list[str]:
+    """The union of the arms' axis labels, in the order first seen (arm by arm, label by label)."""
+    return list(dict.fromkeys(label for by_label in rates.values() for label in by_label))
+
+
+def _rate_matrix(rates: dict[str, dict[str, float]], axes: list[str]) -> np.ndarray:
+    """(arms, axes) success rates, NaN where an arm has no value; checked to lie in [0, 1]."""
+    matrix = np.array([[np.nan if (value := by_label.get(label)) is None else float(value) for label in axes]
+                       for by_label in rates.values()]).reshape(len(rates), len(axes))
+    finite = matrix[np.isfinite(matrix)]
+    if np.any((finite < 0) | (finite > 1)):
+        raise ValueError(f"success rates must lie in [0, 1], got {finite[(finite < 0) | (finite > 1)].tolist()}")
+    return matrix
+
+
+def plot_radar(rates: dict[str, dict[str, float]], out: str | pathlib.Path, *, title: str = "") -> pathlib.Path:
+    """Success rate per suite (or data regime) of each arm as one closed polygon on a radar chart.
+
+    The axes are the union of all arms' labels in first-seen order. An arm without a value on an axis gets NaN
+    there, which leaves a gap in its polygon (its other points are still marked, and its area is filled only
+    when complete). A radar needs at least three axes to enclose an area, so with one or two axes overall a
+    grouped bar chart of the same numbers is drawn instead.
+
+    Args:
+      rates: arm → axis label → success rate in [0, 1].
+    """
+    plt = _pyplot()
+    axes_labels = _radar_axes(rates)
+    if not axes_labels:
+        return _no_data(out, title)
+    matrix = _rate_matrix(rates, axes_labels)  # (arms, K)
+    colours = [f"C{index % 10}" for index in range(len(rates))]
+    if len(axes_labels) < 3:
+        figure, axis = plt.subplots(figsize=(1.6 + 1.4 * len(axes_labels) * max(len(rates), 2), 3.6),
+                                    layout="constrained")
+        width = 0.8 / len(rates)
+        positions = np.arange(len(axes_labels))
+        for index, (arm, row) in enumerate(zip(rates, matrix)):
+            axis.bar(positions + (index - (len(rates) - 1) / 2) * width, row, width, label=arm, color=colours[index])
+        axis.set_xticks(positions, axes_labels)
+        axis.set(ylim=(0, 1), yticks=(0.0, *_RADIAL_TICKS), ylabel="success rate", title=title)
+        axis.grid(axis="y", alpha=0.3)
+        axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+        return _save(figure, out)
+
+    angles = np.linspace(0.0, 2.0 * math.pi, len(axes_labels), endpoint=False)  # (K,)
+    closed = np.append(angles, angles[0])  # (K + 1,)
+    figure, axis = plt.subplots(figsize=(6.2, 5.0), subplot_kw={"projection": "polar"}, layout="constrained")
+    for index, (arm, row) in enumerate(zip(rates, matrix)):
+        ring = np.append(row, row[0])  # (K + 1,)
+        axis.plot(closed, ring, marker="o", color=colours[index], label=arm)
+        if np.all(np.isfinite(row)):
+            axis.fill(closed, ring, color=colours[index], alpha=0.12)
+    axis.set_xticks(angles, axes_labels)
+    axis.set_ylim(0.0, 1.0)
+    axis.set_yticks(_RADIAL_TICKS, [f"{tick:.2f}" for tick in _RADIAL_TICKS], fontsize=7)
+    axis.set_rlabel_position(90.0 / len(axes_labels))
+    axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.08, 1.05))
+    if title:
+        axis.set_title(title, pad=18)
+    return _save(figure, out)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Sensitivity grid
+
+
+def _sensitivity_matrix(values: dict[tuple[float, float], float]) -> tuple[list[float], list[float], np.ndarray]:
+    """(sigmas, alphas, grid): the sorted unique σ and α, and grid (n_σ, n_α) with grid[i, j] = values[(σ_i, α_j)],
+    NaN where a pair is missing (or its value is None)."""
+    sigmas = sorted({float(sigma) for sigma, _ in values})
+    alphas = sorted({float(alpha) for _, alpha in values})
+    grid = np.full((len(sigmas), len(alphas)), np.nan)
+    for (sigma, alpha), value in values.items():
+        if value is not None:
+            grid[sigmas.index(float(sigma)), alphas.index(float(alpha))] = float(value)
+    return sigmas, alphas, grid
+
+
+def plot_sensitivity_grid(
+    values: dict[tuple[float, float], float],
+    out: str | pathlib.Path,
+    *,
+    label: str,
+    title: str = "",
+) -> pathlib.Path:
+    """A heat map of one number per (σ, α) — σ up the y axis, α along x — each cell annotated, missing cells blank.
+
+    Args:
+      values: (sigma, alpha) → value (e.g. a success rate). label: what the value is (the colour bar's label).
+    """
+    plt = _pyplot()
+    sigmas, alphas, grid = _sensitivity_matrix(values)
+    if not np.isfinite(grid).any():
+        return _no_data(out, title)
+    figure, axis = plt.subplots(figsize=(1.6 + 0.9 * len(alphas), 1.4 + 0.6 * len(sigmas)), layout="constrained")
+    image = axis.imshow(np.ma.masked_invalid(grid), origin="lower", aspect="auto", cmap="viridis")
+    low, high = image.norm.vmin, image.norm.vmax
+    for (row, column), value in np.ndenumerate(grid):
+        if np.isfinite(value):
+            bright = high > low and (value - low) / (high - low) > 0.6  # viridis turns yellow near the top
+            axis.text(column, row, f"{value:.2f}", ha="center", va="center", fontsize=8,
+                      color="black" if bright else "white")
+    axis.set_xticks(range(len(alphas)), [f"{alpha:g}" for alpha in alphas])
+    axis.set_yticks(range(len(sigmas)), [f"{sigma:g}" for sigma in sigmas])
+    axis.set(xlabel="α (loss weight)", ylabel="σ (kernel width)", title=title)
+    figure.colorbar(image, ax=axis, label=label)
+    return _save(figure, out)

@@ -1,0 +1,228 @@
+"""What a study trains: objectives (arms) × data regimes × seeds, each cell one ``TrainConfig``.
+
+A study is written on the command line as short tokens, parsed here into frozen specs and validated in full
+before anything is trained, so that a typo in the fifth regime fails at once, naming it:
+
+* an **objective** token is ``loss`` or ``loss:field=value:...`` with fields ``alpha``, ``sigma``, ``sigma_w``,
+  ``granularity``, ``warmup_fraction``; a value may list alternatives with ``|`` and the token expands to their
+  product, so ``tmee:alpha=0.1|1:sigma=0.25|0.5|1`` is the paper's σ × α sensitivity grid (6 arms);
+* a **regime** token is ``standard`` or ``+``-joined parts ``few_shot=R``, ``imbalance=M`` (M demonstrations for
+  the minority tasks, :class:`mee_jax.data.regimes.DataRegime`'s majority of 40 for the others),
+  ``action_noise=KIND``, ``image_noise=KIND``, e.g. ``few_shot=0.2+action_noise=cauchy``.
+
+A seed sets ``TrainConfig.seed`` (the policy's initialisation and the batch order). The dataset and the regime's
+draws (which demonstrations a few-shot run keeps, the noise added) use ``data_seed``, fixed for the whole study
+unless ``vary_data_seed`` makes it follow the seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import re
+
+from mee_jax.data.noise import ACTION_NOISES, IMAGE_NOISES
+from mee_jax.losses import MEE_LOSSES
+from mee_jax.training.config import PRESETS, TrainConfig
+
+LOSSES = ("mse", *MEE_LOSSES)
+# Objective fields an arm may set, with their parsers.
+_OBJECTIVE_FIELDS = {"alpha": float, "sigma": float, "sigma_w": float, "warmup_fraction": float, "granularity": str}
+# Regime part name -> (TrainConfig field, parser, allowed values or None).
+_REGIME_PARTS = {
+    "few_shot": ("few_shot_fraction", float, None),
+    "imbalance": ("imbalance_minority_demos", int, None),
+    "action_noise": ("action_noise", str, ACTION_NOISES),
+    "image_noise": ("image_noise", str, IMAGE_NOISES),
+}
+
+
+class StudySpecError(ValueError):
+    """A study specification that cannot be run (an unknown objective, regime, field or value)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    """One objective: ``loss`` with the objective fields in ``settings`` (the rest from the base config)."""
+
+    loss: str
+    settings: tuple[tuple[str, object], ...] = ()
+
+    @property
+    def name(self) -> str:
+        """``tmee`` or ``tmee_alpha1_sigma0.5``: a label and a directory name."""
+        return "_".join([self.loss, *(f"{key}{_format(value)}" for key, value in self.settings)])
+
+    @property
+    def is_baseline(self) -> bool:
+        return self.loss == "mse"
+
+    def overrides(self) -> dict:
+        return {"loss": self.loss, **dict(self.settings)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Regime:
+    """One training-data regime: ``TrainConfig`` regime fields to set (none: the standard regime)."""
+
+    name: str
+    fields: tuple[tuple[str, object], ...] = ()
+
+    def overrides(self) -> dict:
+        return dict(self.fields)
+
+    @property
+    def image_noise(self) -> str | None:
+        return dict(self.fields).get("image_noise")
+
+    @property
+    def imbalanced(self) -> bool:
+        return "imbalance_minority_demos" in dict(self.fields)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One cell of the study: an arm trained under a regime with a seed; ``config`` is what train() gets."""
+
+    arm: Arm
+    regime: Regime
+    seed: int
+    config: TrainConfig
+
+    @property
+    def key(self) -> str:
+        """``regime/arm/seedN``: the run's directory under the study's ``runs/``."""
+        return f"{self.regime.name}/{self.arm.name}/seed{self.seed}"
+
+
+@dataclasses.dataclass(frozen=True)
+class StudySpec:
+    """The base config, and the arms, regimes and seeds crossed over it."""
+
+    base: TrainConfig
+    arms: tuple[Arm, ...]
+    regimes: tuple[Regime, ...]
+    seeds: tuple[int, ...]
+    vary_data_seed: bool = False
+
+    def __post_init__(self):
+        if not self.arms or not self.regimes or not self.seeds:
+            raise StudySpecError("a study needs at least one objective, one regime and one seed")
+        for kind, names in (("objective", [a.name for a in self.arms]), ("regime", [r.name for r in self.regimes])):
+            duplicates = sorted({n for n in names if names.count(n) > 1})
+            if duplicates:
+                raise StudySpecError(f"{kind} {duplicates[0]!r} is listed twice")
+        if len(set(self.seeds)) != len(self.seeds) or min(self.seeds) < 0:
+            raise StudySpecError(f"seeds must be distinct and >= 0, got {list(self.seeds)}")
+        self.runs()  # every cell's TrainConfig validates before anything is trained
+
+    def runs(self) -> list[RunSpec]:
+        """Every cell, regime-major then seed then arm, so that a partial study has whole seed pairs first."""
+        cells = []
+        for regime, seed, arm in itertools.product(self.regimes, self.seeds, self.arms):
+            changes = {**arm.overrides(), **regime.overrides(), "seed": seed, "eval_trials": 0}
+            if self.vary_data_seed:
+                changes["data_seed"] = seed
+            try:
+                config = dataclasses.replace(self.base, **changes)
+            except ValueError as error:
+                raise StudySpecError(f"objective {arm.name!r} under regime {regime.name!r}: {error}") from None
+            cells.append(RunSpec(arm, regime, seed, config))
+        return cells
+
+    @property
+    def baseline(self) -> Arm | None:
+        """The MSE arm the others are compared with (None if the study has none)."""
+        return next((arm for arm in self.arms if arm.is_baseline), None)
+
+    def to_dict(self) -> dict:
+        return {
+            "base": self.base.to_dict(),
+            "objectives": [{"name": a.name, **a.overrides()} for a in self.arms],
+            "regimes": [{"name": r.name, **r.overrides()} for r in self.regimes],
+            "seeds": list(self.seeds),
+            "vary_data_seed": self.vary_data_seed,
+        }
+
+
+def _format(value: object) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _parse_value(token: str, key: str, text: str, parser: type) -> object:
+    try:
+        return parser(text)
+    except ValueError:
+        raise StudySpecError(f"{token!r}: {key} must be a {parser.__name__}, got {text!r}") from None
+
+
+def parse_objectives(tokens: list[str]) -> tuple[Arm, ...]:
+    """Arms from objective tokens (module docstring); ``|`` alternatives expand to their product."""
+    arms = []
+    for token in tokens:
+        loss, *assignments = token.split(":")
+        if loss not in LOSSES:
+            raise StudySpecError(f"unknown objective {loss!r} in {token!r}; choose from {', '.join(LOSSES)}")
+        choices = []
+        for assignment in assignments:
+            key, _, text = assignment.partition("=")
+            if key not in _OBJECTIVE_FIELDS or not text:
+                raise StudySpecError(f"{token!r}: expected field=value with a field among "
+                                     f"{', '.join(_OBJECTIVE_FIELDS)}, got {assignment!r}")
+            choices.append([(key, _parse_value(token, key, value, _OBJECTIVE_FIELDS[key])) for value in text.split("|")])
+        arms += [Arm(loss, tuple(combination)) for combination in itertools.product(*choices)]
+    return tuple(arms)
+
+
+def parse_regimes(tokens: list[str]) -> tuple[Regime, ...]:
+    """Regimes from regime tokens (module docstring)."""
+    regimes = []
+    for token in tokens:
+        if token == "standard":
+            regimes.append(Regime("standard"))
+            continue
+        fields = []
+        for part in token.split("+"):
+            key, _, text = part.partition("=")
+            if key not in _REGIME_PARTS or not text:
+                raise StudySpecError(f"unknown regime {part!r} in {token!r}; expected standard or "
+                                     f"{', '.join(f'{k}=...' for k in _REGIME_PARTS)}")
+            field, parser, allowed = _REGIME_PARTS[key]
+            value = _parse_value(token, key, text, parser)
+            if allowed is not None and value not in allowed:
+                raise StudySpecError(f"unknown {key} {value!r} in {token!r}; choose from {', '.join(allowed)}")
+            fields.append((field, value))
+        regimes.append(Regime(re.sub(r"[^A-Za-z0-9_.=+-]", "_", token), tuple(fields)))
+    return tuple(regimes)
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``5`` -> seeds 0..4; ``0,3,7`` -> those seeds."""
+    try:
+        if "," in text:
+            return tuple(int(part) for part in text.split(","))
+        count = int(text)
+    except ValueError:
+        raise StudySpecError(f"seeds: expected a count or a comma-separated list, got {text!r}") from None
+    if count < 1:
+        raise StudySpecError(f"seeds: a count must be >= 1, got {count}")
+    return tuple(range(count))
+
+
+def base_config(preset: str, assignments: list[str]) -> TrainConfig:
+    """The ``preset`` with ``field=value`` assignments (train.py's flags, underscores or dashes)."""
+    from mee_jax.training.config import parse_args
+
+    if preset not in PRESETS:
+        raise StudySpecError(f"unknown preset {preset!r}; choose from {', '.join(sorted(PRESETS))}")
+    flags = ["--preset", preset]
+    for assignment in assignments:
+        key, _, value = assignment.partition("=")
+        if not key or not _:
+            raise StudySpecError(f"--set expects field=value, got {assignment!r}")
+        flags += ["--" + key.replace("_", "-"), value]
+    try:
+        config, _args = parse_args(flags)
+    except SystemExit:  # argparse printed what is wrong
+        raise StudySpecError(f"invalid base config flags: {' '.join(flags)}") from None
+    return config

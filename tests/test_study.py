@@ -1,0 +1,202 @@
+"""The study tool: its tokens, its statistics against hand-computed cases, its report from hand-made cells, early
+refusal of a bad study, and a killed study that resumes to the same study.json."""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mee_jax.study.report import summarise
+from mee_jax.study.spec import (StudySpec, StudySpecError, base_config, parse_objectives, parse_regimes,
+                                parse_seeds)
+from mee_jax.study.statistics import paired_difference, t_interval
+from mee_jax.training.config import PRESETS
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_objective_tokens_expand_alternatives_to_their_product():
+    arms = parse_objectives(["mse", "tmee:alpha=0.1|1:sigma=0.25|0.5|1", "cw_tmee:granularity=chunk"])
+    assert [arm.name for arm in arms] == [
+        "mse", "tmee_alpha0.1_sigma0.25", "tmee_alpha0.1_sigma0.5", "tmee_alpha0.1_sigma1",
+        "tmee_alpha1_sigma0.25", "tmee_alpha1_sigma0.5", "tmee_alpha1_sigma1", "cw_tmee_granularitychunk"]
+    assert arms[5].overrides() == {"loss": "tmee", "alpha": 1.0, "sigma": 0.5}
+    assert arms[0].is_baseline and not arms[1].is_baseline
+
+
+def test_regime_tokens_set_the_config_fields_of_every_cell():
+    regimes = parse_regimes(["standard", "few_shot=0.2+action_noise=cauchy", "imbalance=10", "image_noise=gaussian"])
+    spec = StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "tmee"]), regimes=regimes, seeds=(0, 3))
+    cells = {cell.key: cell for cell in spec.runs()}
+    assert len(cells) == 2 * 4 * 2
+    few_shot = cells["few_shot=0.2+action_noise=cauchy/tmee/seed3"].config
+    assert (few_shot.few_shot_fraction, few_shot.action_noise, few_shot.seed, few_shot.loss) == (0.2, "cauchy", 3, "tmee")
+    assert few_shot.data_seed == 0 and few_shot.eval_trials == 0  # the data stays fixed; the study evaluates
+    standard = cells["standard/mse/seed0"].config
+    assert standard.few_shot_fraction is None and standard.action_noise is None and standard.loss == "mse"
+    assert cells["imbalance=10/mse/seed0"].config.imbalance_minority_demos == 10
+    assert cells["imbalance=10/mse/seed0"].regime.imbalanced
+    assert cells["image_noise=gaussian/mse/seed0"].regime.image_noise == "gaussian"
+    varied = StudySpec(base=PRESETS["demo"], arms=spec.arms, regimes=regimes[:1], seeds=(0, 3), vary_data_seed=True)
+    assert [cell.config.data_seed for cell in varied.runs()] == [0, 0, 3, 3]
+
+
+@pytest.mark.parametrize("parse, tokens, named", [
+    (parse_objectives, ["mse", "tmeee"], "tmeee"),
+    (parse_objectives, ["tmee:beta=1"], "beta=1"),
+    (parse_objectives, ["tmee:alpha=big"], "big"),
+    (parse_regimes, ["standard", "few_shots=0.2"], "few_shots=0.2"),
+    (parse_regimes, ["action_noise=gauss"], "gauss"),
+])
+def test_unknown_objective_or_regime_is_refused_naming_it(parse, tokens, named):
+    with pytest.raises(StudySpecError, match=named):
+        parse(tokens)
+
+
+def test_a_value_out_of_range_is_refused_for_the_whole_study_up_front():
+    with pytest.raises(StudySpecError, match="tmee_sigma-1.*sigma"):
+        StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "tmee:sigma=-1"]),
+                  regimes=parse_regimes(["standard"]), seeds=(0,))
+    with pytest.raises(StudySpecError, match="listed twice"):
+        StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "mse"]), regimes=parse_regimes(["standard"]),
+                  seeds=(0,))
+    assert parse_seeds("3") == (0, 1, 2) and parse_seeds("2,7") == (2, 7)
+    with pytest.raises(StudySpecError):
+        parse_seeds("0")
+    assert base_config("demo", ["steps=77", "learning_rate=0.01"]).steps == 77
+    with pytest.raises(StudySpecError):
+        base_config("demo", ["stepz=77"])
+
+
+def test_cli_refuses_an_unknown_objective_before_any_training(tmp_path):
+    out = tmp_path / "study"
+    result = subprocess.run([sys.executable, "-m", "mee_jax.study", "--out", str(out), "--objectives", "mse", "nope"],
+                            cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert "unknown objective 'nope'" in result.stderr
+    assert not out.exists()  # nothing written
+
+
+def test_t_interval_against_a_hand_computed_case():
+    summary = t_interval([0.2, 0.4, 0.6])
+    # mean 0.4, sample sd 0.2, t(0.975; 2) = 4.302653: half-width 4.302653 * 0.2 / sqrt(3) = 0.496828.
+    assert summary["mean"] == pytest.approx(0.4) and summary["std"] == pytest.approx(0.2)
+    assert summary["ci95"] == pytest.approx([0.4 - 0.496828, 0.4 + 0.496828], abs=1e-6)
+    assert np.isnan(t_interval([0.3])["ci95"][0])
+
+
+def test_paired_difference_against_a_hand_computed_case():
+    treatment = {0: 0.5, 1: 0.7, 2: 0.6, 9: 1.0}  # seed 9 has no partner: left out
+    baseline = {0: 0.4, 1: 0.4, 2: 0.5}
+    result = paired_difference(treatment, baseline)
+    # differences 0.1, 0.3, 0.1: mean 0.166667, sd 0.115470, se 0.066667, t(0.975; 2) = 4.302653 -> ±0.286844.
+    assert result["seeds"] == [0, 1, 2]
+    assert result["differences"] == pytest.approx([0.1, 0.3, 0.1])
+    assert result["mean"] == pytest.approx(0.166667, abs=1e-6)
+    assert result["ci95"] == pytest.approx([0.166667 - 0.286844, 0.166667 + 0.286844], abs=1e-6)
+    assert not result["excludes_zero"]
+    clear = paired_difference({0: 0.6, 1: 0.7, 2: 0.8}, {0: 0.4, 1: 0.5, 2: 0.55})  # 0.2, 0.2, 0.25
+    assert clear["excludes_zero"] and clear["ci95"][0] > 0
+
+
+def _fake_cell(run_dir: pathlib.Path, task_successes: list[int], trials: int, majority=None, final=None):
+    """A finished cell's files, written by hand: summary.json, eval.json and data_regime.json."""
+    run_dir.mkdir(parents=True)
+    (run_dir / "summary.json").write_text(json.dumps({"steps": 10, "final": final or {}}))
+    tasks = [{"instruction": f"task {i}", "successes": s, "trials": trials, "success_rate": s / trials}
+             for i, s in enumerate(task_successes)]
+    (run_dir / "eval.json").write_text(json.dumps({"suites": {"spatial": {"tasks": tasks}}}))
+    (run_dir / "data_regime.json").write_text(json.dumps({"majority_tasks": majority or []}))
+
+
+def test_report_of_hand_made_cells(tmp_path):
+    arms = parse_objectives(["mse", "tmee"])
+    spec = StudySpec(base=PRESETS["demo"], arms=arms, regimes=parse_regimes(["imbalance=10"]), seeds=(0, 1, 2))
+    # 4 tasks x 5 trials; tasks 0 and 1 are the majority. Seed 2 of tmee has not finished (no files).
+    cells = {
+        ("mse", 0): [5, 4, 1, 0], ("mse", 1): [3, 3, 0, 0], ("mse", 2): [5, 5, 2, 2],
+        ("tmee", 0): [5, 5, 2, 1], ("tmee", 1): [4, 4, 1, 1],
+    }
+    for (arm, seed), successes in cells.items():
+        _fake_cell(tmp_path / "runs" / "imbalance=10" / arm / f"seed{seed}", successes, 5, majority=[0, 1],
+                   final={"val_mse": 0.01 * (seed + 1), "val_entropy": -3.0})
+    study = summarise(spec, tmp_path)
+    assert study["progress"] == "5/6 runs finished"
+    mse = study["regimes"]["imbalance=10"]["mse"]["success"]["clean"]
+    tmee = study["regimes"]["imbalance=10"]["tmee"]["success"]["clean"]
+    assert mse["per_seed"] == {0: 0.5, 1: 0.3, 2: 0.7}
+    assert tmee["per_seed"] == {0: 0.65, 1: 0.5}
+    assert mse["pooled"]["successes"] == 30 and mse["pooled"]["episodes"] == 60
+    assert mse["per_task"] == pytest.approx([13 / 15, 12 / 15, 3 / 15, 2 / 15])
+    # Paired by seed over seeds 0 and 1 only: differences 0.15 and 0.2.
+    assert tmee["vs_mse"]["seeds"] == [0, 1] and tmee["vs_mse"]["mean"] == pytest.approx(0.175)
+    # Majority tasks 0-1 and minority 2-3, per seed: mse seed 0 -> 9/10 and 1/10.
+    assert mse["imbalance"]["majority"]["per_seed"][0] == pytest.approx(0.9)
+    assert mse["imbalance"]["minority"]["per_seed"][0] == pytest.approx(0.1)
+    assert mse["imbalance"]["minority"]["tasks"] == [2, 3]
+    assert study["regimes"]["imbalance=10"]["mse"]["held_out"]["val_mse"]["mean"] == pytest.approx(0.02)
+
+
+def _tiny_dataset(root: pathlib.Path) -> pathlib.Path:
+    from mee_jax.data.loader import save_dataset_statistics
+    from mee_jax.data.rlds import write_dataset
+    from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
+
+    episodes = [synthetic_episode(seed, num_steps=12, image_size=16, task_id=seed % 3) for seed in range(6)]
+    directory = write_dataset(episodes, root=root, name="synthetic_16px", image_size=16,
+                              object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
+    save_dataset_statistics(directory, episodes)
+    return directory
+
+
+def _study_command(out: pathlib.Path, dataset: pathlib.Path) -> list[str]:
+    flags = [f"dataset_dir={dataset}", "observation=rgb", "image_size=16", "batch_size=4", "steps=200",
+             "checkpoint_every=20", "log_every=10", "validate_every=0"]
+    return [sys.executable, "-m", "mee_jax.study", "--out", str(out), "--objectives", "mse", "tmee", "--seeds", "1",
+            "--trials", "1", *[part for flag in flags for part in ("--set", flag)]]
+
+
+@pytest.mark.slow
+def test_a_killed_study_resumes_to_the_same_study_json(tmp_path):
+    dataset = _tiny_dataset(tmp_path / "data")
+    environment = {**os.environ, "MEE_JAX_CACHE": str(tmp_path / "cache")}
+    whole = subprocess.run(_study_command(tmp_path / "whole", dataset), cwd=REPO, env=environment,
+                           capture_output=True, text=True, timeout=900)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+
+    killed_out = tmp_path / "killed"
+    process = subprocess.Popen(_study_command(killed_out, dataset), cwd=REPO, env=environment,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoints = killed_out / "runs" / "standard" / "mse" / "seed0" / "checkpoints"
+    deadline = time.monotonic() + 600
+    def saved() -> bool:  # a finished checkpoint: a directory named by its step (not orbax's temporary one)
+        return checkpoints.is_dir() and any(path.name.isdigit() for path in checkpoints.iterdir())
+
+    while not saved() and process.poll() is None:
+        assert time.monotonic() < deadline, "the first run never wrote a checkpoint"
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)  # mid-run: after its first checkpoint, before its last
+    process.wait()
+    assert not (checkpoints.parent / "summary.json").exists()
+
+    resumed = subprocess.run(_study_command(killed_out, dataset), cwd=REPO, env=environment,
+                             capture_output=True, text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resuming" in resumed.stdout
+    expected = json.loads((tmp_path / "whole" / "study.json").read_text())
+    got = json.loads((killed_out / "study.json").read_text())
+    assert got == expected
+    assert got["progress"] == "2/2 runs finished"
+    for arm in ("mse", "tmee"):
+        whole_metrics = (tmp_path / "whole" / "runs" / "standard" / arm / "seed0" / "metrics.jsonl").read_text()
+        resumed_rows = [json.loads(line) for line in
+                        (killed_out / "runs" / "standard" / arm / "seed0" / "metrics.jsonl").read_text().splitlines()]
+        last = {row["step"]: row for row in resumed_rows}  # a resumed run logs the steps after its checkpoint again
+        for row in map(json.loads, whole_metrics.splitlines()):
+            assert last[row["step"]]["loss"] == row["loss"]
