@@ -12,6 +12,7 @@ respect to the inputs has the inputs' own dtype.
 Arguments are checked eagerly: an error array without samples (a zero-size leading axis) or with D = 0, a
 ``block_rows`` ≤ 0 and a bandwidth (``sigma``, ``sigma_w``) given as a Python or NumPy scalar that is not
 finite and > 0 raise ``ValueError``. A bandwidth passed as a ``jax.Array`` (traced or not) is not checked.
+:func:`cw_tmee` also takes ``sigma_w="adaptive"``: σ_w = √(N/1000), the authors' code (docs/protocol.md).
 
 With ``axis_name`` (inside ``pmap``/``shard_map``) the errors of all devices are gathered and each device
 computes the loss of the *global* batch; the gradient a device gets for its own errors is that of the global
@@ -37,7 +38,11 @@ from mee_jax import _collectives, _pairwise
 from mee_jax._pairwise import Method
 
 LossName = Literal["mse", "tmee", "cw_tmee", "ew_tmee"]
-Granularity = Literal["step", "chunk"]
+Granularity = Literal["step", "chunk", "window"]
+GRANULARITIES: tuple[str, ...] = ("step", "chunk", "window")
+# ``cw_tmee(sigma_w=ADAPTIVE)``: σ_w = √(N / ADAPTIVE_SIGMA_W_SCALE), N the kept samples (the authors' code).
+ADAPTIVE = "adaptive"
+ADAPTIVE_SIGMA_W_SCALE = 1000.0
 
 _STATIC = ("axis_name", "method", "block_rows")
 
@@ -64,18 +69,42 @@ def _check_bandwidth(name: str, value: float | jax.Array) -> None:
         _check_positive(name, value)
 
 
-def _checked_bandwidths(loss: Callable[..., jax.Array]) -> Callable[..., jax.Array]:
-    """jit-compiles an MEE loss behind an eager check of its ``sigma``/``sigma_w`` (jit would trace them)."""
+def _checked_bandwidths(
+    loss: Callable[..., jax.Array] | None = None, *, adaptive_sigma_w: bool = False
+) -> Callable[..., jax.Array]:
+    """jit-compiles an MEE loss behind an eager check of its ``sigma``/``sigma_w`` (jit would trace them).
+
+    With ``adaptive_sigma_w`` the loss also accepts ``sigma_w="adaptive"``: a string cannot cross ``jit``, so
+    the jitted body receives ``sigma_w=None`` for it and derives σ_w from the kept count
+    (:func:`_reliability_bandwidth`). ``None`` passed by a caller is refused, so it never means "adaptive" by
+    accident.
+    """
+    if loss is None:
+        return functools.partial(_checked_bandwidths, adaptive_sigma_w=adaptive_sigma_w)
     jitted = jax.jit(loss, static_argnames=_STATIC)
 
     @functools.wraps(loss)
     def checked(errors: jax.Array, **options) -> jax.Array:
-        for name in ("sigma", "sigma_w"):
-            if name in options:
-                _check_bandwidth(name, options[name])
+        if "sigma_w" in options:
+            options["sigma_w"] = _sigma_w_argument(options["sigma_w"], loss.__name__, adaptive_sigma_w)
+        if "sigma" in options:
+            _check_bandwidth("sigma", options["sigma"])
         return jitted(errors, **options)
 
     return checked
+
+
+def _sigma_w_argument(
+    value: float | jax.Array | str, loss: str, adaptive_ok: bool
+) -> float | jax.Array | None:
+    """The ``sigma_w`` the jitted body gets: a checked bandwidth, or None for ``"adaptive"`` where allowed."""
+    if isinstance(value, str) or value is None:
+        if adaptive_ok and value == ADAPTIVE:
+            return None
+        allowed = f"a number > 0 or {ADAPTIVE!r}" if adaptive_ok else "a number > 0"
+        raise ValueError(f"{loss}: sigma_w must be {allowed}, got {value!r}")
+    _check_bandwidth("sigma_w", value)
+    return value
 
 
 def _flatten(errors: jax.Array, where: jax.Array | None, name: str = "errors") -> tuple[jax.Array, jax.Array]:
@@ -122,6 +151,17 @@ def _kept_samples(
 def _log_keep(mask: jax.Array, dtype: jnp.dtype) -> jax.Array:
     """(N,) log-weights 0 for kept samples, −inf for dropped ones."""
     return jnp.where(mask, jnp.zeros((), dtype), -jnp.inf)
+
+
+def _reliability_bandwidth(sigma_w: float | jax.Array | None, count: jax.Array) -> float | jax.Array:
+    """σ_w itself, or for ``None`` (``sigma_w="adaptive"``) the authors' √(N/1000) of the N kept samples.
+
+    N is floored at 1 so that an empty selection gives a finite σ_w (and a zero, not NaN, gradient); N carries
+    no gradient (it counts the mask).
+    """
+    if sigma_w is not None:
+        return sigma_w
+    return jnp.sqrt(jnp.maximum(count, 1) / ADAPTIVE_SIGMA_W_SCALE)
 
 
 def _log_importance_weights(samples: jax.Array, mask: jax.Array, sigma_w: float | jax.Array) -> jax.Array:
@@ -199,12 +239,12 @@ def tmee(
     return _empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count)
 
 
-@_checked_bandwidths
+@_checked_bandwidths(adaptive_sigma_w=True)
 def cw_tmee(
     errors: jax.Array,
     *,
     sigma: float | jax.Array = 0.5,
-    sigma_w: float | jax.Array = 0.5,
+    sigma_w: float | jax.Array | Literal["adaptive"] = 0.5,
     where: jax.Array | None = None,
     axis_name: str | None = None,
     method: Method = "auto",
@@ -217,12 +257,14 @@ def cw_tmee(
     The weights emphasise small ("reliable") errors as the anchor of each pair. As the paper defines it,
     Σ_ij ω_ij = 1/N, so the value is ≥ log N (a constant offset; the gradient is unaffected).
 
-    Args: as :func:`tmee`, plus ``sigma_w`` > 0, the bandwidth of the reliability weights (paper: 0.5).
+    Args: as :func:`tmee`, plus ``sigma_w``, the bandwidth of the reliability weights: a number > 0 (the paper
+      fixes it to 0.5), or ``"adaptive"`` for σ_w = √(N/1000) with N the kept samples (of the global batch
+      under ``axis_name``), which is what the authors' code uses (docs/protocol.md).
 
     Returns: as :func:`tmee`.
     """
     samples, mask, count = _kept_samples(errors, where, axis_name)
-    log_weights = _log_importance_weights(samples, mask, sigma_w)
+    log_weights = _log_importance_weights(samples, mask, _reliability_bandwidth(sigma_w, count))
     log_keep = _log_keep(mask, samples.dtype)
     log_sum = _pairwise.log_kernel_sum(
         samples, samples, log_weights, log_keep, sigma, method=method, block_rows=block_rows
@@ -266,14 +308,24 @@ def error_samples(
     """Forms the MEE error samples from action-chunk errors.
 
     Args:
-      errors: (..., K, D) errors of K-step action chunks.
-      where: (..., K) bool mask of valid chunk steps; default all.
+      errors: (..., K, D) errors of K-step action chunks; (..., T, K, D) for "window".
+      where: (..., K) bool mask of valid chunk steps ((..., T, K) for "window"); default all.
       granularity: "step" — one sample per chunk step, vectors in R^D (the paper's Eq. t-mee);
-        "chunk" — one sample per chunk, vectors in R^{K·D} (the authors' small-model code). A chunk is kept if
-        any of its steps is valid; its padded steps count as zero error.
+        "chunk" — one sample per chunk, vectors in R^{K·D} (N = B·T for a regression policy);
+        "window" — one sample per training window, vectors in R^{T·K·D}: N is the batch size, as in the
+        authors' small-model code (docs/protocol.md). A chunk (window) is kept if any of its steps is valid;
+        its dropped steps count as zero error. Every policy's errors have a window axis before K: the history
+        T of the regression policies, the P = ``head_steps`` trained steps of the generative heads, whose
+        errors (R, B, P, K, D) give one sample per noise draw and window (with P = 1, "window" equals
+        "chunk").
 
     Returns:
-      (samples, mask): (..., K, D) and (..., K) for "step"; (..., K·D) and (...) for "chunk".
+      (samples, mask): (..., K, D) and (..., K) for "step"; (..., K·D) and (...) for "chunk"; (..., T·K·D) and
+      (...) for "window".
+
+    Raises:
+      ValueError: for an unknown granularity, a ``where`` not of the errors' leading shape, or "window" errors
+        without a T axis (fewer than 3 dimensions).
     """
     errors = jnp.asarray(errors)
     mask = jnp.ones(errors.shape[:-1], bool) if where is None else jnp.asarray(where, bool)
@@ -282,9 +334,22 @@ def error_samples(
     if granularity == "step":
         return errors, mask
     if granularity == "chunk":
-        zeroed = jnp.where(mask[..., None], errors, 0.0)
-        return zeroed.reshape(*errors.shape[:-2], -1), jnp.any(mask, axis=-1)
-    raise ValueError(f"granularity must be 'step' or 'chunk', got {granularity!r}")
+        return _stack_trailing(errors, mask, axes=1)
+    if granularity == "window":
+        if errors.ndim < 3:
+            raise ValueError(
+                f"granularity 'window' needs errors of shape (..., T, K, D), got shape {errors.shape}"
+            )
+        return _stack_trailing(errors, mask, axes=2)
+    raise ValueError(f"granularity must be one of {', '.join(GRANULARITIES)}; got {granularity!r}")
+
+
+def _stack_trailing(errors: jax.Array, mask: jax.Array, axes: int) -> tuple[jax.Array, jax.Array]:
+    """Concatenates the ``axes`` sample axes before D into one vector per sample, dropped steps zeroed; the
+    stacked sample is kept if any of its steps is."""
+    zeroed = jnp.where(mask[..., None], errors, 0.0)
+    leading = errors.shape[: errors.ndim - 1 - axes]
+    return zeroed.reshape(*leading, -1), jnp.any(mask.reshape(*leading, -1), axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -302,7 +367,10 @@ class Objective:
       sigma: kernel bandwidth, finite and > 0 (paper: 0.5).
       sigma_w: bandwidth of the reliability weights of the weighted variants, finite and > 0 (paper: 0.5).
       warmup_fraction: share of training steps with MSE only, in [0, 1] (paper: 1/3).
-      granularity: "step" or "chunk", see :func:`error_samples`.
+      granularity: "step" (paper), "chunk" or "window" (authors' code), see :func:`error_samples`.
+      adaptive_sigma_w: Cw-TMEE with σ_w = √(N/1000) of the N kept samples (the authors' code) instead of the
+        fixed ``sigma_w`` (the paper); only for ``loss="cw_tmee"``, where it is refused otherwise (it would
+        change nothing, and Ew-TMEE's authors' bandwidth is not known here). See docs/protocol.md.
     """
 
     loss: LossName = "tmee"
@@ -311,12 +379,19 @@ class Objective:
     sigma_w: float = 0.5
     warmup_fraction: float = 1.0 / 3.0
     granularity: Granularity = "step"
+    adaptive_sigma_w: bool = False
 
     def __post_init__(self):
         if self.loss not in ("mse", *MEE_LOSSES):
             raise ValueError(f"loss must be one of mse, {', '.join(MEE_LOSSES)}; got {self.loss!r}")
-        if self.granularity not in ("step", "chunk"):
-            raise ValueError(f"granularity must be 'step' or 'chunk', got {self.granularity!r}")
+        if self.granularity not in GRANULARITIES:
+            raise ValueError(
+                f"granularity must be one of {', '.join(GRANULARITIES)}; got {self.granularity!r}"
+            )
+        if type(self.adaptive_sigma_w) is not bool:  # a ValueError, like every other bad field
+            raise ValueError(f"adaptive_sigma_w must be true or false, got {self.adaptive_sigma_w!r}")
+        if self.adaptive_sigma_w and self.loss != "cw_tmee":
+            raise ValueError(f"adaptive_sigma_w applies to loss 'cw_tmee' only, got loss {self.loss!r}")
         if not (math.isfinite(self.alpha) and self.alpha >= 0):
             raise ValueError(f"alpha must be finite and >= 0, got {self.alpha!r}")
         if not 0.0 <= self.warmup_fraction <= 1.0:
@@ -332,12 +407,14 @@ class Objective:
         return jnp.where(jnp.asarray(step) >= switch_step, self.alpha, 0.0).astype(jnp.float32)
 
     def mee(self, errors: jax.Array, where: jax.Array | None, axis_name: str | None = None) -> jax.Array:
-        """The configured MEE term of (..., K, D) chunk errors (for "mse", T-MEE, as a diagnostic)."""
+        """The configured MEE term of (..., K, D) chunk errors, (..., T, K, D) for "window" (for "mse", T-MEE,
+        as a diagnostic)."""
         samples, mask = error_samples(errors, where, granularity=self.granularity)
         if self.loss in ("mse", "tmee"):
             return tmee(samples, sigma=self.sigma, where=mask, axis_name=axis_name)
+        sigma_w = ADAPTIVE if self.adaptive_sigma_w else self.sigma_w
         return MEE_LOSSES[self.loss](
-            samples, sigma=self.sigma, sigma_w=self.sigma_w, where=mask, axis_name=axis_name
+            samples, sigma=self.sigma, sigma_w=sigma_w, where=mask, axis_name=axis_name
         )
 
     def __call__(
@@ -352,7 +429,8 @@ class Objective:
         """Total loss and its terms for (..., K, D) chunk errors with (..., K) mask at training ``step``.
 
         Args:
-          errors: (..., K, D) chunk errors. where: (..., K) bool mask of valid steps, or None for all.
+          errors: (..., K, D) chunk errors ((..., T, K, D), as every policy returns them, for granularity
+            "window"). where: (..., K) bool mask of valid steps, or None for all.
           step: the training step (may be traced; under ``pmap``/``shard_map`` it must be replicated, as a
             train state's step is, so that every device takes the same branch of the MEE term's ``lax.cond``).
           total_steps: the number of training steps of the schedule.

@@ -1,3 +1,5 @@
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -107,3 +109,36 @@ def test_impulse_noise_probability_and_spread():
     inside = np.abs(actions[hit] + offsets) < 0.99  # not clipped
     assert abs(offsets[inside].std() - 0.5) < 0.1
     assert noisy.min() >= -1 and noisy.max() <= 1
+
+
+def _binomial_band(rate: float, probability: float, trials: int) -> bool:
+    """Whether an observed rate lies within 5 standard deviations of a Binomial(trials, probability) rate."""
+    return abs(rate - probability) < 5 * math.sqrt(probability * (1 - probability) / trials)
+
+
+def test_impulse_noise_hits_whole_steps():
+    # The paper's impulse: a + delta, delta in R^d, with probability p per step. Zero actions: a hit entry
+    # always changes (a Gaussian offset is never 0, and clipping to [-1, 1] keeps it non-zero).
+    actions = np.zeros((20000, 7), np.float32)
+    changed = noise.corrupt_actions("impulse", actions, np.random.default_rng(1)) != actions
+    hits_per_step = changed.sum(axis=1)
+    assert set(np.unique(hits_per_step).tolist()) == {0, 7}  # all D entries of a step change together
+    assert _binomial_band(np.mean(hits_per_step == 7), noise.IMPULSE_PROBABILITY, len(actions))
+
+
+def test_impulse_element_noise_hits_single_elements():
+    actions = np.zeros((20000, 7), np.float32)
+    noisy = noise.corrupt_actions("impulse_element", actions, np.random.default_rng(2))
+    changed = noisy != actions
+    p = noise.IMPULSE_PROBABILITY
+    assert _binomial_band(changed.mean(), p, changed.size)  # each element on its own with probability p
+    # Steps with some but not all entries hit are common (P(1 <= hits <= 6) = 1 - 0.95^7 - 0.05^7 ≈ 0.30), and
+    # the share of steps hit at all is 1 - (1 - p)^D, not p.
+    hits_per_step = changed.sum(axis=1)
+    assert _binomial_band(np.mean(hits_per_step > 0), 1 - (1 - p) ** 7, len(actions))
+    assert np.mean((hits_per_step > 0) & (hits_per_step < 7)) > 0.25
+    offsets = noisy[changed]
+    inside = np.abs(offsets) < 0.99  # not clipped
+    assert abs(offsets[inside].std() - noise.IMPULSE_SCALE) < 0.1
+    assert noisy.min() >= -1 and noisy.max() <= 1 and noisy.dtype == np.float32
+    assert "impulse_element" in noise.ACTION_NOISES

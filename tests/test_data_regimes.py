@@ -48,6 +48,28 @@ def test_imbalance_counts(minority):
     assert [e.episode_id for e in again] == [e.episode_id for e in kept]
 
 
+def test_imbalance_with_the_authors_tasks_keeps_the_first_ids_as_minority():
+    suite = _suite()
+    regime = DataRegime(imbalance_minority_demos=10, imbalance_tasks="authors", seed=3)
+    kept, record = apply_regime(suite, regime)
+    assert _counts(kept) == [10] * 5 + [40] * 5
+    assert record["majority_tasks"] == [5, 6, 7, 8, 9] and record["imbalance_tasks"] == "authors"
+    # The rule generalises: the first (num_tasks - imbalance_majority_tasks) ids are the minority, whatever
+    # the seed.
+    kept, record = apply_regime(suite, DataRegime(imbalance_minority_demos=4, imbalance_majority_tasks=3,
+                                                  imbalance_tasks="authors", seed=11))
+    assert _counts(kept) == [4] * 7 + [40] * 3 and record["majority_tasks"] == [7, 8, 9]
+    assert DataRegime.imbalanced(4, tasks="authors").imbalance_tasks == "authors"
+
+
+def test_imbalance_tasks_is_validated():
+    assert DataRegime().imbalance_tasks == "random"
+    with pytest.raises(ValueError, match="imbalance_tasks must be one of random, authors; got 'first'"):
+        DataRegime(imbalance_minority_demos=10, imbalance_tasks="first")
+    with pytest.raises(ValueError, match="imbalance_tasks 'authors' needs an imbalance regime"):
+        DataRegime(imbalance_tasks="authors")
+
+
 @pytest.mark.parametrize("ratio, minority", [(4, 10), (10, 4), (40, 1), (0.25, 10)])
 def test_imbalance_ratios(ratio, minority):
     regime = DataRegime.imbalanced(ratio)

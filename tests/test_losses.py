@@ -203,7 +203,7 @@ def test_mse_dropped_nan_reaches_neither_value_nor_gradient():
 
 
 @pytest.mark.parametrize("name", ["mse", *LOSSES])
-@pytest.mark.parametrize("granularity", ["step", "chunk"])
+@pytest.mark.parametrize("granularity", ["step", "chunk", "window"])
 def test_objective_dropped_nan_reaches_neither_value_nor_gradient(name, granularity):
     errors = random_errors(33, (4, 2, 3, 7), scale=0.5)  # (B, T, K, D)
     where = np.random.default_rng(34).random((4, 2, 3)) > 0.3
@@ -555,6 +555,74 @@ def test_chunk_granularity_stacks_chunk_steps():
     assert same_samples.shape == errors.shape and np.array_equal(same_mask, where)
 
 
+def test_window_granularity_stacks_history_and_chunk_by_hand():
+    # (B, T, K, D) = (2, 2, 2, 1): errors[b, t, k, 0].
+    errors = np.array([[[[1.0], [2.0]], [[3.0], [4.0]]],
+                       [[[np.nan], [6.0]], [[7.0], [8.0]]]], np.float32)
+    where = np.array([[[True, False], [True, True]],
+                      [[False, True], [False, False]]])
+    samples, mask = error_samples(errors, where, granularity="window")
+    # Window 0 keeps steps (0,0), (1,0), (1,1): its dropped step (0,1) is zeroed. Window 1 keeps step (0,1):
+    # its NaN at the dropped step (0,0) is zeroed too.
+    np.testing.assert_array_equal(samples, [[1.0, 0.0, 3.0, 4.0], [0.0, 6.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(mask, [True, True])
+    _, none_kept = error_samples(errors, np.zeros_like(where), granularity="window")
+    np.testing.assert_array_equal(none_kept, [False, False])
+    # N = B = 2 samples in R^{T·K·D}: T-MEE = log 2 - log(1 + exp(-‖e_0 - e_1‖² / 2σ²)), σ = 0.5.
+    expected = math.log(2) - math.log(1 + math.exp(-(1 + 36 + 9 + 16) / 0.5))
+    objective = Objective(loss="tmee", alpha=1.0, warmup_fraction=0.0, granularity="window")
+    np.testing.assert_allclose(objective.mee(errors, where), expected, rtol=1e-6)
+
+
+def test_window_granularity_shapes_and_refusals():
+    generative = random_errors(20, (3, 2, 1, 4, 7))  # (R, B, P = 1, K, D): "window" equals "chunk"
+    window, window_mask = error_samples(generative, granularity="window")
+    chunk, chunk_mask = error_samples(generative, granularity="chunk")
+    assert window.shape == (3, 2, 28) and window_mask.shape == (3, 2)
+    np.testing.assert_array_equal(window, chunk.reshape(3, 2, 28))
+    np.testing.assert_array_equal(window_mask, chunk_mask.reshape(3, 2))
+    message = "granularity 'window' needs errors of shape (..., T, K, D), got shape (4, 7)"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        error_samples(random_errors(21, (4, 7)), granularity="window")
+    with pytest.raises(ValueError, match="granularity must be one of step, chunk, window; got 'episode'"):
+        error_samples(generative, granularity="episode")
+
+
+def test_cw_tmee_adaptive_sigma_w_is_sqrt_of_kept_count_over_1000():
+    errors = random_errors(22, (8, 3), scale=0.1)
+    where = np.array([True, False, True, True, False, True, True, False])  # N = 5 kept
+    sigma_w = math.sqrt(5 / 1000)
+    expected = np_cw_tmee(errors[where], 0.1, sigma_w)
+    adaptive = cw_tmee(errors, sigma=0.1, sigma_w="adaptive", where=where)
+    np.testing.assert_allclose(adaptive, expected, rtol=1e-5)
+    np.testing.assert_allclose(adaptive, cw_tmee(errors, sigma=0.1, sigma_w=sigma_w, where=where), rtol=1e-6)
+    # N counts the kept samples, not all 8; and the option changes the value against the paper's 0.5.
+    assert abs(float(adaptive) - np_cw_tmee(errors[where], 0.1, math.sqrt(8 / 1000))) > 1e-3
+    assert abs(float(adaptive) - np_cw_tmee(errors[where], 0.1, 0.5)) > 1e-3
+    objective = Objective(loss="cw_tmee", sigma=0.1, adaptive_sigma_w=True)
+    np.testing.assert_allclose(objective.mee(errors[:, None, :], where[:, None]), expected, rtol=1e-5)
+    # No sample kept: 0 and a zero (not NaN) gradient, as with a fixed σ_w.
+    nothing = np.zeros(8, bool)
+    value, grad = jax.value_and_grad(lambda e: cw_tmee(e, sigma_w="adaptive", where=nothing))(errors)
+    assert float(value) == 0.0 and np.all(np.asarray(grad) == 0)
+
+
+def test_adaptive_sigma_w_is_refused_where_it_means_nothing():
+    errors = random_errors(23, (6, 3))
+    with pytest.raises(ValueError, match="ew_tmee: sigma_w must be a number > 0, got 'adaptive'"):
+        ew_tmee(errors, sigma_w="adaptive")
+    with pytest.raises(ValueError, match="cw_tmee: sigma_w must be a number > 0 or 'adaptive', got 'auto'"):
+        cw_tmee(errors, sigma_w="auto")
+    with pytest.raises(ValueError, match="cw_tmee: sigma_w must be a number > 0 or 'adaptive', got None"):
+        cw_tmee(errors, sigma_w=None)
+    for loss in ("mse", "tmee", "ew_tmee"):
+        message = f"adaptive_sigma_w applies to loss 'cw_tmee' only, got loss '{loss}'"
+        with pytest.raises(ValueError, match=message):
+            Objective(loss=loss, adaptive_sigma_w=True)
+    with pytest.raises(ValueError, match="adaptive_sigma_w must be true or false, got 'yes'"):
+        Objective(loss="cw_tmee", adaptive_sigma_w="yes")
+
+
 def test_objective_schedule_switches_at_one_third():
     objective = Objective(loss="tmee", alpha=0.1)
     weights = [float(objective.mee_weight(step, total_steps=30)) for step in range(30)]
@@ -584,7 +652,7 @@ def test_objective_is_mse_plus_alpha_mee(name):
 def test_objective_rejects_bad_config():
     with pytest.raises(ValueError, match="loss must be one of mse, tmee, cw_tmee, ew_tmee; got 'mae'"):
         Objective(loss="mae")
-    with pytest.raises(ValueError, match="granularity must be 'step' or 'chunk', got 'episode'"):
+    with pytest.raises(ValueError, match="granularity must be one of step, chunk, window; got 'episode'"):
         Objective(granularity="episode")
     for bad in (-0.1, math.nan, math.inf):
         with pytest.raises(ValueError, match=f"alpha must be finite and >= 0, got {bad}"):

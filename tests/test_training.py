@@ -20,13 +20,13 @@ from mee_jax.data.loader import save_dataset_statistics, split_for_devices
 from mee_jax.data.rlds import write_dataset
 from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
 from mee_jax.evaluation.policy import load_run
-from mee_jax.losses import Objective
+from mee_jax.losses import Objective, error_samples
 from mee_jax.models import example_batch, make_policy
 from mee_jax.training import checkpoint
 from mee_jax.training.config import PRESETS, TrainConfig, parse_args
 from mee_jax.training.loop import NonFiniteTrainingError, train
 from mee_jax.training.metrics import plot_curves, read_metrics
-from mee_jax.training.step import init_state, make_train_step, optimizer_for
+from mee_jax.training.step import AXIS, init_state, make_train_step, optimizer_for, train_step_fn
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -95,6 +95,81 @@ def test_config_round_trip_and_flags(tmp_path):
         parse_args(["--batch-size", "many"])
 
 
+@pytest.mark.parametrize("suite, alpha", [("spatial", 1.0), ("goal", 1.0), ("long", 1.0), ("object", 0.1)])
+def test_paper_small_alpha_follows_the_suite(suite, alpha):
+    assert parse_args(["--preset", "paper-small", "--suite", suite])[0].alpha == alpha
+    explicit = ["--preset", "paper-small", "--suite", suite, "--alpha", "0.01"]
+    assert parse_args(explicit)[0].alpha == 0.01  # an explicit --alpha wins
+    assert parse_args(["--suite", suite])[0].alpha == PRESETS["demo"].alpha  # other presets keep theirs
+
+
+def test_paper_small_alpha_of_the_preset_and_of_bc_dp():
+    assert parse_args(["--preset", "paper-small"])[0] == PRESETS["paper-small"]  # Spatial's α, 1.0
+    # BC-DP's row of the appendix: 0.01 for spatial and object, 0.1 for goal and long.
+    bc_dp = ["--preset", "paper-small", "--policy", "bc_diffusion"]
+    assert [parse_args([*bc_dp, "--suite", s])[0].alpha for s in ("spatial", "object", "goal", "long")] == [
+        0.01, 0.01, 0.1, 0.1]
+    # flow matching has no α in the appendix: the preset's.
+    flow = ["--preset", "paper-small", "--policy", "flow_matching", "--suite", "object"]
+    assert parse_args(flow)[0].alpha == PRESETS["paper-small"].alpha == 1.0
+
+
+def test_protocol_options_flags_and_old_configs():
+    config, _ = parse_args([
+        "--loss", "cw_tmee", "--granularity", "window", "--adaptive-sigma-w", "true",
+        "--imbalance-minority-demos", "10", "--imbalance-tasks", "authors",
+        "--action-noise", "impulse_element",
+    ])
+    assert config.objective() == Objective(loss="cw_tmee", alpha=config.alpha, granularity="window",
+                                           adaptive_sigma_w=True)
+    regime = config.regime()
+    assert regime.imbalance_tasks == "authors" and regime.action_noise == "impulse_element"
+    refused = (["--granularity", "episode"], ["--imbalance-tasks", "first"], ["--action-noise", "impulses"],
+               ["--loss", "tmee", "--adaptive-sigma-w", "true"], ["--imbalance-tasks", "authors"])
+    for flags in refused:
+        with pytest.raises(SystemExit) as exit_info:
+            parse_args(flags)
+        assert exit_info.value.code == 2, flags
+    # A config.json written before these fields existed loads to today's behaviour, equal to the defaults.
+    for preset in PRESETS.values():
+        old = {k: v for k, v in preset.to_dict().items() if k not in ("imbalance_tasks", "adaptive_sigma_w")}
+        assert TrainConfig.from_dict(json.loads(json.dumps(old))) == preset
+
+
+def _per_device(x: jax.ShapeDtypeStruct) -> jax.ShapeDtypeStruct:
+    """The abstract value with a leading device axis of 1, as a pmapped step takes it."""
+    return jax.ShapeDtypeStruct((1, *x.shape), x.dtype)
+
+
+@pytest.mark.parametrize("name", ["bc_rnn", "bc_transformer", "bc_diffusion", "flow_matching"])
+def test_window_granularity_gives_one_sample_per_window_of_every_policy(name):
+    """Every policy's errors have a window axis before K, so "window" makes N = B samples (R·B for the
+    generative heads' R noise draws), each of T·K·D (P·K·D) entries. Shapes only: nothing is compiled."""
+    policy = make_policy(name, "tiny")
+    batch = example_batch(policy.config, batch_size=3)
+    params = jax.eval_shape(policy.init, jax.random.key(0), batch)
+    errors, mask = jax.eval_shape(lambda p, b: policy.errors(p, b, jax.random.key(0)), params, batch)
+
+    def window_mee(e, m):
+        return Objective(granularity="window").mee(e, m), *error_samples(e, m, granularity="window")
+
+    value, samples, sample_mask = jax.eval_shape(window_mee, errors, mask)
+    c = policy.config
+    steps = c.head_steps if hasattr(c, "head_steps") else c.history
+    leading = (c.repeats, 3) if hasattr(c, "repeats") else (3,)
+    assert value.shape == () and sample_mask.shape == leading
+    assert samples.shape == (*leading, steps * c.chunk * c.action_dim)
+    # The train step (loss, gradient, entropy diagnostic) traces with it.
+    objective = Objective(loss="cw_tmee", granularity="window", adaptive_sigma_w=True, warmup_fraction=0.0)
+    optimizer = optax.adamw(1e-3)
+    step = train_step_fn(policy, optimizer, objective, 10, optax.constant_schedule(1e-3), 1)
+    state = jax.eval_shape(lambda r, b: init_state(policy, optimizer, r, b), jax.random.key(0), batch)
+    key = jax.eval_shape(lambda: jax.random.key(0))
+    _, metrics = jax.eval_shape(jax.pmap(step, axis_name=AXIS), jax.tree.map(_per_device, state),
+                                jax.tree.map(_per_device, batch), _per_device(key))
+    assert metrics["mee"].shape == metrics["error_entropy"].shape == (1,)
+
+
 @pytest.mark.slow
 def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
     run_dir = train(tiny_config(dataset_dir), tmp_path / "run")
@@ -125,6 +200,7 @@ def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
     ("validation_fraction", 1.0), ("steps", 0), ("steps", -5), ("demos_per_task", 0), ("batch_size", 0),
     ("image_size", 4), ("eval_trials", -1), ("suite", "kitchen"), ("policy", "bc_mlp"), ("model_preset", "huge"),
     ("observation", "depth"), ("granularity", "nope"), ("warmup_fraction", float("nan")),
+    ("imbalance_tasks", "nope"), ("adaptive_sigma_w", "maybe"),
 ])
 def test_config_refuses_out_of_range_values(field, value):
     with pytest.raises(ValueError, match=field):

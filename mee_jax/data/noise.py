@@ -9,9 +9,11 @@ PRNG key); the blur is deterministic and both versions agree exactly.
 
 Action noise: Cauchy noise (location 0, scale gamma = 0.02) and impulse noise (with probability p = 0.05 per
 step the whole action vector gets a zero-mean Gaussian offset delta of scale 0.5 — "large" next to the
-actions' spread). Both are applied to every action dimension and the corrupted actions are clipped to the
-env's action bounds (the paper truncates the Cauchy noise "to a bounded range"; clipping the impulses too
-keeps every target a valid env action). Actions are float32 ``(N, D)``.
+actions' spread; the paper's a + delta with delta in R^d). ``impulse_element`` is the authors' code's variant:
+each action element is hit on its own with the same p, by the same N(0, 0.5^2) offset (docs/protocol.md).
+All are applied to every action dimension and the corrupted actions are clipped to the env's action bounds
+(the paper truncates the Cauchy noise "to a bounded range"; clipping the impulses too keeps every target a
+valid env action). Actions are float32 ``(N, D)``.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ IMPULSE_SCALE = 0.5
 ACTION_BOUNDS = (-1.0, 1.0)
 
 IMAGE_NOISES = ("motion_blur", "salt_and_pepper", "gaussian")
-ACTION_NOISES = ("cauchy", "impulse")
+ACTION_NOISES = ("cauchy", "impulse", "impulse_element")
 
 
 def _check_images(images) -> None:
@@ -148,10 +150,27 @@ def impulse_noise(
     return np.clip(np.where(hit, actions + delta, actions), *bounds).astype(actions.dtype)
 
 
+def impulse_element_noise(
+    actions: np.ndarray,
+    rng: np.random.Generator,
+    probability: float = IMPULSE_PROBABILITY,
+    scale: float = IMPULSE_SCALE,
+    bounds: tuple[float, float] = ACTION_BOUNDS,
+) -> np.ndarray:
+    """With probability ``probability`` per element, independently, adds ``N(0, scale^2)`` to that element
+    alone; clipped to ``bounds``. A step then has Binomial(D, p) corrupted dimensions instead of all or
+    none."""
+    hit = rng.random(actions.shape) < probability
+    delta = rng.normal(0.0, scale, actions.shape)
+    return np.clip(np.where(hit, actions + delta, actions), *bounds).astype(actions.dtype)
+
+
 def corrupt_actions(kind: str, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The action noise ``kind`` (one of ``ACTION_NOISES``) with the paper's parameters."""
     if kind == "cauchy":
         return cauchy_noise(actions, rng)
     if kind == "impulse":
         return impulse_noise(actions, rng)
+    if kind == "impulse_element":
+        return impulse_element_noise(actions, rng)
     raise ValueError(f"unknown action noise {kind!r}; expected one of {ACTION_NOISES}")

@@ -23,6 +23,10 @@ from mee_jax.data.rlds import DatasetError, Episode
 # Independent random streams per purpose: np.random.default_rng([seed, stream, ...]).
 _FEW_SHOT, _IMBALANCE_TASKS, _IMBALANCE_DEMOS, _IMAGE_NOISE, _ACTION_NOISE = range(5)
 
+# How the imbalance regime picks its majority tasks: at random (the paper does not say which; default), or the
+# last ones, so that the first task ids are the minority (the authors' code: tasks 0-4 of a LIBERO suite).
+IMBALANCE_TASKS = ("random", "authors")
+
 
 @dataclasses.dataclass(frozen=True)
 class DataRegime:
@@ -30,9 +34,13 @@ class DataRegime:
 
     few_shot_fraction: keep this fraction r of each task's demonstrations (``max(1, round(r * n))``, drawn
       at random), e.g. the paper's 0.2.
-    imbalance_minority_demos: imbalance: ``imbalance_majority_tasks`` tasks (drawn at random) keep
-      ``imbalance_majority_demos`` demonstrations (the paper's 5 and 40), the others keep this many
-      (the paper's m in {10, 4, 1}: imbalance ratios 4, 10, 40). See ``DataRegime.imbalanced``.
+    imbalance_minority_demos: imbalance: ``imbalance_majority_tasks`` tasks keep ``imbalance_majority_demos``
+      demonstrations (the paper's 5 and 40), the others keep this many (the paper's m in {10, 4, 1}: imbalance
+      ratios 4, 10, 40). See ``DataRegime.imbalanced``.
+    imbalance_tasks: which tasks are the majority (one of ``IMBALANCE_TASKS``): ``"random"``, drawn at random
+      from the seed; ``"authors"``, the minority is the first (number of tasks - ``imbalance_majority_tasks``)
+      task ids in sorted order and the majority the rest (tasks 5-9 of a ten-task suite), as in the authors'
+      code. Only with ``imbalance_minority_demos``.
     image_noise: one of ``noise.IMAGE_NOISES`` applied to both cameras of every kept frame.
     action_noise: one of ``noise.ACTION_NOISES`` applied to every kept action.
     """
@@ -41,6 +49,7 @@ class DataRegime:
     imbalance_minority_demos: int | None = None
     imbalance_majority_demos: int = 40
     imbalance_majority_tasks: int = 5
+    imbalance_tasks: str = "random"
     image_noise: str | None = None
     action_noise: str | None = None
     seed: int = 0
@@ -62,6 +71,15 @@ class DataRegime:
                 f"imbalance_minority_demos must be in [1, {self.imbalance_majority_demos}], "
                 f"got {self.imbalance_minority_demos}"
             )
+        if self.imbalance_tasks not in IMBALANCE_TASKS:
+            raise ValueError(
+                f"imbalance_tasks must be one of {', '.join(IMBALANCE_TASKS)}; got {self.imbalance_tasks!r}"
+            )
+        if self.imbalance_tasks != "random" and self.imbalance_minority_demos is None:
+            raise ValueError(
+                f"imbalance_tasks {self.imbalance_tasks!r} needs an imbalance regime "
+                f"(imbalance_minority_demos)"
+            )
         if self.image_noise is not None and self.image_noise not in noise.IMAGE_NOISES:
             raise ValueError(
                 f"unknown image_noise {self.image_noise!r}; expected one of {noise.IMAGE_NOISES}"
@@ -72,13 +90,17 @@ class DataRegime:
             )
 
     @classmethod
-    def imbalanced(cls, ratio: float, *, majority_demos: int = 40, seed: int = 0) -> DataRegime:
+    def imbalanced(
+        cls, ratio: float, *, majority_demos: int = 40, tasks: str = "random", seed: int = 0
+    ) -> DataRegime:
         """The imbalance regime of a given ratio: ``ratio >= 1`` is majority/minority (the main text's 4, 10,
-        40 -> 10, 4, 1 demos); ``ratio < 1`` is minority/majority (the appendix's 0.25 -> 10 demos)."""
+        40 -> 10, 4, 1 demos); ``ratio < 1`` is minority/majority (the appendix's 0.25 -> 10 demos).
+        ``tasks`` is ``imbalance_tasks``."""
         minority = majority_demos / ratio if ratio >= 1 else majority_demos * ratio
         return cls(
             imbalance_minority_demos=max(1, math.floor(minority + 0.5)),
             imbalance_majority_demos=majority_demos,
+            imbalance_tasks=tasks,
             seed=seed,
         )
 
@@ -99,6 +121,17 @@ def _draw(positions: list[int], count: int, rng: np.random.Generator) -> list[in
     return sorted(rng.choice(positions, size=count, replace=False).tolist())
 
 
+def _majority_tasks(tasks: list[int], regime: DataRegime) -> list[int]:
+    """The ``imbalance_majority_tasks`` majority task ids of ``tasks``, by ``regime.imbalance_tasks``: drawn
+    from the seed ("random"), or the last ones in sorted order, the first ``len(tasks) -
+    imbalance_majority_tasks`` ids being the minority ("authors")."""
+    count = regime.imbalance_majority_tasks
+    if regime.imbalance_tasks == "authors":
+        return sorted(tasks)[len(tasks) - count :]
+    task_rng = np.random.default_rng([regime.seed, _IMBALANCE_TASKS])
+    return sorted(task_rng.choice(tasks, size=count, replace=False).tolist())
+
+
 def _select(episodes: Sequence[Episode], regime: DataRegime, dataset: str) -> tuple[list[int], dict]:
     groups = _by_task(episodes)
     extra: dict = {}
@@ -114,10 +147,7 @@ def _select(episodes: Sequence[Episode], regime: DataRegime, dataset: str) -> tu
                 f"dataset {dataset!r}: imbalance needs more than {regime.imbalance_majority_tasks} tasks, "
                 f"it has {len(tasks)}"
             )
-        task_rng = np.random.default_rng([regime.seed, _IMBALANCE_TASKS])
-        majority = sorted(
-            task_rng.choice(tasks, size=regime.imbalance_majority_tasks, replace=False).tolist()
-        )
+        majority = _majority_tasks(tasks, regime)
         kept = []
         for task, positions in groups.items():
             count = regime.imbalance_majority_demos if task in majority else regime.imbalance_minority_demos

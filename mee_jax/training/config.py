@@ -18,8 +18,8 @@ from typing import Any
 
 from envs import SUITES
 from mee_jax.batch import OBSERVATION_MODES
-from mee_jax.data.regimes import DataRegime
-from mee_jax.losses import Objective
+from mee_jax.data.regimes import IMBALANCE_TASKS, DataRegime
+from mee_jax.losses import GRANULARITIES, Objective
 from mee_jax.models import POLICY_NAMES, PRESET_NAMES
 
 LR_SCHEDULES = ("constant", "cosine")
@@ -31,15 +31,21 @@ class TrainConfig:
 
     Data: the dataset of ``suite`` with ``demos_per_task`` expert demonstrations per task at ``image_size``
     pixels, built under the cache directory on first use (or read from ``dataset_dir``), shaped by the regime
-    fields (``few_shot_fraction``, ``imbalance_minority_demos``, ``image_noise``, ``action_noise``) on its
-    training split. ``observation`` (``rgb``, ``low_dim``, ``rgb_low_dim``; see ``mee_jax.batch``) is what the
-    policy sees besides proprioception and the instruction; a ``low_dim`` run trains on the suite's camera-less
-    dataset and evaluates without rendering. The last ``validation_fraction`` of each task's demos are held out
-    when the dataset is built; every ``validate_every`` steps (0: never) the policy's action chunks on up to
-    ``validation_windows`` held-out windows are compared with the expert's (``val_mse``, per dimension).
+    fields (``few_shot_fraction``, ``imbalance_minority_demos`` with ``imbalance_tasks``, ``image_noise``,
+    ``action_noise``) on its training split. ``observation`` (``rgb``, ``low_dim``, ``rgb_low_dim``; see
+    ``mee_jax.batch``) is what the policy sees besides proprioception and the instruction; a ``low_dim`` run
+    trains on the suite's camera-less dataset and evaluates without rendering. The last
+    ``validation_fraction`` of each task's demos are held out when the dataset is built; every
+    ``validate_every`` steps (0: never) the policy's action chunks on up to ``validation_windows`` held-out
+    windows are compared with the expert's (``val_mse``, per dimension).
 
     Objective: ``loss`` ∈ {mse, tmee, cw_tmee, ew_tmee}, MSE + ``alpha``·MEE after ``warmup_fraction`` of the
-    steps, with bandwidths ``sigma``/``sigma_w`` and error ``granularity`` (see :class:`mee_jax.Objective`).
+    steps, with bandwidths ``sigma``/``sigma_w`` (``adaptive_sigma_w``: Cw-TMEE's σ_w = √(N/1000)) and error
+    ``granularity`` (see :class:`mee_jax.Objective`).
+
+    The defaults follow the paper; where the authors' code differs, a field picks the authors' variant
+    (``granularity`` chunk/window, ``adaptive_sigma_w``, ``imbalance_tasks`` authors, ``action_noise``
+    impulse_element, the per-suite ``alpha`` of ``--preset paper-small``): docs/protocol.md lists them.
 
     Optimisation: AdamW (``learning_rate``, ``b1``, ``b2``, ``weight_decay``), ``batch_size`` windows per step
     (global, split over all local devices), ``epochs`` over the dataset (or ``steps`` if set),
@@ -66,6 +72,7 @@ class TrainConfig:
     dataset_dir: str | None = None
     few_shot_fraction: float | None = None
     imbalance_minority_demos: int | None = None
+    imbalance_tasks: str = "random"
     image_noise: str | None = None
     action_noise: str | None = None
     data_seed: int = 0
@@ -81,6 +88,7 @@ class TrainConfig:
     sigma_w: float = 0.5
     warmup_fraction: float = 1.0 / 3.0
     granularity: str = "step"
+    adaptive_sigma_w: bool = False
     # optimisation
     batch_size: int = 128
     epochs: int = 50
@@ -116,12 +124,14 @@ class TrainConfig:
             sigma_w=self.sigma_w,
             warmup_fraction=self.warmup_fraction,
             granularity=self.granularity,
+            adaptive_sigma_w=self.adaptive_sigma_w,
         )
 
     def regime(self) -> DataRegime:
         return DataRegime(
             few_shot_fraction=self.few_shot_fraction,
             imbalance_minority_demos=self.imbalance_minority_demos,
+            imbalance_tasks=self.imbalance_tasks,
             image_noise=self.image_noise,
             action_noise=self.action_noise,
             seed=self.data_seed,
@@ -221,9 +231,19 @@ _DEMO = TrainConfig(
     eval_trials=5,
 )
 
+# The appendix's MEE weight α per suite for BC-RNN and BC-Transformer (the one for BC-DP differs).
+PAPER_SMALL_ALPHA: dict[str, float] = {"spatial": 1.0, "goal": 1.0, "long": 1.0, "object": 0.1}
+# α per policy and suite of the appendix's small models; a policy not listed keeps the preset's α.
+PAPER_SMALL_ALPHA_BY_POLICY: dict[str, dict[str, float]] = {
+    "bc_rnn": PAPER_SMALL_ALPHA,
+    "bc_transformer": PAPER_SMALL_ALPHA,
+    "bc_diffusion": {"spatial": 0.01, "object": 0.01, "goal": 0.1, "long": 0.1},
+}
+
 PRESETS: dict[str, TrainConfig] = {
-    # The appendix's small-model protocol (BC-Transformer; α per suite: 1.0 spatial/goal/long, 0.1 object).
-    "paper-small": TrainConfig(binarize_gripper=True),
+    # The appendix's small-model protocol (BC-Transformer). Its α depends on the suite: parse_args takes it
+    # from PAPER_SMALL_ALPHA_BY_POLICY unless --alpha is given; the preset itself holds Spatial's.
+    "paper-small": TrainConfig(alpha=PAPER_SMALL_ALPHA["spatial"], binarize_gripper=True),
     # CPU, minutes: the low-dimensional Spatial dataset (no cameras: object poses + proprioception), a tiny
     # BC-Transformer, T-MEE from one third of training; gripper binarised, chunks replanned every 2 steps.
     # 100 demos per task (90 trained on): with 50, the held-out yaw error over-fits after ~5k steps; replanning
@@ -291,10 +311,21 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Nam
     # Only the flags given (``--steps none`` sets None: train for ``epochs`` epochs).
     overrides = {field.name: getattr(args, field.name) for field in dataclasses.fields(TrainConfig)
                  if hasattr(args, field.name)}
+    if args.preset == "paper-small" and "alpha" not in overrides:
+        overrides.update(_paper_small_alpha(PRESETS[args.preset], overrides))
     try:
         return dataclasses.replace(PRESETS[args.preset], **overrides), args
     except ValueError as error:  # a value out of range: one line naming it, and nothing written yet
         parser.error(str(error))
+
+
+def _paper_small_alpha(preset: TrainConfig, overrides: dict[str, Any]) -> dict[str, float]:
+    """``{"alpha": α}`` of the appendix for the run's policy and suite (the flags', else the preset's), or
+    ``{}`` for a policy the appendix gives no α of."""
+    policy = overrides.get("policy", preset.policy)
+    suite = overrides.get("suite", preset.suite)
+    table = PAPER_SMALL_ALPHA_BY_POLICY.get(policy, {})
+    return {"alpha": table[suite]} if suite in table else {}
 
 
 def _flag_choices() -> dict[str, tuple[str, ...]]:
@@ -308,7 +339,8 @@ def _flag_choices() -> dict[str, tuple[str, ...]]:
         "model_preset": PRESET_NAMES,
         "observation": OBSERVATION_MODES,
         "loss": ("mse", *MEE_LOSSES),
-        "granularity": ("step", "chunk"),
+        "granularity": GRANULARITIES,
+        "imbalance_tasks": IMBALANCE_TASKS,
         "lr_schedule": LR_SCHEDULES,
         "image_noise": tuple(IMAGE_NOISES),
         "action_noise": tuple(ACTION_NOISES),
