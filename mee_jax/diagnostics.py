@@ -71,6 +71,8 @@ def coupling_ratio(
     errors_b: jax.Array,
     *,
     sigma: float = 0.5,
+    where_a: jax.Array | None = None,
+    where_b: jax.Array | None = None,
     method: _pairwise.Method = "auto",
 ) -> jax.Array:
     """R_B = 2 · (N_A/N_B) · k̄_AB / k̄_BB (Proposition 4): how strongly task A's errors pull on task B's.
@@ -79,15 +81,22 @@ def coupling_ratio(
     Mean kernels are computed in log space, so the ratio is exact even when both means underflow.
 
     Args:
-      errors_a: (N_A, D) errors of the majority task. errors_b: (N_B, D) errors of the minority task.
+      errors_a: (..., D) errors of the majority task. errors_b: (..., D) errors of the minority task.
+      where_a, where_b: (...) bool, the samples of each set to count (default all); N_A and N_B count the kept
+        ones, so one array of errors with two disjoint masks gives the ratio inside a mixed batch.
+
+    Returns:
+      A scalar; NaN when either set keeps no sample.
     """
     a = jnp.reshape(errors_a, (-1, jnp.shape(errors_a)[-1]))
     b = jnp.reshape(errors_b, (-1, jnp.shape(errors_b)[-1]))
-    n_a, n_b = a.shape[0], b.shape[0]
-    log_mean_ab = _pairwise.log_kernel_sum(
-        a, b, jnp.zeros(n_a), jnp.zeros(n_b), sigma, method=method
-    ) - math.log(n_a * n_b)
-    log_mean_bb = _pairwise.log_kernel_sum(
-        b, b, jnp.zeros(n_b), jnp.zeros(n_b), sigma, method=method
-    ) - 2.0 * math.log(n_b)
-    return 2.0 * (n_a / n_b) * jnp.exp(log_mean_ab - log_mean_bb)
+    keep_a = jnp.ones(a.shape[0], bool) if where_a is None else jnp.reshape(where_a, (-1,))
+    keep_b = jnp.ones(b.shape[0], bool) if where_b is None else jnp.reshape(where_b, (-1,))
+    a, b = jnp.where(keep_a[:, None], a, 0.0), jnp.where(keep_b[:, None], b, 0.0)
+    log_keep_a = jnp.where(keep_a, 0.0, -jnp.inf).astype(a.dtype)
+    log_keep_b = jnp.where(keep_b, 0.0, -jnp.inf).astype(b.dtype)
+    n_a, n_b = jnp.sum(keep_a, dtype=a.dtype), jnp.sum(keep_b, dtype=b.dtype)
+    log_mean_ab = _pairwise.log_kernel_sum(a, b, log_keep_a, log_keep_b, sigma, method=method) - jnp.log(n_a * n_b)
+    log_mean_bb = _pairwise.log_kernel_sum(b, b, log_keep_b, log_keep_b, sigma, method=method) - 2.0 * jnp.log(n_b)
+    ratio = 2.0 * (n_a / jnp.maximum(n_b, 1)) * jnp.exp(log_mean_ab - log_mean_bb)
+    return jnp.where((n_a > 0) & (n_b > 0), ratio, jnp.nan)

@@ -68,3 +68,17 @@ def test_coupling_ratio_separates_overlapping_from_disjoint_tasks():
     overlapping = rng.normal(size=(40, 7)).astype(np.float32) * 0.2
     assert float(coupling_ratio(errors_a, overlapping)) > 5
     assert float(coupling_ratio(errors_a, overlapping + 4.0)) < 1e-3
+
+
+def test_coupling_ratio_of_two_masks_over_one_mixed_batch_equals_the_separate_sets():
+    rng = np.random.default_rng(6)
+    mixed = rng.normal(size=(30, 4)).astype(np.float32) * 0.3
+    in_a = np.arange(30) % 3 != 0  # 20 majority samples, 10 minority
+    kept = np.ones(30, bool)
+    kept[[1, 3]] = False  # dropped samples count in neither set, whatever they hold
+    mixed[1] = np.nan
+    a, b = mixed[in_a & kept], mixed[~in_a & kept]
+    expected = 2 * (len(a) / len(b)) * np_kernels(a, b, 0.5).mean() / np_kernels(b, b, 0.5).mean()
+    got = coupling_ratio(mixed, mixed, sigma=0.5, where_a=in_a & kept, where_b=~in_a & kept)
+    np.testing.assert_allclose(got, expected, rtol=1e-4)
+    assert np.isnan(coupling_ratio(mixed, mixed, where_a=in_a, where_b=np.zeros(30, bool)))

@@ -200,3 +200,14 @@ def test_a_killed_study_resumes_to_the_same_study_json(tmp_path):
         last = {row["step"]: row for row in resumed_rows}  # a resumed run logs the steps after its checkpoint again
         for row in map(json.loads, whole_metrics.splitlines()):
             assert last[row["step"]]["loss"] == row["loss"]
+
+
+def test_protocol_options_are_study_tokens():
+    arms = parse_objectives(["cw_tmee:adaptive_sigma_w=true:granularity=window"])
+    assert arms[0].overrides() == {"loss": "cw_tmee", "adaptive_sigma_w": True, "granularity": "window"}
+    with pytest.raises(StudySpecError, match="adaptive_sigma_w"):
+        parse_objectives(["cw_tmee:adaptive_sigma_w=maybe"])
+    regime = parse_regimes(["imbalance=10+imbalance_tasks=authors"])[0]
+    assert regime.overrides() == {"imbalance_minority_demos": 10, "imbalance_tasks": "authors"}
+    spec = StudySpec(base=PRESETS["demo"], arms=arms, regimes=(regime,), seeds=(0,))
+    assert spec.runs()[0].config.imbalance_tasks == "authors"

@@ -333,3 +333,30 @@ def test_run_with_the_recipe_options_logs_its_schedule_and_restores(dataset_dir,
     np.testing.assert_allclose([row["learning_rate"] for row in rows], expected, rtol=1e-5, atol=1e-12)
     # Evaluation restores the checkpoint without knowing the run's length (the optimizer state's structure).
     assert load_run(run_dir).step == 9
+
+
+def test_train_step_logs_the_coupling_ratio_of_the_minority_to_the_majority_tasks():
+    policy = make_policy("bc_transformer", "tiny", image_size=16)
+    batch = synthetic_batch(0, batch_size=8, history=policy.history, chunk=policy.chunk, image_size=16)
+    batch["task_id"] = np.array([0, 1, 2, 0, 1, 2, 0, 0], np.int32)  # majority tasks (0, 1): windows 0,1,3,4,6,7
+    optimizer = optax.sgd(0.0)
+    state = init_state(policy, optimizer, jax.random.key(0), batch)
+    objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
+    devices = jax.local_devices()[:1]
+    step = make_train_step(policy, optimizer, objective, 10, lambda s: 0.0, entropy_every=1, devices=devices,
+                           coupling_tasks=(0, 1))
+    key = jax.random.key(1)
+    _, metrics = step(jax_utils.replicate(state, devices), split_for_devices(batch, 1),
+                      jax_utils.replicate(key, devices))
+    # The same errors the step saw (device 0's key), split by hand into the two groups, in float64.
+    errors, mask = policy.errors(state.params, batch, jax.random.fold_in(key, 0))
+    errors, mask = np.asarray(errors, np.float64), np.asarray(mask)
+    majority = np.isin(batch["task_id"], [0, 1])
+    group_a = errors[mask & majority[:, None, None]]
+    group_b = errors[mask & ~majority[:, None, None]]
+
+    def mean_kernel(x, y):
+        return np.exp(-((x[:, None] - y[None]) ** 2).sum(-1) / (2 * objective.sigma**2)).mean()
+
+    expected = 2 * len(group_a) / len(group_b) * mean_kernel(group_a, group_b) / mean_kernel(group_b, group_b)
+    np.testing.assert_allclose(float(metrics["coupling_ratio"][0]), expected, rtol=1e-4)

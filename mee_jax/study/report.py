@@ -270,9 +270,10 @@ def _figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) -> dict[str, s
             made[f"Held-out action errors, regime {regime.name}: PCA (fit on all objectives) and per dimension"] = name
         if curves:
             name = f"curves_{regime.name}.png"
-            figures.plot_training_curves(curves, out_dir / name, keys=("val_mse", "val_entropy", "mse"),
+            figures.plot_training_curves(curves, out_dir / name, keys=("val_mse", "val_entropy", "mse", "coupling_ratio"),
                                          title=f"regime {regime.name}: mean over seeds, band = min-max")
-            made[f"Held-out MSE, held-out error entropy (σ = {ENTROPY_SIGMA}) and training MSE, regime {regime.name}"] = name
+            made[f"Held-out MSE, held-out error entropy (σ = {ENTROPY_SIGMA}), training MSE (and, for imbalance, Proposition 4's "
+                 f"coupling ratio of the minority tasks to the majority), regime {regime.name}"] = name
     rates = {arm.name: {regime: entry[arm.name]["success"]["clean"]["over_seeds"]["mean"]
                         for regime, entry in study["regimes"].items() if arm.name in entry} for arm in spec.arms}
     if sum(len(r) > 0 for r in rates.values()) and len(study["regimes"]) > 1:

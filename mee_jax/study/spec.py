@@ -4,11 +4,12 @@ A study is written on the command line as short tokens, parsed here into frozen 
 before anything is trained, so that a typo in the fifth regime fails at once, naming it:
 
 * an **objective** token is ``loss`` or ``loss:field=value:...`` with fields ``alpha``, ``sigma``, ``sigma_w``,
-  ``granularity``, ``warmup_fraction``; a value may list alternatives with ``|`` and the token expands to their
+  ``adaptive_sigma_w``, ``granularity`` (step, chunk, window), ``warmup_fraction``; a value may list alternatives with ``|`` and the token expands to their
   product, so ``tmee:alpha=0.1|1:sigma=0.25|0.5|1`` is the paper's σ × α sensitivity grid (6 arms);
 * a **regime** token is ``standard`` or ``+``-joined parts ``few_shot=R``, ``imbalance=M`` (M demonstrations for
   the minority tasks, :class:`mee_jax.data.regimes.DataRegime`'s majority of 40 for the others),
-  ``action_noise=KIND``, ``image_noise=KIND``, e.g. ``few_shot=0.2+action_noise=cauchy``.
+  ``action_noise=KIND``, ``image_noise=KIND``, ``imbalance_tasks=authors`` (tasks 0-4 the minority, with
+  ``imbalance=M``), e.g. ``few_shot=0.2+action_noise=cauchy``.
 
 A seed sets ``TrainConfig.seed`` (the policy's initialisation and the batch order). The dataset and the regime's
 draws (which demonstrations a few-shot run keeps, the noise added) use ``data_seed``, fixed for the whole study
@@ -22,18 +23,28 @@ import itertools
 import re
 
 from mee_jax.data.noise import ACTION_NOISES, IMAGE_NOISES
+from mee_jax.data.regimes import IMBALANCE_TASKS
 from mee_jax.losses import MEE_LOSSES
 from mee_jax.training.config import PRESETS, TrainConfig
 
 LOSSES = ("mse", *MEE_LOSSES)
+def _boolean(text: str) -> bool:
+    if text.lower() not in ("true", "false", "1", "0"):
+        raise ValueError(text)
+    return text.lower() in ("true", "1")
+
+
+_boolean.__name__ = "boolean (true/false)"
 # Objective fields an arm may set, with their parsers.
-_OBJECTIVE_FIELDS = {"alpha": float, "sigma": float, "sigma_w": float, "warmup_fraction": float, "granularity": str}
+_OBJECTIVE_FIELDS = {"alpha": float, "sigma": float, "sigma_w": float, "warmup_fraction": float, "granularity": str,
+                     "adaptive_sigma_w": _boolean}
 # Regime part name -> (TrainConfig field, parser, allowed values or None).
 _REGIME_PARTS = {
     "few_shot": ("few_shot_fraction", float, None),
     "imbalance": ("imbalance_minority_demos", int, None),
     "action_noise": ("action_noise", str, ACTION_NOISES),
     "image_noise": ("image_noise", str, IMAGE_NOISES),
+    "imbalance_tasks": ("imbalance_tasks", str, IMBALANCE_TASKS),
 }
 
 

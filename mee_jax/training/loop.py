@@ -205,6 +205,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         entropy_every=config.log_every,
         augment_shift=config.augment_shift,
         color_jitter=config.color_jitter,
+        coupling_tasks=tuple(data.regime_record.get("majority_tasks", ())),
         devices=devices,
     )
     replicated = jax_utils.replicate(state, devices)

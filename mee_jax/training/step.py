@@ -97,6 +97,7 @@ def train_step_fn(
     *,
     augment_shift: int = 0,
     color_jitter: float = 0.0,
+    coupling_tasks: tuple[int, ...] = (),
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The per-device step (to be ``pmap``ped with ``axis_name``; see :func:`make_train_step`).
 
@@ -105,7 +106,9 @@ def train_step_fn(
     augmentation of its windows (:func:`mee_jax.training.augment.augment_observation`). The error
     entropy (``diagnostics.renyi_entropy`` of the global errors, the paper's entropy curve) costs one more
     pairwise pass, so it is computed only at the steps the loop logs (every ``entropy_every``-th completed
-    step, and the last) and NaN in between.
+    step, and the last) and NaN in between. With ``coupling_tasks`` (the majority tasks of an imbalance regime),
+    the logged steps also get Proposition 4's ``coupling_ratio`` R_B of the minority tasks' errors (B) to the
+    majority's (A) in the global batch, at the objective's σ (NaN when the batch lacks either group).
     """
 
     def step(state: TrainState, batch: Batch, rng: jax.Array) -> tuple[TrainState, Metrics]:
@@ -137,9 +140,24 @@ def train_step_fn(
             flat_mask = jax.lax.all_gather(sample_mask.reshape(-1), axis_name, tiled=True)
             return diagnostics.renyi_entropy(flat, sigma=objective.sigma, where=flat_mask)
 
+        def coupling(_):
+            samples, sample_mask = error_samples(errors, mask, granularity=objective.granularity)
+            majority = _broadcast_windows(jnp.isin(batch["task_id"], jnp.asarray(coupling_tasks)), sample_mask.shape)
+            flat = jax.lax.all_gather(samples.reshape(-1, samples.shape[-1]), axis_name, tiled=True)
+            kept = jax.lax.all_gather(sample_mask.reshape(-1), axis_name, tiled=True)
+            in_a = jax.lax.all_gather(majority.reshape(-1), axis_name, tiled=True)
+            return diagnostics.coupling_ratio(flat, flat, sigma=objective.sigma, where_a=kept & in_a,
+                                              where_b=kept & ~in_a)
+
         completed = state.step + 1
         is_logged_step = (completed % entropy_every == 0) | (completed == total_steps)
+        if coupling_tasks:
+            coupling_metrics = {"coupling_ratio": jax.lax.cond(is_logged_step, coupling,
+                                                               lambda _: jnp.float32(jnp.nan), None)}
+        else:
+            coupling_metrics = {}
         metrics = {
+            **coupling_metrics,
             **terms,
             "grad_norm": grad_norm,
             "finite": finite,
@@ -151,6 +169,18 @@ def train_step_fn(
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     return step
+
+
+def _broadcast_windows(per_window: jax.Array, sample_shape: tuple[int, ...]) -> jax.Array:
+    """A (B,) per-window flag spread over error samples of shape (B, ...) or (R, B, ...) (generative heads put
+    their noise draws first)."""
+    windows = per_window.shape[0]
+    axis = 0 if sample_shape[0] == windows else 1
+    if len(sample_shape) <= axis or sample_shape[axis] != windows:
+        raise ValueError(f"cannot align {windows} windows with error samples of shape {sample_shape}")
+    shape = [1] * len(sample_shape)
+    shape[axis] = windows
+    return jnp.broadcast_to(per_window.reshape(shape), sample_shape)
 
 
 def make_train_step(*args, devices=None, **kwargs):
