@@ -130,8 +130,11 @@ def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, 
             _release_compiled_programs()
             finished(cell.key, time.perf_counter() - began, index)
     elif todo:
-        # Processes sharing one accelerator each get a slice of its memory (ignored on a CPU).
-        os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / jobs:.2f}")
+        # Processes sharing one accelerator: none preallocates (the default takes 75% of the card at the first
+        # operation, and this process computes the report's entropies too), and each is capped at a slice of
+        # its memory. Both are ignored on a CPU, and must be set before this process's first JAX operation.
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+        os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / (jobs + 1):.2f}")
         context = multiprocessing.get_context("spawn")
         cache = None if compilation_cache is None else str(compilation_cache)
         with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context, max_tasks_per_child=1) as pool:
