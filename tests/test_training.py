@@ -191,6 +191,7 @@ def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
     assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
     png = plot_curves(run_dir, tmp_path / "curves.png")
     assert png.stat().st_size > 10_000
+    assert (run_dir / "curves.png").stat().st_size > 10_000  # written by train() itself at the end
 
 
 @pytest.mark.parametrize("field, value", [

@@ -27,7 +27,7 @@ from mee_jax.models import make_policy
 from mee_jax.evaluation.policy import policy_for
 from mee_jax.training import checkpoint
 from mee_jax.training.config import TrainConfig
-from mee_jax.training.metrics import MetricsWriter
+from mee_jax.training.metrics import MetricsWriter, plot_curves
 from mee_jax.training.validation import Validator
 from mee_jax.training.step import init_state, learning_rate_schedule, make_train_step, optimizer_for
 
@@ -149,7 +149,8 @@ def _prepare(config: TrainConfig):
 
 def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
     """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl,
-    summary.json when finished, :data:`REGIME_FILE`, and :data:`HELD_OUT_ERRORS_FILE` when it validates)."""
+    summary.json and curves.png when finished, :data:`REGIME_FILE`, and :data:`HELD_OUT_ERRORS_FILE` when it
+    validates)."""
     if workdir is None and resume:
         raise ValueError("--resume needs the --workdir of the run to continue")
     run_dir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
@@ -260,5 +261,9 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)
     (run_dir / "summary.json").write_text(json.dumps({"steps": total_steps, "final": logged}, indent=2) + "\n")
+    try:  # the curves a user looks at first; a plotting failure must not fail a finished run
+        plot_curves(run_dir, run_dir / "curves.png")
+    except (ValueError, OSError, ImportError) as error:
+        print(f"curves.png not written: {error}")
     return run_dir
 
