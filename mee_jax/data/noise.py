@@ -142,25 +142,14 @@ def impulse_noise(
     probability: float = IMPULSE_PROBABILITY,
     scale: float = IMPULSE_SCALE,
     bounds: tuple[float, float] = ACTION_BOUNDS,
+    per_element: bool = False,
 ) -> np.ndarray:
-    """With probability ``probability`` per step (row), adds ``delta ~ N(0, scale^2 I)``; clipped to
-    ``bounds``."""
-    hit = rng.random(actions.shape[:-1])[..., None] < probability
-    delta = rng.normal(0.0, scale, actions.shape)
-    return np.clip(np.where(hit, actions + delta, actions), *bounds).astype(actions.dtype)
+    """With probability ``probability`` per step (row), adds ``delta ~ N(0, scale^2 I)``; clipped to ``bounds``.
 
-
-def impulse_element_noise(
-    actions: np.ndarray,
-    rng: np.random.Generator,
-    probability: float = IMPULSE_PROBABILITY,
-    scale: float = IMPULSE_SCALE,
-    bounds: tuple[float, float] = ACTION_BOUNDS,
-) -> np.ndarray:
-    """With probability ``probability`` per element, independently, adds ``N(0, scale^2)`` to that element
-    alone; clipped to ``bounds``. A step then has Binomial(D, p) corrupted dimensions instead of all or
-    none."""
-    hit = rng.random(actions.shape) < probability
+    ``per_element``: each element is hit independently instead, and only that element changes, so a step has
+    Binomial(D, p) corrupted dimensions instead of all or none (the ``impulse_element`` kind)."""
+    hit_shape = actions.shape if per_element else actions.shape[:-1] + (1,)
+    hit = rng.random(hit_shape) < probability
     delta = rng.normal(0.0, scale, actions.shape)
     return np.clip(np.where(hit, actions + delta, actions), *bounds).astype(actions.dtype)
 
@@ -172,5 +161,5 @@ def corrupt_actions(kind: str, actions: np.ndarray, rng: np.random.Generator) ->
     if kind == "impulse":
         return impulse_noise(actions, rng)
     if kind == "impulse_element":
-        return impulse_element_noise(actions, rng)
+        return impulse_noise(actions, rng, per_element=True)
     raise ValueError(f"unknown action noise {kind!r}; expected one of {ACTION_NOISES}")
