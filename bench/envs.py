@@ -17,7 +17,10 @@ import sys
 
 if __package__ in (None, ""):  # run as a file: import the repository's `envs`, not this file
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_concurrency_optimized_scheduler=false").strip()
+from envs.platform import CPU_SCHEDULER_FLAG  # noqa: E402  (importing jax does not start XLA yet)
+
+# One XLA device: the benchmark measures one batched program (envs.platform.configure would split the CPU cores).
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_SCHEDULER_FLAG).strip()
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
