@@ -96,7 +96,7 @@ def _save(figure, out: str | pathlib.Path) -> pathlib.Path:
     plt = _pyplot()
     out = pathlib.Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(out, dpi=_DPI)
+    figure.savefig(out, dpi=_DPI, bbox_inches="tight")  # long tick labels and outside legends stay in
     plt.close(figure)
     return out
 
