@@ -13,8 +13,14 @@ import numpy as np
 import pytest
 
 from mee_jax.study.report import summarise
-from mee_jax.study.spec import (StudySpec, StudySpecError, base_config, parse_objectives, parse_regimes,
-                                parse_seeds)
+from mee_jax.study.spec import (
+    StudySpec,
+    StudySpecError,
+    base_config,
+    parse_objectives,
+    parse_regimes,
+    parse_seeds,
+)
 from mee_jax.study.statistics import paired_difference, t_interval
 from mee_jax.training.config import PRESETS
 
@@ -76,7 +82,7 @@ def test_a_value_out_of_range_is_refused_for_the_whole_study_up_front():
 
 def test_cli_refuses_an_unknown_objective_before_any_training(tmp_path):
     out = tmp_path / "study"
-    result = subprocess.run([sys.executable, "-m", "mee_jax.study", "--out", str(out), "--objectives", "mse", "nope"],
+    result = subprocess.run([sys.executable, "-m", "mee_jax.study", "--out", str(out), "--objectives", "mse", "nope"], check=False,
                             cwd=REPO, capture_output=True, text=True, timeout=120)
     assert result.returncode != 0
     assert "unknown objective 'nope'" in result.stderr
@@ -166,7 +172,7 @@ def _study_command(out: pathlib.Path, dataset: pathlib.Path) -> list[str]:
 def test_a_killed_study_resumes_to_the_same_study_json(tmp_path):
     dataset = _tiny_dataset(tmp_path / "data")
     environment = {**os.environ, "MEE_JAX_CACHE": str(tmp_path / "cache")}
-    whole = subprocess.run(_study_command(tmp_path / "whole", dataset), cwd=REPO, env=environment,
+    whole = subprocess.run(_study_command(tmp_path / "whole", dataset), check=False, cwd=REPO, env=environment,
                            capture_output=True, text=True, timeout=900)
     assert whole.returncode == 0, whole.stderr[-2000:]
 
@@ -185,7 +191,7 @@ def test_a_killed_study_resumes_to_the_same_study_json(tmp_path):
     process.wait()
     assert not (checkpoints.parent / "summary.json").exists()
 
-    resumed = subprocess.run(_study_command(killed_out, dataset), cwd=REPO, env=environment,
+    resumed = subprocess.run(_study_command(killed_out, dataset), check=False, cwd=REPO, env=environment,
                              capture_output=True, text=True, timeout=900)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "resuming" in resumed.stdout

@@ -17,7 +17,14 @@ import argparse
 import os
 import sys
 
-from mee_jax.study.spec import StudySpec, StudySpecError, base_config, parse_objectives, parse_regimes, parse_seeds
+from mee_jax.study.spec import (
+    StudySpec,
+    StudySpecError,
+    base_config,
+    parse_objectives,
+    parse_regimes,
+    parse_seeds,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -319,4 +319,4 @@ def write_report(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int, e
     return study
 
 
-__all__ = ["summarise", "write_report", "Arm", "Regime"]
+__all__ = ["Arm", "Regime", "summarise", "write_report"]
