@@ -8,7 +8,8 @@ Prints per-task and per-suite success and writes the JSON report (``envs.evaluat
 with a Wilson 95% interval ``ci95`` per task and suite for checkpoints). ``--seed`` other than 0 draws initial
 states other than the fixed evaluation set; ``--image-noise`` corrupts the policy's camera images (the paper's
 zero-shot robustness test). ``--replan-steps``, ``--temporal-ensemble`` and ``--binarize-gripper`` override
-how the checkpoint's predicted action chunks are executed (default: as its config says).
+how the checkpoint's predicted action chunks are executed (default: as its config says). A checkpoint's success
+on the fixed states, executed as trained, also goes to its run's TensorBoard log at the checkpoint's step.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import envs
 from envs import evaluate, experts, platform
 from mee_jax.data.cache import cache_dir
 from mee_jax.evaluation.report import add_intervals, evaluate_run, format_table, record_run_videos
+from mee_jax.evaluation.tensorboard import log_evaluation
 
 POLICIES = {"expert": experts.expert_policy}
 
@@ -54,6 +56,8 @@ def main() -> None:
     parser.add_argument("--videos", type=int, default=0,
                         help="checkpoints: also write GIFs of trial 0 of the first N tasks of each suite")
     parser.add_argument("--video-dir", help="where the GIFs go (default: RUN_DIR/videos)")
+    parser.add_argument("--video-size", type=_at_least(8, int),
+                        help="camera pixels of the videos of a low-dim policy (default: the run's image size)")
     parser.add_argument("--tasks-per-batch", type=int,
                         help="expert only; default: all tasks in one batch; 1 or 2 on a CPU")
     # How the checkpoint's predicted chunks are executed (mee_jax.evaluation.execution); default: its config.
@@ -85,6 +89,8 @@ def main() -> None:
         except (FileNotFoundError, ValueError) as error:  # no run there; settings the run cannot take
             parser.error(str(error))
         print(format_table({args.checkpoint: report}))
+        if args.seed == 0 and not execution:  # the fixed states, executed as trained: next to the curves
+            print(f"tensorboard: {log_evaluation(args.checkpoint, report, args.image_noise)}")
     else:
         # The expert reads privileged state only, so the cameras are skipped.
         report = add_intervals(evaluate.evaluate_suites(
@@ -97,7 +103,8 @@ def main() -> None:
             json.dump(report, f, indent=2)
     if args.checkpoint and args.videos > 0:
         for path in record_run_videos(args.checkpoint, suites=suites, videos=args.videos, video_dir=args.video_dir,
-                                      seed=args.seed, image_noise=args.image_noise, execution=execution):
+                                      seed=args.seed, image_noise=args.image_noise, execution=execution,
+                                      image_size=args.video_size):
             print(f"video: {path}")
 
 

@@ -34,8 +34,11 @@ def main() -> None:
     if config.eval_trials > 0:
         from mee_jax.evaluation.report import evaluate_run, format_table
 
+        from mee_jax.evaluation.tensorboard import log_evaluation
+
         results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)
         print(format_table({f"{config.policy} + {config.loss}": results}))
+        log_evaluation(run_dir, results)
 
 
 if __name__ == "__main__":

@@ -93,6 +93,13 @@ def test_videos_are_gifs_of_both_cameras_up_to_the_episode_end(run_dir, tmp_path
             assert duration == 220 * 50 if path.name.endswith("_failure.gif") else 50 <= duration < 220 * 50
 
 
+@pytest.mark.slow
+def test_videos_of_a_camera_policy_keep_its_image_size(run_dir, tmp_path):
+    with pytest.raises(ValueError, match=f"looks at {IMAGE_SIZE}-px camera images"):
+        record_run_videos(run_dir, suites=["spatial"], videos=1, video_dir=tmp_path, image_size=2 * IMAGE_SIZE)
+    assert not any(tmp_path.iterdir())
+
+
 def test_eval_cli_names_a_directory_that_is_not_a_run(tmp_path):
     missing = tmp_path / "no_such_run"
     result = subprocess.run([sys.executable, "eval.py", "--checkpoint", str(missing), "--suites", "spatial"],

@@ -93,10 +93,13 @@ def test_low_dim_evaluation_makes_its_env_without_cameras_but_videos_render(monk
     monkeypatch.setattr(envs, "make", lambda suite, **kwargs: made.append(kwargs) or (_ for _ in ()).throw(
         RuntimeError("stop")))
     for call in (lambda: report.evaluate_run(run, suites=["spatial"], trials=1),
-                 lambda: report.record_run_videos(run, suites=["spatial"], videos=1)):
+                 lambda: report.record_run_videos(run, suites=["spatial"], videos=1),
+                 lambda: report.record_run_videos(run, suites=["spatial"], videos=1, image_size=96)):
         with pytest.raises(RuntimeError, match="stop"):
             call()
-    assert [kwargs["render"] for kwargs in made] == [False, True]
+    assert [kwargs["render"] for kwargs in made] == [False, True, True]
+    # The policy does not look at the cameras, so its videos may be rendered larger than its dataset's 32 px.
+    assert [kwargs["image_size"] for kwargs in made] == [config.image_size, config.image_size, 96]
     with pytest.raises(ValueError, match="no cameras to corrupt"):
         report.evaluate_run(run, suites=["spatial"], trials=1, image_noise="gaussian")
 

@@ -55,19 +55,25 @@ def execution_settings(config: TrainConfig, overrides: dict | None = None) -> di
 
 def _suite_env_and_policy(run: TrainedRun, suite: str, image_noise: str | None,
                           render: bool | None = None,
-                          execution: dict | None = None) -> tuple[Any, CheckpointPolicy]:
+                          execution: dict | None = None,
+                          image_size: int | None = None) -> tuple[Any, CheckpointPolicy]:
     """The suite's environment at the run's image size, and the run's policy for that suite's instructions.
 
     ``render``: whether the environment renders its cameras (default: only if the policy looks at them; videos
     of a low-dim policy need them all the same). ``execution``: overrides of the run's chunk-execution
-    settings (:func:`execution_settings`)."""
+    settings (:func:`execution_settings`). ``image_size``: render at another size than the run's, which only a
+    policy that does not look at the cameras allows (videos of a low-dim policy, for people to watch)."""
     import envs
 
-    if image_noise is not None and not run.policy.config.uses_cameras:
+    uses_cameras = run.policy.config.uses_cameras
+    if image_noise is not None and not uses_cameras:
         raise ValueError(f"--image-noise {image_noise}: the run's policy observes {run.config.observation!r}, "
                          "no cameras to corrupt")
-    render = run.policy.config.uses_cameras if render is None else render
-    env = envs.make(suite, image_size=run.config.image_size, render=render)
+    if image_size is not None and uses_cameras and image_size != run.config.image_size:
+        raise ValueError(f"--video-size {image_size}: the run's policy looks at {run.config.image_size}-px camera "
+                         "images, so its videos are rendered at that size")
+    render = uses_cameras if render is None else render
+    env = envs.make(suite, image_size=run.config.image_size if image_size is None else image_size, render=render)
     expected = run.policy.config.object_state_dim
     if expected and expected != env.object_state_dim:
         raise ValueError(f"the run's policy reads an object state of size {expected} (its dataset's), but suite "
@@ -119,10 +125,12 @@ def record_run_videos(
     image_noise: str | None = None,
     rng_seed: int = 0,
     execution: dict | None = None,
+    image_size: int | None = None,
 ) -> list[pathlib.Path]:
     """GIFs of trial 0 of the first ``videos`` tasks of each suite, named ``{suite}_task{k}_{success|failure}``,
     under ``video_dir`` (default ``RUN_DIR/videos``); returns their paths. ``execution``: as in
-    :func:`evaluate_run`."""
+    :func:`evaluate_run`. ``image_size``: camera pixels of the videos of a policy that does not observe the
+    cameras (default: the run's image size)."""
     from envs.core import EVALUATION_SEED
     from mee_jax.evaluation.videos import record_episodes, write_gif
 
@@ -130,7 +138,8 @@ def record_run_videos(
     folder = pathlib.Path(video_dir) if video_dir is not None else pathlib.Path(run_dir) / "videos"
     paths = []
     for name in suites:
-        env, policy = _suite_env_and_policy(run, name, image_noise, render=True, execution=execution)
+        env, policy = _suite_env_and_policy(run, name, image_noise, render=True, execution=execution,
+                                            image_size=image_size)
         episodes = record_episodes(env, policy, jax.device_put(run.params), range(min(videos, env.num_tasks)),
                                    seed=EVALUATION_SEED if seed is None else seed, rng_seed=rng_seed)
         for task, (frames, success) in enumerate(episodes):
