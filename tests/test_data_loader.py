@@ -215,3 +215,51 @@ def test_a_negative_loader_seed_is_refused():
     store, _ = _store(_labelled_episodes())
     with pytest.raises(ValueError, match="^seed must be >= 0, got -3$"):
         loader.BatchLoader(store, batch_size=2, history=1, chunk=1, seed=-3)
+
+
+def test_per_batch_action_noise_is_drawn_anew_each_batch_and_resumes_exactly():
+    store, _ = _store(_labelled_episodes((5, 6, 4)))
+    clean_store_actions = store.actions.copy()
+    clean = loader.BatchLoader(store, batch_size=4, history=2, chunk=2, seed=5)
+    noisy = loader.BatchLoader(store, batch_size=4, history=2, chunk=2, seed=5, action_noise="cauchy")
+    clean_batches, noisy_stream = iter(clean), iter(noisy)
+    pairs = [(next(clean_batches), next(noisy_stream)) for _ in range(8)]
+    offsets = []
+    for clean_batch, noisy_batch in pairs:
+        # The same windows (the noise does not change the batch order or the other keys) ...
+        for key in ("image", "state", "task_id"):
+            np.testing.assert_array_equal(noisy_batch[key], clean_batch[key])
+        offset = noisy_batch["actions"] - clean_batch["actions"]
+        # ... every target inside the unit range moved by Cauchy noise (a zero draw has probability 0; those
+        # outside, the labels' time steps, may be clipped back to their clean value), within the clip.
+        inside = np.abs(clean_batch["actions"]) < 1
+        assert inside.sum() > 10 and np.all(offset[inside] != 0)
+        bound_low = np.minimum(clean_batch["actions"], -1.0)
+        bound_high = np.maximum(clean_batch["actions"], 1.0)
+        assert np.all((noisy_batch["actions"] >= bound_low) & (noisy_batch["actions"] <= bound_high))
+        offsets.append(offset)
+    # Batch 3 revisits the steps of batch 0 in epoch 1, with another draw.
+    assert not np.allclose(offsets[0], offsets[3])
+    np.testing.assert_array_equal(store.actions, clean_store_actions)  # the store keeps the clean targets
+    resumed = noisy.from_batch(4)
+    for _, noisy_batch in pairs[4:]:
+        np.testing.assert_array_equal(next(resumed)["actions"], noisy_batch["actions"])
+
+
+def test_the_regime_draws_action_noise_once_or_hands_it_to_the_loader(tmp_path):
+    episodes = [synthetic_episode(seed, num_steps=4, image_size=4, task_id=seed % 2) for seed in range(4)]
+    dataset_dir = rlds.write_dataset(episodes, root=tmp_path, name="toy", image_size=4,
+                                     object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
+    clean = loader.load_training_data(dataset_dir, batch_size=2, history=1, chunk=1)
+    once = loader.load_training_data(dataset_dir, batch_size=2, history=1, chunk=1,
+                                     regime=DataRegime(action_noise="cauchy"))
+    per_batch = loader.load_training_data(dataset_dir, batch_size=2, history=1, chunk=1,
+                                          regime=DataRegime(action_noise="cauchy", action_noise_draw="per_batch"))
+    assert once.loader.action_noise is None and per_batch.loader.action_noise == "cauchy"
+    assert not np.array_equal(once.loader.store.actions, clean.loader.store.actions)
+    np.testing.assert_array_equal(per_batch.loader.store.actions, clean.loader.store.actions)
+    assert per_batch.regime_record["action_noise_draw"] == "per_batch"
+    with pytest.raises(ValueError, match="action_noise_draw 'per_batch' needs an action_noise"):
+        DataRegime(action_noise_draw="per_batch")
+    with pytest.raises(ValueError, match="action_noise_draw must be one of once, per_batch; got 'sometimes'"):
+        DataRegime(action_noise="cauchy", action_noise_draw="sometimes")

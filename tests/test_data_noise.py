@@ -142,3 +142,23 @@ def test_impulse_element_noise_hits_single_elements():
     assert abs(offsets[inside].std() - noise.IMPULSE_SCALE) < 0.1
     assert noisy.min() >= -1 and noisy.max() <= 1 and noisy.dtype == np.float32
     assert "impulse_element" in noise.ACTION_NOISES
+
+
+class _FixedDraws:
+    """A stand-in for np.random.Generator whose Cauchy draws are given."""
+
+    def __init__(self, draws):
+        self.draws = np.asarray(draws, np.float64)
+
+    def standard_cauchy(self, shape):
+        assert shape == self.draws.shape
+        return self.draws
+
+
+def test_normalised_targets_are_clipped_to_the_unit_range_or_their_clean_value():
+    clean = np.array([[0.5, 1.5, -2.0, 0.9]], np.float32)
+    # scale 0.02: offsets +0.2, +2, -2, +2 -> 0.7 (kept), 3.5 (clipped to its clean 1.5), -4 (to its clean -2),
+    # 2.9 (to 1, the clean value lies inside the unit range).
+    noisy = noise.corrupt_normalized_actions("cauchy", clean, _FixedDraws([[10.0, 100.0, -100.0, 100.0]]))
+    np.testing.assert_allclose(noisy, [[0.7, 1.5, -2.0, 1.0]], rtol=1e-6)
+    assert noisy.dtype == np.float32

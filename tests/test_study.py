@@ -217,3 +217,7 @@ def test_protocol_options_are_study_tokens():
     assert regime.overrides() == {"imbalance_minority_demos": 10, "imbalance_tasks": "authors"}
     spec = StudySpec(base=PRESETS["demo"], arms=arms, regimes=(regime,), seeds=(0,))
     assert spec.runs()[0].config.imbalance_tasks == "authors"
+    regime = parse_regimes(["action_noise=cauchy+action_noise_draw=per_batch"])[0]
+    assert regime.overrides() == {"action_noise": "cauchy", "action_noise_draw": "per_batch"}
+    with pytest.raises(StudySpecError, match="action_noise_draw"):
+        parse_regimes(["action_noise=cauchy+action_noise_draw=always"])

@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 from mee_jax.batch import TOKEN_LENGTH
+from mee_jax.data import noise
 from mee_jax.data.regimes import DataRegime, apply_regime
 from mee_jax.data.rlds import DatasetError, Episode, read_episodes
 from mee_jax.data.stats import (
@@ -35,6 +36,9 @@ from mee_jax.data.stats import (
     normalize_state,
 )
 from mee_jax.data.tokenizer import InstructionTokenizer
+
+# The stream of default_rng([seed, epoch, batch, stream]) that draws per-batch action noise.
+_PER_BATCH_ACTION_NOISE = 1
 
 TOKENIZER_FILENAME = "tokenizer.json"
 Batch = dict[str, np.ndarray]
@@ -146,7 +150,9 @@ class BatchLoader:
     """Shuffled batches of windows: epoch e visits every step once in the order of ``default_rng([seed, e])``.
 
     ``drop_remainder`` drops the last incomplete batch of each epoch (fixed shapes for jit); otherwise it is
-    yielded smaller.
+    yielded smaller. ``action_noise`` (one of ``noise.ACTION_NOISES``) corrupts every batch's normalised action
+    targets anew (``noise.corrupt_normalized_actions``), drawn from ``default_rng([seed, e, batch, 1])``, so a
+    resumed run sees the same noise as an uninterrupted one.
     """
 
     store: EpisodeStore
@@ -155,6 +161,7 @@ class BatchLoader:
     chunk: int
     seed: int = 0
     drop_remainder: bool = True
+    action_noise: str | None = None
 
     def __post_init__(self):
         if min(self.batch_size, self.history, self.chunk) < 1:
@@ -179,7 +186,11 @@ class BatchLoader:
         order = np.random.default_rng([self.seed, epoch]).permutation(self.store.num_steps)
         for index in range(start, self.batches_per_epoch):
             steps = order[index * self.batch_size : (index + 1) * self.batch_size]
-            yield gather_windows(self.store, steps, self.history, self.chunk)
+            batch = gather_windows(self.store, steps, self.history, self.chunk)
+            if self.action_noise is not None:
+                rng = np.random.default_rng([self.seed, epoch, index, _PER_BATCH_ACTION_NOISE])
+                batch["actions"] = noise.corrupt_normalized_actions(self.action_noise, batch["actions"], rng)
+            yield batch
 
     def from_batch(self, batch_index: int) -> Iterator[Batch]:
         """Batches forever, starting with the ``batch_index``-th of the infinite stream (counting from 0), so a
@@ -326,7 +337,10 @@ def load_training_data(
     selected, record = apply_regime(training, regime or DataRegime(), dataset=str(dataset_dir))
     store = build_store(selected, stats, tokenizer, dataset=str(dataset_dir))
     validation = build_store(held_out, stats, tokenizer, dataset=str(dataset_dir)) if held_out else None
-    loader = BatchLoader(store, batch_size, history, chunk, seed=seed, drop_remainder=drop_remainder)
+    regime = regime or DataRegime()
+    per_batch_noise = regime.action_noise if regime.action_noise_draw == "per_batch" else None
+    loader = BatchLoader(store, batch_size, history, chunk, seed=seed, drop_remainder=drop_remainder,
+                         action_noise=per_batch_noise)
     return TrainingData(loader, stats, tokenizer, record, dataset_dir, validation)
 
 

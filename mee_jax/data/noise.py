@@ -14,6 +14,10 @@ each action element is hit on its own with the same p, by the same N(0, 0.5^2) o
 All are applied to every action dimension and the corrupted actions are clipped to the env's action bounds
 (the paper truncates the Cauchy noise "to a bounded range"; clipping the impulses too keeps every target a
 valid env action). Actions are float32 ``(N, D)``.
+
+When the noise is drawn (``ACTION_NOISE_DRAWS``): ``once``, on the raw actions of the kept training episodes
+(the default: a fixed corrupted dataset); ``per_batch``, anew on every training batch's normalised targets, as the
+authors' code does (``corrupt_normalized_actions``).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ ACTION_BOUNDS = (-1.0, 1.0)
 
 IMAGE_NOISES = ("motion_blur", "salt_and_pepper", "gaussian")
 ACTION_NOISES = ("cauchy", "impulse", "impulse_element")
+ACTION_NOISE_DRAWS = ("once", "per_batch")
 
 
 def _check_images(images) -> None:
@@ -154,12 +159,22 @@ def impulse_noise(
     return np.clip(np.where(hit, actions + delta, actions), *bounds).astype(actions.dtype)
 
 
-def corrupt_actions(kind: str, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The action noise ``kind`` (one of ``ACTION_NOISES``) with the paper's parameters."""
+def corrupt_actions(kind: str, actions: np.ndarray, rng: np.random.Generator,
+                    bounds: tuple[float, float] = ACTION_BOUNDS) -> np.ndarray:
+    """The action noise ``kind`` (one of ``ACTION_NOISES``) with the paper's parameters, clipped to ``bounds``."""
     if kind == "cauchy":
-        return cauchy_noise(actions, rng)
+        return cauchy_noise(actions, rng, bounds=bounds)
     if kind == "impulse":
-        return impulse_noise(actions, rng)
+        return impulse_noise(actions, rng, bounds=bounds)
     if kind == "impulse_element":
-        return impulse_noise(actions, rng, per_element=True)
+        return impulse_noise(actions, rng, per_element=True, bounds=bounds)
     raise ValueError(f"unknown action noise {kind!r}; expected one of {ACTION_NOISES}")
+
+
+def corrupt_normalized_actions(kind: str, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The noise ``kind`` on normalised targets ``(..., D)`` (q01 -> -1, q99 -> +1), the authors' per-batch draw.
+
+    A noisy value is clipped to [-1, 1], widened to the clean value where that lies outside (the 2% of clean
+    targets past the quantiles stay as they are), so a Cauchy draw cannot send a target far off the data."""
+    noisy = corrupt_actions(kind, actions, rng, bounds=(-np.inf, np.inf))
+    return np.clip(noisy, np.minimum(actions, -1.0), np.maximum(actions, 1.0)).astype(actions.dtype)

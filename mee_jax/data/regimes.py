@@ -43,6 +43,9 @@ class DataRegime:
       code. Only with ``imbalance_minority_demos``.
     image_noise: one of ``noise.IMAGE_NOISES`` applied to both cameras of every kept frame.
     action_noise: one of ``noise.ACTION_NOISES`` applied to every kept action.
+    action_noise_draw: one of ``noise.ACTION_NOISE_DRAWS``: ``"once"``, on the raw actions of the kept episodes
+      here; ``"per_batch"``, anew on every training batch's normalised targets by the loader (the authors'
+      code), which leaves the episodes' actions clean here.
     """
 
     few_shot_fraction: float | None = None
@@ -52,6 +55,7 @@ class DataRegime:
     imbalance_tasks: str = "random"
     image_noise: str | None = None
     action_noise: str | None = None
+    action_noise_draw: str = "once"
     seed: int = 0
 
     def __post_init__(self):
@@ -88,6 +92,11 @@ class DataRegime:
             raise ValueError(
                 f"unknown action_noise {self.action_noise!r}; expected one of {noise.ACTION_NOISES}"
             )
+        if self.action_noise_draw not in noise.ACTION_NOISE_DRAWS:
+            raise ValueError(f"action_noise_draw must be one of {', '.join(noise.ACTION_NOISE_DRAWS)}; "
+                             f"got {self.action_noise_draw!r}")
+        if self.action_noise_draw != "once" and self.action_noise is None:
+            raise ValueError(f"action_noise_draw {self.action_noise_draw!r} needs an action_noise")
 
     @classmethod
     def imbalanced(
@@ -181,7 +190,7 @@ def apply_regime(
             rng = np.random.default_rng([regime.seed, _IMAGE_NOISE, position])
             changes["image"] = noise.corrupt_images(regime.image_noise, episode.image, rng)
             changes["wrist_image"] = noise.corrupt_images(regime.image_noise, episode.wrist_image, rng)
-        if regime.action_noise is not None:
+        if regime.action_noise is not None and regime.action_noise_draw == "once":
             rng = np.random.default_rng([regime.seed, _ACTION_NOISE, position])
             changes["action"] = noise.corrupt_actions(regime.action_noise, episode.action, rng)
         corrupted.append(dataclasses.replace(episode, **changes) if changes else episode)

@@ -8,7 +8,8 @@ before anything is trained, so that a typo in the fifth regime fails at once, na
   product, so ``tmee:alpha=0.1|1:sigma=0.25|0.5|1`` is the paper's σ × α sensitivity grid (6 arms);
 * a **regime** token is ``standard`` or ``+``-joined parts ``few_shot=R``, ``imbalance=M`` (M demonstrations for
   the minority tasks, :class:`mee_jax.data.regimes.DataRegime`'s majority of 40 for the others),
-  ``action_noise=KIND``, ``image_noise=KIND``, ``imbalance_tasks=authors`` (tasks 0-4 the minority, with
+  ``action_noise=KIND``, ``action_noise_draw=per_batch`` (the noise drawn anew on every batch's normalised
+  targets, the authors' code), ``image_noise=KIND``, ``imbalance_tasks=authors`` (tasks 0-4 the minority, with
   ``imbalance=M``), e.g. ``few_shot=0.2+action_noise=cauchy``.
 
 A seed sets ``TrainConfig.seed`` (the policy's initialisation and the batch order). The dataset and the regime's
@@ -22,7 +23,7 @@ import dataclasses
 import itertools
 import re
 
-from mee_jax.data.noise import ACTION_NOISES, IMAGE_NOISES
+from mee_jax.data.noise import ACTION_NOISE_DRAWS, ACTION_NOISES, IMAGE_NOISES
 from mee_jax.data.regimes import IMBALANCE_TASKS
 from mee_jax.losses import MEE_LOSSES
 from mee_jax.training.config import PRESETS, TrainConfig
@@ -43,6 +44,7 @@ _REGIME_PARTS = {
     "few_shot": ("few_shot_fraction", float, None),
     "imbalance": ("imbalance_minority_demos", int, None),
     "action_noise": ("action_noise", str, ACTION_NOISES),
+    "action_noise_draw": ("action_noise_draw", str, ACTION_NOISE_DRAWS),
     "image_noise": ("image_noise", str, IMAGE_NOISES),
     "imbalance_tasks": ("imbalance_tasks", str, IMBALANCE_TASKS),
 }

@@ -32,7 +32,7 @@ class TrainConfig:
     Data: the dataset of ``suite`` with ``demos_per_task`` expert demonstrations per task at ``image_size``
     pixels, built under the cache directory on first use (or read from ``dataset_dir``), shaped by the regime
     fields (``few_shot_fraction``, ``imbalance_minority_demos`` with ``imbalance_tasks``, ``image_noise``,
-    ``action_noise``) on its training split. ``observation`` (``rgb``, ``low_dim``, ``rgb_low_dim``; see
+    ``action_noise`` with ``action_noise_draw``) on its training split. ``observation`` (``rgb``, ``low_dim``, ``rgb_low_dim``; see
     ``mee_jax.batch``) is what the policy sees besides proprioception and the instruction; a ``low_dim`` run
     trains on the suite's camera-less dataset and evaluates without rendering. The last
     ``validation_fraction`` of each task's demos are held out when the dataset is built; every
@@ -45,7 +45,8 @@ class TrainConfig:
 
     The defaults follow the paper; where the authors' code differs, a field picks the authors' variant
     (``granularity`` chunk/window, ``adaptive_sigma_w``, ``imbalance_tasks`` authors, ``action_noise``
-    impulse_element, the per-suite ``alpha`` of ``--preset paper-small``): docs/protocol.md lists them.
+    impulse_element, ``action_noise_draw`` per_batch, the per-suite ``alpha`` of ``--preset paper-small``):
+    docs/protocol.md lists them.
 
     Optimisation: AdamW (``learning_rate``, ``b1``, ``b2``, ``weight_decay``), ``batch_size`` windows per step
     (global, split over all local devices), ``epochs`` over the dataset (or ``steps`` if set),
@@ -75,6 +76,7 @@ class TrainConfig:
     imbalance_tasks: str = "random"
     image_noise: str | None = None
     action_noise: str | None = None
+    action_noise_draw: str = "once"
     data_seed: int = 0
     validation_fraction: float = 0.1
     # policy
@@ -134,6 +136,7 @@ class TrainConfig:
             imbalance_tasks=self.imbalance_tasks,
             image_noise=self.image_noise,
             action_noise=self.action_noise,
+            action_noise_draw=self.action_noise_draw,
             seed=self.data_seed,
         )
 
@@ -330,7 +333,7 @@ def _paper_small_alpha(preset: TrainConfig, overrides: dict[str, Any]) -> dict[s
 
 def _flag_choices() -> dict[str, tuple[str, ...]]:
     """The flags that take one of a few names (so that ``--help`` lists them and a typo fails at parsing)."""
-    from mee_jax.data.noise import ACTION_NOISES, IMAGE_NOISES
+    from mee_jax.data.noise import ACTION_NOISE_DRAWS, ACTION_NOISES, IMAGE_NOISES
     from mee_jax.losses import MEE_LOSSES
 
     return {
@@ -344,4 +347,5 @@ def _flag_choices() -> dict[str, tuple[str, ...]]:
         "lr_schedule": LR_SCHEDULES,
         "image_noise": tuple(IMAGE_NOISES),
         "action_noise": tuple(ACTION_NOISES),
+        "action_noise_draw": tuple(ACTION_NOISE_DRAWS),
     }
