@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 IMAGE_KEYS = ("image", "wrist_image")
-# ITU-R 601 luma weights, as torchvision's rgb_to_grayscale.
-_LUMA = jnp.array([0.299, 0.587, 0.114], jnp.float32)
+# ITU-R 601 luma weights, as torchvision's rgb_to_grayscale. NumPy, not jnp: a jnp array made at import time
+# would start the JAX backend before an entry point has set its XLA flags (envs.platform.configure).
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 
 def random_shift(images: jax.Array, rng: jax.Array, pad: int) -> jax.Array:
