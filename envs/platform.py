@@ -16,6 +16,10 @@ import pathlib
 
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
+# Cache every program, however quick its compile: a warm start of train.py or eval.py compiles a few hundred
+# small ones besides the big step and rollout. With JAX's 1 s threshold a warm start took 53 s (train.py) and
+# 54 s (eval.py) on 2 busy cores; with 0 it took 35 s and 36 s (bench/results/startup_cpu.md).
+MIN_CACHED_COMPILE_SECONDS = 0.0
 
 
 def configure(compilation_cache: str | pathlib.Path | None = None) -> None:
@@ -30,4 +34,4 @@ def configure(compilation_cache: str | pathlib.Path | None = None) -> None:
         import jax
 
         jax.config.update("jax_compilation_cache_dir", str(compilation_cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPILE_SECONDS)
