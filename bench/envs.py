@@ -17,22 +17,22 @@ import sys
 
 if __package__ in (None, ""):  # run as a file: import the repository's `envs`, not this file
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-from envs.platform import CPU_SCHEDULER_FLAG  # noqa: E402  (importing jax does not start XLA yet)
+from envs.platform import CPU_SCHEDULER_FLAG  # importing jax does not start XLA yet
 
 # One XLA device: the benchmark measures one batched program (envs.platform.configure would split the CPU cores).
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_SCHEDULER_FLAG).strip()
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+import argparse
+import platform
+import time
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
 
-import envs  # noqa: E402
-from envs import camera  # noqa: E402
+import envs
+from envs import camera
 
 
 def _timed(compiled, *args, repeats: int) -> float:

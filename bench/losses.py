@@ -20,11 +20,11 @@ import time
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from mee_jax import tmee  # noqa: E402
+from mee_jax import tmee
 
 DIM = 7
 SIGMA = 0.5

@@ -26,22 +26,22 @@ import sys
 if __package__ in (None, ""):  # run as a file: import the repository's `envs`, not this file
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-from envs import platform as env_platform  # noqa: E402
+from envs import platform as env_platform
 
 env_platform.configure(os.environ.get("MEE_JAX_CACHE"))
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+import argparse
+import platform
+import time
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
 
-import envs  # noqa: E402
-from envs import scene  # noqa: E402
-from envs.core import MAX_SPEED  # noqa: E402
+import envs
+from envs import scene
+from envs.core import MAX_SPEED
 
 SPEED_THRESHOLDS = (20.0, 50.0, 100.0)
 

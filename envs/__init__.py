@@ -25,4 +25,4 @@ def suite_instructions(suite: str) -> list[str]:
     return _SUITE_SPECS[suite].instructions
 
 
-__all__ = ["Env", "State", "SUITES", "make", "suite_instructions"]
+__all__ = ["SUITES", "Env", "State", "make", "suite_instructions"]

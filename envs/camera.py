@@ -41,7 +41,7 @@ class Camera:
     directions: np.ndarray  # (H*W, 3) unit vectors, MuJoCo camera frame (looks along −z, y up)
 
     @classmethod
-    def from_model(cls, model: mujoco.MjModel, name: str, height: int, width: int) -> "Camera":
+    def from_model(cls, model: mujoco.MjModel, name: str, height: int, width: int) -> Camera:
         camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
         if camera_id < 0:
             raise ValueError(f"no camera named {name!r}")
@@ -63,7 +63,7 @@ class SceneGeoms:
     colour_by_geom: np.ndarray  # (ngeom, 3) RGB in [0, 1]
 
     @classmethod
-    def from_model(cls, model: mujoco.MjModel) -> "SceneGeoms":
+    def from_model(cls, model: mujoco.MjModel) -> SceneGeoms:
         ids, sizes = {}, {}
         visible = np.isin(model.geom_group, _VISIBLE_GROUPS) & (model.geom_rgba[:, 3] > 0)
         for geom_type, type_name in _SUPPORTED.items():

@@ -22,8 +22,19 @@ import numpy as np
 from mujoco import mjx
 
 from envs import camera, predicates, robot, rotations, scene
-from envs.suites.base import (AT, CLOSE, IN, JOINT_KINDS, NO_GOAL, ON, OPEN, TURN_OFF, TURN_ON, SuiteSpec,
-                              placement_joints)
+from envs.suites.base import (
+    AT,
+    CLOSE,
+    IN,
+    JOINT_KINDS,
+    NO_GOAL,
+    ON,
+    OPEN,
+    TURN_OFF,
+    TURN_ON,
+    SuiteSpec,
+    placement_joints,
+)
 
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
@@ -57,7 +68,7 @@ class State:
     done: jax.Array
     info: dict[str, jax.Array]
 
-    def replace(self, **changes) -> "State":
+    def replace(self, **changes) -> State:
         return dataclasses.replace(self, **changes)
 
 

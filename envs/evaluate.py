@@ -4,7 +4,7 @@ tasks × trials, from the fixed evaluation initial states (or fresh ones from an
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

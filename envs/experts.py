@@ -23,7 +23,8 @@ Diversity for demonstrations: ``noise_scale`` adds Gaussian noise to the motion 
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -20,7 +20,8 @@ of the stove"); ``Open``/``Close``/``TurnOn``/``TurnOff(articulation)`` are join
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 

@@ -14,8 +14,21 @@ import numpy as np
 
 from envs import scene
 from envs.suites import kitchen
-from envs.suites.base import (AT, GRASP_CENTRE, GRASP_RIM, IN, ON, OPEN, TURN_ON, FreeObject, Goal, Layout, Region,
-                              SuiteSpec, Task)
+from envs.suites.base import (
+    AT,
+    GRASP_CENTRE,
+    GRASP_RIM,
+    IN,
+    ON,
+    OPEN,
+    TURN_ON,
+    FreeObject,
+    Goal,
+    Layout,
+    Region,
+    SuiteSpec,
+    Task,
+)
 
 _BLACK = (0.09, 0.09, 0.1, 1.0)
 PLACE_CLEARANCE = 0.012

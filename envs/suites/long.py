@@ -14,8 +14,22 @@ import numpy as np
 from envs import scene
 from envs.suites import kitchen
 from envs.suites import object as object_suite
-from envs.suites.base import (AT, CLOSE, GRASP_CENTRE, GRASP_RIM, IN, ON, TURN_ON, Fixture, FreeObject, Goal,
-                              Layout, Region, SuiteSpec, Task)
+from envs.suites.base import (
+    AT,
+    CLOSE,
+    GRASP_CENTRE,
+    GRASP_RIM,
+    IN,
+    ON,
+    TURN_ON,
+    Fixture,
+    FreeObject,
+    Goal,
+    Layout,
+    Region,
+    SuiteSpec,
+    Task,
+)
 
 _BLACK = (0.09, 0.09, 0.1, 1.0)
 PLACE_CLEARANCE = 0.012

@@ -121,6 +121,7 @@ def _task_episodes(
     progress: tqdm.tqdm,
 ) -> Iterator[Episode]:
     import jax  # only the generating side needs jax here
+
     from envs.rollout import spread_over_devices
 
     num_states = int(np.ceil(config.demos_per_task * config.attempts_factor))

@@ -14,7 +14,6 @@ from typing import Any
 import tensorflow_datasets as tfds
 
 from envs import SUITES
-
 from mee_jax.data.rlds import CAMERA_STEP_KEYS, first_episode_metadata, step_feature
 
 

@@ -8,7 +8,6 @@ import numpy as np
 from mee_jax.batch import ACTION_DIM, STATE_DIM
 from mee_jax.data.rlds import Episode
 
-
 SYNTHETIC_OBJECT_STATE_DIM = 12
 
 

@@ -22,7 +22,7 @@ the prediction for now of the chunk from a steps ago is its entry a, so every re
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

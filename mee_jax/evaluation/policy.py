@@ -17,9 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mee_jax.data import noise
 from mee_jax.batch import STATE_DIM, observation_keys
-from mee_jax.data.stats import NormalizationStats, normalize_object_state, normalize_state, unnormalize_actions
+from mee_jax.data import noise
+from mee_jax.data.stats import (
+    NormalizationStats,
+    normalize_object_state,
+    normalize_state,
+    unnormalize_actions,
+)
 from mee_jax.data.tokenizer import InstructionTokenizer
 from mee_jax.evaluation.execution import ChunkExecution
 from mee_jax.models import Policy, example_batch, make_policy

@@ -96,7 +96,7 @@ class ActionExpertBlock(nn.Module):
         self, x: jax.Array, context: jax.Array, self_mask: jax.Array, cross_mask: jax.Array
     ) -> jax.Array:
         """x (N, K, W), context (N, S, W), self_mask (N, 1, K, K), cross_mask (N, 1, K, S) -> (N, K, W)."""
-        attention = lambda: nn.MultiHeadDotProductAttention(self.heads, qkv_features=self.width)  # noqa: E731
+        attention = lambda: nn.MultiHeadDotProductAttention(self.heads, qkv_features=self.width)
         x = x + attention()(nn.LayerNorm()(x), mask=self_mask)
         x = x + attention()(nn.LayerNorm()(x), context, mask=cross_mask)
         return x + MLP((4 * self.width, self.width))(nn.LayerNorm()(x))

@@ -23,13 +23,13 @@ from flax import jax_utils
 from mee_jax.data import cache
 from mee_jax.data.checks import check_dataset_matches, describe_dataset
 from mee_jax.data.loader import load_training_data, split_for_devices, validation_batches
-from mee_jax.models import make_policy
 from mee_jax.evaluation.policy import policy_for
+from mee_jax.models import make_policy
 from mee_jax.training import checkpoint
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.metrics import MetricsWriter, plot_curves
-from mee_jax.training.validation import Validator
 from mee_jax.training.step import init_state, learning_rate_schedule, make_train_step, optimizer_for
+from mee_jax.training.validation import Validator
 
 CONFIG_FILE = "config.json"
 # The final policy's action errors on the held-out windows, (N, D) float32 in normalised units.
@@ -49,7 +49,6 @@ def dataset_dir_for(config: TrainConfig) -> pathlib.Path:
     if config.dataset_dir is not None:
         return pathlib.Path(config.dataset_dir)
     from mee_jax.data.build import BuildConfig, build_dataset
-
     from mee_jax.data.rlds import VERSION
 
     root = cache.cache_dir() / "datasets" / f"{config.demos_per_task}_demos"

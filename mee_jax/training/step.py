@@ -9,7 +9,7 @@ therefore take the same step on the same global batch (up to float reassociation
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import flax
 import jax
