@@ -34,6 +34,9 @@ import numpy as np
 import envs
 from envs import camera
 
+# What a batch too large for the device raises (XLA's RESOURCE_EXHAUSTED, or the host's); any other error is a bug.
+OUT_OF_MEMORY = (jax.errors.JaxRuntimeError, MemoryError)
+
 
 def _timed(compiled, *args, repeats: int) -> float:
     """Best wall time of ``repeats`` calls (seconds)."""
@@ -121,12 +124,12 @@ def main() -> None:
                     compile_seconds, rate = bench_steps(env, batch, args.steps, args.repeats)
                     emit(f"| {suite} | MJX {label} | {batch} | {compile_seconds:.1f} | {rate:,.0f} | "
                          f"{rate * env.substeps:,.0f} |")
-                except Exception as error:  # e.g. out of memory at the largest batches
+                except OUT_OF_MEMORY as error:  # at the largest batches
                     emit(f"| {suite} | MJX {label} | {batch} | – | failed: {type(error).__name__} | – |")
             try:
                 compile_seconds, frames = bench_cameras(rendered, batch, args.repeats)
                 emit(f"| {suite} | 2 cameras only (frames/s) | {batch} | {compile_seconds:.1f} | {frames:,.0f} | – |")
-            except Exception as error:
+            except OUT_OF_MEMORY as error:
                 emit(f"| {suite} | 2 cameras only | {batch} | – | failed: {type(error).__name__} | – |")
     table = header + "\n" + "\n".join(rows) + "\n"
     if args.out:

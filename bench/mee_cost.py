@@ -92,8 +92,8 @@ def main() -> None:
     device = jax.devices()[0]
     columns = ["policy", "preset", "observation", "B", "N errors", "MSE step (ms)", "MSE + T-MEE step (ms)", "ratio", "MEE share"]
     lines = [
-        f"Train step with and without the MEE term, timed in alternation: median over {args.blocks} blocks of "
-        f"{args.steps} steps each. Device: {device.platform} / {device.device_kind}, jax {jax.__version__}.",
+        (f"Train step with and without the MEE term, timed in alternation: median over {args.blocks} blocks of "
+         f"{args.steps} steps each. Device: {device.platform} / {device.device_kind}, jax {jax.__version__}."),
         "",
         "| " + " | ".join(columns) + " |",
         "|---|---|---|" + "---:|" * (len(columns) - 3),

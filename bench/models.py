@@ -78,10 +78,10 @@ def main() -> None:
     device = jax.devices()[0]
     columns = ["policy", "preset", "B", "parameters", "first call (s)", "forward+backward (ms)", "act (ms)"]
     lines = [
-        f"Policies: forward+backward (jitted gradient of the masked MSE of `errors`) and `act`, median of "
-        f"{args.steps} runs. Device: {device.platform} / {device.device_kind} "
-        f"({jax.device_count()} device(s)), "
-        f"jax {jax.__version__}.",
+        (f"Policies: forward+backward (jitted gradient of the masked MSE of `errors`) and `act`, median of "
+         f"{args.steps} runs. Device: {device.platform} / {device.device_kind} "
+         f"({jax.device_count()} device(s)), "
+         f"jax {jax.__version__}."),
         "",
         "| " + " | ".join(columns) + " |",
         "|" + "---|" * 2 + "---:|" * (len(columns) - 2),

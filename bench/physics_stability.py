@@ -139,11 +139,11 @@ def bench_suite(name: str, batch: int, steps: int, chunk: int, seed: int, dump: 
 
 def format_results(results: list[dict], header: str) -> str:
     lines = [header, "",
-             f"Divergence = `info[\"physics_error\"]`: some |qvel| component above MAX_SPEED = {MAX_SPEED:g} "
-             "(m/s or rad/s) after a physics step, or a non-finite value. Speed columns: the largest |qvel| "
-             "component of each control step, over the env-steps that did not diverge.", "",
-             "| suite | envs × control steps | env-steps | divergences (tasks) | episodes ended | median speed | "
-             "99.9% speed | max speed | steps > " + " / > ".join(f"{th:g}" for th in SPEED_THRESHOLDS)
+             (f"Divergence = `info[\"physics_error\"]`: some |qvel| component above MAX_SPEED = {MAX_SPEED:g} "
+              "(m/s or rad/s) after a physics step, or a non-finite value. Speed columns: the largest |qvel| "
+              "component of each control step, over the env-steps that did not diverge."), "",
+             ("| suite | envs × control steps | env-steps | divergences (tasks) | episodes ended | median speed | "
+              "99.9% speed | max speed | steps > ") + " / > ".join(f"{th:g}" for th in SPEED_THRESHOLDS)
              + " | compile (s) | run (s) | env-steps/s |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
@@ -155,8 +155,8 @@ def format_results(results: list[dict], header: str) -> str:
             + f" | {r['compile_s']:.0f} | {r['run_s']:.0f} | {r['env_steps'] / r['run_s']:,.0f} |")
     events = [e for r in results for e in r["events"]]
     if events:
-        lines += ["", "Divergences (env-step where the bound was passed; speed = max |qvel| of that and the "
-                  "previous control step):", ""]
+        lines += ["", ("Divergences (env-step where the bound was passed; speed = max |qvel| of that and the "
+                       "previous control step):"), ""]
         lines += [f"- {e['suite']} task {e['task']}, env {e['env']}, bench step {e['step']}, episode step "
                   f"{e['episode_step']}: {e['speed_before']:.3g} → {e['max_speed']:.3g}" for e in events[:40]]
     return "\n".join(lines) + "\n"

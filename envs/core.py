@@ -87,7 +87,7 @@ class Env:
             "".join(o.xml for o in suite.objects), gripper, mocap, equality, actuators, PHYSICS_DT)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.mjx_model = mjx.put_model(self.mj_model)
-        self.substeps = int(round(CONTROL_DT / PHYSICS_DT))
+        self.substeps = round(CONTROL_DT / PHYSICS_DT)
 
         model = self.mj_model
         body = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)

@@ -4,6 +4,7 @@ tasks × trials, from the fixed evaluation initial states (or fresh ones from an
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable
 
 import jax
@@ -35,10 +36,11 @@ def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SE
         raise ValueError("tasks_per_batch must divide the number of tasks, and policy_carry needs one batch")
     everything = initial_state_batch(env, trials, seed)
     batch = tasks_per_batch * trials
+    parts = [slice(first, first + batch) for first in range(0, env.num_tasks * trials, batch)]
     success = np.concatenate([
-        np.asarray(rollout(env, policy, spread_over_devices(jax.tree.map(lambda x: x[first:first + batch], everything)),
+        np.asarray(rollout(env, policy, spread_over_devices(jax.tree.map(operator.itemgetter(part), everything)),
                            env.max_steps, jax.random.PRNGKey(rng_seed), policy_carry=policy_carry).success)
-        for first in range(0, env.num_tasks * trials, batch)])
+        for part in parts])
     successes = success.reshape(env.num_tasks, trials).sum(axis=1)
     tasks = [{"instruction": instruction, "successes": int(s), "trials": trials, "success_rate": float(s) / trials}
              for instruction, s in zip(env.instructions, successes)]

@@ -105,8 +105,8 @@ def expert_policy(env: Env, noise_scale: float = 0.0, timing_jitter: int = 0) ->
         finger_axis = data.xmat[env.gripper_body][:, 1]
         current_finger_angle = jnp.arctan2(finger_axis[1], finger_axis[0])
         jitter_key, noise_key = jax.random.split(rng)
-        common = dict(goal=goal, data=data, tcp=tcp, phase=phase, timer=timer, jitter=carry["jitter"],
-                      current_finger_angle=current_finger_angle)
+        common = {"goal": goal, "data": data, "tcp": tcp, "phase": phase, "timer": timer,
+                  "jitter": carry["jitter"], "current_finger_angle": current_finger_angle}
 
         # Only the primitives the suite's tasks use are traced (a suite without articulations has no joints).
         primitive = goal(env.goal_primitive)

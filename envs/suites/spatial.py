@@ -60,8 +60,8 @@ def _cabinet() -> str:
                   (drawer_half_x, wall, 0.015), wood, "static"),
         scene.box("drawer_right", (DRAWER_CENTRE_X, -drawer_half_y, DRAWER_FLOOR_TOP + 0.01),
                   (drawer_half_x, wall, 0.015), wood, "static"),
-        f'<geom class="visual" type="box" pos="{hx + 0.002} 0 {hz * 0.55}" size="0.002 {hy * 0.85} 0.035" '
-        f'rgba="{" ".join(map(str, dark))}"/>',  # the closed lower drawer's front
+        (f'<geom class="visual" type="box" pos="{hx + 0.002} 0 {hz * 0.55}" size="0.002 {hy * 0.85} 0.035" '
+         f'rgba="{" ".join(map(str, dark))}"/>'),  # the closed lower drawer's front
     ]
     return scene.fixture_body("cabinet", "".join(geoms))
 

@@ -154,10 +154,12 @@ def _task_episodes(
             kept += 1
             counts.kept += 1
             progress.update()
-            camera = lambda key: trajectory[key][row, steps].astype(np.uint8) if config.cameras else None
+            image, wrist_image = (
+                (trajectory[key][row, steps].astype(np.uint8) for key in ("image", "wrist_image"))
+                if config.cameras else (None, None))
             yield Episode(
-                image=camera("image"),
-                wrist_image=camera("wrist_image"),
+                image=image,
+                wrist_image=wrist_image,
                 state=trajectory["state"][row, steps].astype(np.float32),
                 object_state=trajectory["object_state"][row, steps].astype(np.float32),
                 action=trajectory["action"][row, steps].astype(np.float32),

@@ -33,7 +33,7 @@ def describe_dataset(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
         raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
     features = tfds.builder_from_directory(str(dataset_dir)).info.features
     metadata = first_episode_metadata(dataset_dir)
-    steps = features["steps"].feature if "steps" in features.keys() else None
+    steps = features["steps"].feature if "steps" in features else None
     step_shapes: dict[str, list] = {}
 
     def walk(feature: Any, prefix: str) -> None:

@@ -233,7 +233,7 @@ def prefetch_to_device(
                 if not offer(jax.device_put(batch, sharding)):
                     return
             offer(done)
-        except BaseException as error:  # handed to the consumer, which re-raises it
+        except BaseException as error:  # noqa: BLE001  (handed to the consumer, which re-raises it)
             offer(error)
 
     thread = threading.Thread(target=produce, name="mee_jax-prefetch", daemon=True)

@@ -357,7 +357,7 @@ def step_tensor_features(features: F.FeaturesDict) -> dict[str, F.Tensor]:
         elif type(feature) is F.Tensor:
             flat[prefix[:-1]] = feature
 
-    steps = features["steps"] if "steps" in features.keys() else None
+    steps = features["steps"] if "steps" in features else None  # noqa: SIM401  (FeaturesDict has no .get)
     if isinstance(steps, F.Dataset):
         walk(steps.feature, "")
     return flat
@@ -449,7 +449,7 @@ def step_feature(features: F.FeaturesDict, key: str) -> Any:
     for part in ("steps", *key.split("/")):
         if isinstance(feature, F.Dataset):
             feature = feature.feature
-        if not isinstance(feature, F.FeaturesDict) or part not in feature.keys():
+        if not isinstance(feature, F.FeaturesDict) or part not in feature:
             return None
         feature = feature[part]
     return feature
@@ -467,7 +467,8 @@ def first_episode_metadata(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
         return {}
     paths = builder.info.splits["train"].filepaths
     records = _read_records(pathlib.Path(str(paths[0])), first_only=True) if paths else []
-    declared = builder.info.features["episode_metadata"] if "episode_metadata" in builder.info.features.keys() else {}
+    features = builder.info.features
+    declared = features["episode_metadata"] if "episode_metadata" in features else {}  # noqa: SIM401  (no .get)
     if not records or not isinstance(declared, F.FeaturesDict):
         return {}
     stored = tf_example_pb2.Example.FromString(records[0]).features.feature

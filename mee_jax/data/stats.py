@@ -54,7 +54,8 @@ class NormalizationStats:
         ``source`` (the file) and the key."""
         optional = ("object_state_mean", "object_state_std")
         if not isinstance(data, dict):
-            raise ValueError(f"{source}: expected a JSON object of statistics, got {type(data).__name__}")
+            raise ValueError(  # noqa: TRY004  (a malformed file, like the errors below: callers catch ValueError)
+                f"{source}: expected a JSON object of statistics, got {type(data).__name__}")
         missing = [f.name for f in dataclasses.fields(cls) if f.name not in data and f.name not in optional]
         if missing:
             raise ValueError(f"{source}: normalisation statistics lack the keys {missing}")

@@ -169,14 +169,14 @@ def _markdown(study: dict, spec: StudySpec, trials: int, eval_seed: int | None, 
         + f"{base.steps or f'{base.epochs} epochs'} steps, batch {base.batch_size}, lr {base.learning_rate:g}, "
         f"α {base.alpha:g} and σ {base.sigma:g} unless the objective sets them, warm-up fraction "
         f"{base.warmup_fraction:.3g}.",
-        f"Evaluation: {trials} initial states per task "
-        f"({'the fixed evaluation set' if eval_seed is None else f'seed {eval_seed}'}), the same for every run.",
+        (f"Evaluation: {trials} initial states per task "
+         f"({'the fixed evaluation set' if eval_seed is None else f'seed {eval_seed}'}), the same for every run."),
         "A seed sets the policy's initialisation and the batch order; the dataset and the regime's draws "
         + ("follow the seed (`--vary-data-seed`)." if spec.vary_data_seed else
            f"are the same for every seed (data seed {base.data_seed})."),
-        "Rates are in %. *Over seeds*: mean and Student-t 95% interval of the per-seed rates. *Pooled*: all "
-        "episodes of all seeds, Wilson 95% (evaluation noise only). *Δ vs MSE*: the per-seed difference to the MSE "
-        "arm, its mean and t 95% interval; *inside the noise* when that interval contains 0.",
+        ("Rates are in %. *Over seeds*: mean and Student-t 95% interval of the per-seed rates. *Pooled*: all "
+         "episodes of all seeds, Wilson 95% (evaluation noise only). *Δ vs MSE*: the per-seed difference to the "
+         "MSE arm, its mean and t 95% interval; *inside the noise* when that interval contains 0."),
         "",
     ]
     for regime_name, arms in study["regimes"].items():
@@ -188,8 +188,8 @@ def _markdown(study: dict, spec: StudySpec, trials: int, eval_seed: int | None, 
         for condition in conditions:
             title = "clean evaluation" if condition == "clean" else f"evaluated under test-time `{condition}` noise"
             lines += [f"### Success, {title}", "",
-                      "| objective | seeds | over seeds | 95% CI | pooled | Wilson 95% | Δ vs MSE | Δ 95% CI | "
-                      "verdict | held-out MSE | held-out H₂ (σ=0.5) |",
+                      ("| objective | seeds | over seeds | 95% CI | pooled | Wilson 95% | Δ vs MSE | Δ 95% CI | "
+                       "verdict | held-out MSE | held-out H₂ (σ=0.5) |"),
                       "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|"]
             for name, entry in arms.items():
                 summary = entry["success"][condition]
