@@ -22,8 +22,9 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from mee_jax.evaluation.policy import CheckpointPolicy, TrainedRun, load_run
+from mee_jax.evaluation.policy import CheckpointPolicy
 from mee_jax.evaluation.report import execution_settings
+from mee_jax.training.run import TrainedRun, load_run
 
 
 class _Observed(NamedTuple):

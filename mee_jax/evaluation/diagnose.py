@@ -63,8 +63,8 @@ def diagnose_run(run_dir: str, suite: str, trials: int, seed: int, execution: di
 
     from envs.evaluate import initial_state_batch
     from envs.rollout import rollout
-    from mee_jax.evaluation.policy import load_run
     from mee_jax.evaluation.report import _suite_env_and_policy
+    from mee_jax.training.run import load_run
 
     run = load_run(run_dir)
     env, policy = _suite_env_and_policy(run, suite, None, execution=execution)

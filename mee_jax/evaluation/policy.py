@@ -10,7 +10,6 @@ one (:mod:`mee_jax.evaluation.execution`).
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 from typing import Any
 
 import jax
@@ -25,63 +24,14 @@ from mee_jax.data.stats import (
     normalize_state,
     unnormalize_actions,
 )
-from mee_jax.data.tokenizer import InstructionTokenizer
 from mee_jax.evaluation.execution import ChunkExecution
-from mee_jax.models import Policy, example_batch, make_policy
-from mee_jax.training import checkpoint
-from mee_jax.training.config import TrainConfig
-from mee_jax.training.step import init_state, optimizer_for
+from mee_jax.models import Policy
 
+# A run's policy and its restore live in mee_jax.training.run (the loop builds the same policy); this module
+# keeps their old import path.
+from mee_jax.training.run import TrainedRun, load_run, policy_for
 
-@dataclasses.dataclass(frozen=True)
-class TrainedRun:
-    """Everything a checkpoint holds that evaluation needs."""
-
-    config: TrainConfig
-    policy: Policy
-    params: Any
-    stats: NormalizationStats
-    tokenizer: InstructionTokenizer
-    step: int
-
-
-def policy_for(config: TrainConfig, tokenizer: InstructionTokenizer, stats: NormalizationStats) -> Policy:
-    """The policy a run of ``config`` trains (its vocabulary comes from the dataset's tokenizer, the size of its
-    object state from the dataset's statistics)."""
-    object_state_dim = 0
-    if "low_dim" in config.observation:
-        if stats.object_state_mean is None:
-            raise ValueError(f"observation {config.observation!r} needs a dataset with an object state; this one "
-                             "has none (rebuild it with this version, or train with --observation rgb)")
-        object_state_dim = len(stats.object_state_mean)
-    return make_policy(config.policy, config.model_preset, vocab_size=tokenizer.vocab_size,
-                       image_size=config.image_size, observation=config.observation,
-                       object_state_dim=object_state_dim)
-
-
-def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun:
-    """The policy and parameters of a run directory's checkpoint (the latest by default)."""
-    step, meta = checkpoint.restore_meta(run_dir, step)
-    config = TrainConfig.from_dict(meta["config"], source=f"{run_dir} checkpoint {step}")
-    tokenizer = InstructionTokenizer.from_dict(meta["tokenizer"])
-    stats = NormalizationStats.from_dict(meta["stats"])
-    policy = policy_for(config, tokenizer, stats)
-    abstract_state = jax.eval_shape(
-        lambda batch: init_state(policy, optimizer_for(config), jax.random.key(0), batch),
-        example_batch(policy.config),
-    )
-    state, _ = checkpoint.restore(checkpoint.manager(run_dir), abstract_state, step)
-    _check_finite_parameters(state.params, f"{run_dir} checkpoint {step}")
-    return TrainedRun(config, policy, state.params, stats, tokenizer, step)
-
-
-def _check_finite_parameters(params, source: str) -> None:
-    """Refuses parameters holding NaN or infinity (a diverged run): the environment would execute their NaN
-    actions as no-ops and report 0% without a word."""
-    for path, leaf in jax.tree_util.tree_leaves_with_path(params):
-        if not np.all(np.isfinite(leaf)):
-            raise ValueError(f"{source}: parameter {jax.tree_util.keystr(path)} holds non-finite values "
-                             "(the run diverged; evaluate an earlier checkpoint with --step)")
+__all__ = ["CheckpointPolicy", "TrainedRun", "load_run", "policy_for"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -14,8 +14,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from mee_jax.evaluation.policy import CheckpointPolicy, TrainedRun, load_run
+from mee_jax.evaluation.policy import CheckpointPolicy
 from mee_jax.training.config import TrainConfig
+from mee_jax.training.run import TrainedRun, load_run
 
 SUITE_ORDER = ("spatial", "object", "goal", "long")
 # The fields of a run's config that say how predicted chunks are executed (mee_jax.evaluation.execution).

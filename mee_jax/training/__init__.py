@@ -1,1 +1,2 @@
-"""Training: the config, the data-parallel train step, checkpoints, metrics and the loop (``train``)."""
+"""Training: the config, the data-parallel train step, checkpoints, metrics, a run's policy (``run``) and the
+loop (``train``)."""

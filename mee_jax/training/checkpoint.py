@@ -46,6 +46,18 @@ def restore(checkpoints: ocp.CheckpointManager, like_state: Any, step: int | Non
     return restored["state"], restored["meta"]
 
 
+def restore_params(run_dir: str | pathlib.Path, like_params: Any, step: int) -> Any:
+    """Only the parameters of checkpoint ``step`` of a run, as host arrays structured like ``like_params``
+    (arrays or ``jax.ShapeDtypeStruct``s): the optimizer state is neither read nor needed."""
+    directory = pathlib.Path(run_dir).absolute() / CHECKPOINT_DIR
+    checkpoints = ocp.CheckpointManager(directory, item_handlers={"state": ocp.PyTreeCheckpointHandler()})
+    abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_params)
+    restored = checkpoints.restore(
+        step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore({"params": abstract}, partial_restore=True))
+    )
+    return restored["state"]["params"]
+
+
 def restore_meta(run_dir: str | pathlib.Path, step: int | None = None) -> tuple[int, dict]:
     """Only the JSON meta of a run's checkpoint (latest by default) and its step."""
     if not (pathlib.Path(run_dir) / CHECKPOINT_DIR).is_dir():

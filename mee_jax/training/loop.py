@@ -23,11 +23,11 @@ from flax import jax_utils
 from mee_jax.data import cache
 from mee_jax.data.checks import check_dataset_matches, describe_dataset
 from mee_jax.data.loader import load_training_data, split_for_devices, validation_batches
-from mee_jax.evaluation.policy import policy_for
 from mee_jax.models import make_policy
 from mee_jax.training import checkpoint
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.metrics import MetricsWriter, plot_curves
+from mee_jax.training.run import policy_for
 from mee_jax.training.step import init_state, learning_rate_schedule, make_train_step, optimizer_for
 from mee_jax.training.validation import Validator
 
