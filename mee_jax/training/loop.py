@@ -28,7 +28,7 @@ from mee_jax.training import checkpoint
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.metrics import MetricsWriter, plot_curves
 from mee_jax.training.run import policy_for
-from mee_jax.training.step import init_state, learning_rate_schedule, make_train_step, optimizer_for
+from mee_jax.training.step import init_state, make_train_step, optimizer_and_schedule
 from mee_jax.training.validation import Validator
 
 CONFIG_FILE = "config.json"
@@ -173,7 +173,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
 
     config.save(config_path)
     (run_dir / REGIME_FILE).write_text(json.dumps(data.regime_record, indent=2) + "\n")
-    optimizer = optimizer_for(config, total_steps)
+    optimizer, learning_rate = optimizer_and_schedule(config, total_steps)
     base_key = jax.random.key(config.seed)
     first_batch = next(data.loader.from_batch(0))
     state = init_state(policy, optimizer, base_key, {k: v[:1] for k, v in first_batch.items()})
@@ -201,7 +201,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         optimizer,
         config.objective(),
         total_steps,
-        learning_rate_schedule(config, total_steps),
+        learning_rate,
         entropy_every=config.log_every,
         augment_shift=config.augment_shift,
         color_jitter=config.color_jitter,

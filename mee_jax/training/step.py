@@ -9,7 +9,7 @@ therefore take the same step on the same global batch (up to float reassociation
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import flax
 import jax
@@ -64,21 +64,27 @@ def learning_rate_schedule(config, total_steps: int) -> optax.Schedule:
     return optax.constant_schedule(peak)
 
 
-def optimizer_for(config, total_steps: int | None = None) -> optax.GradientTransformation:
-    """The optimizer of a :class:`~mee_jax.training.config.TrainConfig` at :func:`learning_rate_schedule`.
+def optimizer_and_schedule(config, total_steps: int) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    """The optimizer of a ``total_steps``-step run of a :class:`~mee_jax.training.config.TrainConfig` and the
+    learning rate it applies at each step (:func:`learning_rate_schedule`, what the train step logs): one
+    source for both, so the logged rate is the applied one.
 
-    A constant rate without warm-up is passed as a number, so the optimizer state (and the checkpoints) of
-    such runs stay those of runs from before schedules existed; a schedule adds a step count to the state.
-    The state's structure never depends on ``total_steps``, so restoring a checkpoint (which needs only the
-    structure) may leave it out: the schedule then gets a stand-in horizon.
+    A constant rate without warm-up is passed to the optimizer as a number, so the optimizer state (and the
+    checkpoints) of such runs stay those of runs from before schedules existed; a schedule adds a step count to
+    the state. The state's structure never depends on ``total_steps``.
     """
-    if config.lr_schedule == "constant" and config.warmup_steps == 0:
-        rate = config.learning_rate
-    else:
-        rate = learning_rate_schedule(config, config.warmup_steps + 1 if total_steps is None else total_steps)
-    return make_optimizer(
+    schedule = learning_rate_schedule(config, total_steps)
+    rate = config.learning_rate if config.lr_schedule == "constant" and config.warmup_steps == 0 else schedule
+    optimizer = make_optimizer(
         rate, b1=config.b1, b2=config.b2, weight_decay=config.weight_decay, grad_clip=config.grad_clip
     )
+    return optimizer, schedule
+
+
+def optimizer_for(config, total_steps: int | None = None) -> optax.GradientTransformation:
+    """The optimizer of :func:`optimizer_and_schedule` alone. Restoring a checkpoint needs only the state's
+    structure, so ``total_steps`` may be left out: the schedule then gets a stand-in horizon."""
+    return optimizer_and_schedule(config, config.warmup_steps + 1 if total_steps is None else total_steps)[0]
 
 
 def init_state(policy: Policy, optimizer: optax.GradientTransformation, rng: jax.Array, batch: Batch) -> TrainState:
@@ -100,6 +106,9 @@ def train_step_fn(
     coupling_tasks: tuple[int, ...] = (),
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The per-device step (to be ``pmap``ped with ``axis_name``; see :func:`make_train_step`).
+
+    ``learning_rate`` is the schedule ``optimizer`` applies (:func:`optimizer_and_schedule` returns the two),
+    logged as the ``learning_rate`` metric.
 
     ``rng`` is the step's key, identical on every device; each device folds in its index for its own noise
     draws (generative heads) and, when ``augment_shift`` or ``color_jitter`` is set, for the image
@@ -183,11 +192,26 @@ def _broadcast_windows(per_window: jax.Array, sample_shape: tuple[int, ...]) -> 
     return jnp.broadcast_to(per_window.reshape(shape), sample_shape)
 
 
-def make_train_step(*args, devices=None, **kwargs):
-    """The train step ``pmap``ped over ``devices`` (default: all local devices), with the state donated.
+def make_train_step(
+    policy: Policy,
+    optimizer: optax.GradientTransformation,
+    objective: Objective,
+    total_steps: int,
+    learning_rate: optax.Schedule,
+    entropy_every: int,
+    axis_name: str = AXIS,
+    *,
+    augment_shift: int = 0,
+    color_jitter: float = 0.0,
+    coupling_tasks: tuple[int, ...] = (),
+    devices: Sequence[jax.Device] | None = None,
+) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
+    """The step of :func:`train_step_fn` (same arguments) ``pmap``ped over ``devices`` (default: all local
+    devices) along ``axis_name``, with the state donated.
 
     Inputs carry a leading device axis: the replicated state (``flax.jax_utils.replicate``), the batch split
     with ``mee_jax.data.loader.split_for_devices``, and the step key replicated.
     """
-    step = train_step_fn(*args, **kwargs)
-    return jax.pmap(step, axis_name=kwargs.get("axis_name", AXIS), devices=devices, donate_argnums=(0,))
+    step = train_step_fn(policy, optimizer, objective, total_steps, learning_rate, entropy_every, axis_name,
+                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks)
+    return jax.pmap(step, axis_name=axis_name, devices=devices, donate_argnums=(0,))
