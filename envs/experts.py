@@ -56,8 +56,9 @@ PUSH_TIMEOUT = 80
 OPEN_TARGET, CLOSE_TARGET = 0.92, 0.01
 
 
-class Policy(NamedTuple):
-    """A batched policy: ``init(num_envs) -> carry``; ``step(carry, state, rng) -> (carry, actions (N, 7))``."""
+class ExpertPolicy(NamedTuple):
+    """A scripted expert as a batched ``envs.rollout`` policy: ``init(num_envs) -> carry``; ``step(carry, state,
+    rng) -> (carry, actions (N, 7))``."""
 
     init: Callable
     step: Callable
@@ -80,7 +81,7 @@ def _wrap_half_turn(angle: jax.Array) -> jax.Array:
     return (angle + np.pi / 2) % np.pi - np.pi / 2
 
 
-def expert_policy(env: Env, noise_scale: float = 0.0, timing_jitter: int = 0) -> Policy:
+def expert_policy(env: Env, noise_scale: float = 0.0, timing_jitter: int = 0) -> ExpertPolicy:
     """The scripted expert for ``env``'s suite (all tasks)."""
     objects = env.suite.objects
     grasp_kind = jnp.asarray([o.grasp_kind for o in objects])
@@ -290,4 +291,4 @@ def expert_policy(env: Env, noise_scale: float = 0.0, timing_jitter: int = 0) ->
         rngs = jax.random.split(rng, state.done.shape[0])
         return jax.vmap(single)(carry, state, rngs)
 
-    return Policy(init, step)
+    return ExpertPolicy(init, step)
