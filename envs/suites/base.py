@@ -20,19 +20,46 @@ of the stove"); ``Open``/``Close``/``TurnOn``/``TurnOff(articulation)`` are join
 from __future__ import annotations
 
 import dataclasses
+import enum
 from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 
-ON, IN, AT, OPEN, CLOSE, TURN_ON, TURN_OFF = range(7)
+
+class GoalKind(enum.IntEnum):
+    """A goal's predicate (module docstring); stored as int32 in the env's (tasks, goals) ``goal_kind`` table."""
+
+    ON = 0
+    IN = 1
+    AT = 2
+    OPEN = 3
+    CLOSE = 4
+    TURN_ON = 5
+    TURN_OFF = 6
+
+
+class GraspKind(enum.IntEnum):
+    """How the expert grasps a free object (`FreeObject`)."""
+
+    CENTRE = 0
+    RIM = 1
+
+
+class Primitive(enum.IntEnum):
+    """The expert primitive that achieves a goal (`envs.experts`)."""
+
+    PICK_PLACE = 0
+    PUSH = 1
+    ACTUATE = 2
+
+
+# The names the suites and the env compare against.
+ON, IN, AT, OPEN, CLOSE, TURN_ON, TURN_OFF = GoalKind
 JOINT_KINDS = (OPEN, CLOSE, TURN_ON, TURN_OFF)
 NO_GOAL = -1  # padding in the (tasks, goals) tables: always satisfied
-
-GRASP_CENTRE, GRASP_RIM = 0, 1
-
-# Expert primitives (see `envs.experts`).
-PICK_PLACE, PUSH, ACTUATE = range(3)
+GRASP_CENTRE, GRASP_RIM = GraspKind
+PICK_PLACE, PUSH, ACTUATE = Primitive
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +74,7 @@ class FreeObject:
 
     name: str
     xml: str
-    grasp_kind: int
+    grasp_kind: GraspKind
     grasp_height: float
     bottom: float
     grasp_axis: int = 0
@@ -120,7 +147,7 @@ class Goal:
     ``push``: the expert pushes the subject along the table instead of carrying it.
     """
 
-    kind: int
+    kind: GoalKind
     subject: str
     target: str = ""
     place_height: float = 0.0
@@ -129,7 +156,7 @@ class Goal:
     push: bool = False
 
     @property
-    def primitive(self) -> int:
+    def primitive(self) -> Primitive:
         if self.kind in JOINT_KINDS:
             return ACTUATE
         return PUSH if self.push else PICK_PLACE
