@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
 from collections.abc import Sequence
 
 import numpy as np
+
+from mee_jax.data.cache import write_json_atomically
 
 STATS_FILENAME = "normalization.json"
 
@@ -127,10 +128,7 @@ class NormalizationStats:
 
     def save(self, path: str | pathlib.Path) -> None:
         """Writes the JSON file atomically (a temporary file renamed), so a killed writer leaves no partial file."""
-        path = pathlib.Path(path)
-        temporary = path.with_name(f".{path.name}.tmp")
-        temporary.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        os.replace(temporary, path)
+        write_json_atomically(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> NormalizationStats:

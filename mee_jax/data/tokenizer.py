@@ -8,7 +8,6 @@ evaluation tokenizes the environment's instructions with exactly the training vo
 from __future__ import annotations
 
 import json
-import os
 import pathlib
 import re
 from collections.abc import Iterable, Sequence
@@ -16,6 +15,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from mee_jax.batch import TOKEN_LENGTH
+from mee_jax.data.cache import write_json_atomically
 
 PAD_ID = 0
 UNKNOWN_ID = 1
@@ -73,10 +73,7 @@ class InstructionTokenizer:
 
     def save(self, path: str | pathlib.Path) -> None:
         """Writes the JSON file atomically (a temporary file renamed), so a killed writer leaves no partial file."""
-        path = pathlib.Path(path)
-        temporary = path.with_name(f".{path.name}.tmp")
-        temporary.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        os.replace(temporary, path)
+        write_json_atomically(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> InstructionTokenizer:
