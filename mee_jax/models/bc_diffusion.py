@@ -19,11 +19,11 @@ from flax import linen as nn
 from mee_jax.models.encoders import ObservationEncoder
 from mee_jax.models.layers import MLP, TemporalTransformer, timestep_embedding
 from mee_jax.models.policy import (
-    SHARED_PRESETS,
+    GENERATIVE_PRESETS,
     Batch,
     GenerativeConfig,
+    GenerativePolicy,
     Params,
-    Policy,
     head_targets,
     observation_of,
 )
@@ -44,48 +44,9 @@ class BCDiffusionConfig(GenerativeConfig):
 
 
 PRESETS = {
-    "paper": BCDiffusionConfig(
-        **SHARED_PRESETS["paper"],
-        width=384,
-        depth=4,
-        heads=6,
-        denoiser_width=768,
-        denoiser_depth=8,
-        denoiser_heads=12,
-        repeats=8,
-        head_steps=10,
-        error_kind="target",
-        diffusion_steps=100,
-        inference_steps=10,
-    ),
-    "small": BCDiffusionConfig(
-        **SHARED_PRESETS["small"],
-        width=128,
-        depth=2,
-        heads=4,
-        denoiser_width=128,
-        denoiser_depth=2,
-        denoiser_heads=4,
-        repeats=4,
-        head_steps=4,
-        error_kind="target",
-        diffusion_steps=100,
-        inference_steps=8,
-    ),
-    "tiny": BCDiffusionConfig(
-        **SHARED_PRESETS["tiny"],
-        width=32,
-        depth=1,
-        heads=4,
-        denoiser_width=64,
-        denoiser_depth=1,
-        denoiser_heads=4,
-        repeats=2,
-        head_steps=2,
-        error_kind="target",
-        diffusion_steps=100,
-        inference_steps=4,
-    ),
+    "paper": BCDiffusionConfig(**GENERATIVE_PRESETS["paper"], repeats=8, diffusion_steps=100, inference_steps=10),
+    "small": BCDiffusionConfig(**GENERATIVE_PRESETS["small"], repeats=4, diffusion_steps=100, inference_steps=8),
+    "tiny": BCDiffusionConfig(**GENERATIVE_PRESETS["tiny"], repeats=2, diffusion_steps=100, inference_steps=4),
 }
 
 
@@ -183,20 +144,10 @@ class BCDiffusion(nn.Module):
         return self.predict_noise(features, noisy, time, chunk_mask)
 
 
-class DiffusionPolicy(Policy):
+class DiffusionPolicy(GenerativePolicy):
     """BC-DP. ``errors`` returns (R, B, P, K, D) errors and their (R, B, P, K) mask (``GenerativeConfig``)."""
 
-    def init(self, rng: jax.Array, batch: Batch) -> Params:
-        c = self.config
-        observation = observation_of(batch)
-        lead = (c.repeats, observation["obs_mask"].shape[0], c.head_steps)
-        return self.module.init(
-            rng,
-            observation,
-            jnp.zeros((*lead, c.chunk, c.action_dim)),
-            jnp.zeros(lead, jnp.int32),
-            jnp.ones((*lead, c.chunk), bool),
-        )
+    time_dtype = jnp.int32  # diffusion steps are integers
 
     def errors(self, params: Params, batch: Batch, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         c = self.config

@@ -21,11 +21,11 @@ from flax import linen as nn
 from mee_jax.models.encoders import ObservationEncoder
 from mee_jax.models.layers import MLP, TemporalTransformer, timestep_embedding
 from mee_jax.models.policy import (
-    SHARED_PRESETS,
+    GENERATIVE_PRESETS,
     Batch,
     GenerativeConfig,
+    GenerativePolicy,
     Params,
-    Policy,
     head_targets,
     observation_of,
 )
@@ -43,45 +43,9 @@ class FlowMatchingConfig(GenerativeConfig):
 
 
 PRESETS = {
-    "paper": FlowMatchingConfig(
-        **SHARED_PRESETS["paper"],
-        width=384,
-        depth=4,
-        heads=6,
-        denoiser_width=768,
-        denoiser_depth=8,
-        denoiser_heads=12,
-        repeats=1,
-        head_steps=10,
-        error_kind="target",
-        integration_steps=10,
-    ),
-    "small": FlowMatchingConfig(
-        **SHARED_PRESETS["small"],
-        width=128,
-        depth=2,
-        heads=4,
-        denoiser_width=128,
-        denoiser_depth=2,
-        denoiser_heads=4,
-        repeats=2,
-        head_steps=4,
-        error_kind="target",
-        integration_steps=8,
-    ),
-    "tiny": FlowMatchingConfig(
-        **SHARED_PRESETS["tiny"],
-        width=32,
-        depth=1,
-        heads=4,
-        denoiser_width=64,
-        denoiser_depth=1,
-        denoiser_heads=4,
-        repeats=2,
-        head_steps=2,
-        error_kind="target",
-        integration_steps=4,
-    ),
+    "paper": FlowMatchingConfig(**GENERATIVE_PRESETS["paper"], repeats=1, integration_steps=10),
+    "small": FlowMatchingConfig(**GENERATIVE_PRESETS["small"], repeats=2, integration_steps=8),
+    "tiny": FlowMatchingConfig(**GENERATIVE_PRESETS["tiny"], repeats=2, integration_steps=4),
 }
 
 
@@ -190,20 +154,8 @@ class FlowMatching(nn.Module):
         )
 
 
-class FlowMatchingPolicy(Policy):
+class FlowMatchingPolicy(GenerativePolicy):
     """Flow matching. ``errors`` returns (R, B, P, K, D) errors and their (R, B, P, K) mask."""
-
-    def init(self, rng: jax.Array, batch: Batch) -> Params:
-        c = self.config
-        observation = observation_of(batch)
-        lead = (c.repeats, observation["obs_mask"].shape[0], c.head_steps)
-        return self.module.init(
-            rng,
-            observation,
-            jnp.zeros((*lead, c.chunk, c.action_dim)),
-            jnp.zeros(lead),
-            jnp.ones((*lead, c.chunk), bool),
-        )
 
     def errors(self, params: Params, batch: Batch, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         c = self.config

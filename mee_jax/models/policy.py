@@ -13,7 +13,7 @@ A policy is a Flax module plus three pure, jit-able functions:
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -175,6 +175,17 @@ SHARED_PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
+# The presets' fields of the two generative heads (BC-DP, flow matching), which compare at one size: each head
+# adds its ``repeats`` and its step counts to these.
+GENERATIVE_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {**SHARED_PRESETS["paper"], "width": 384, "depth": 4, "heads": 6, "denoiser_width": 768,
+              "denoiser_depth": 8, "denoiser_heads": 12, "head_steps": 10, "error_kind": "target"},
+    "small": {**SHARED_PRESETS["small"], "width": 128, "depth": 2, "heads": 4, "denoiser_width": 128,
+              "denoiser_depth": 2, "denoiser_heads": 4, "head_steps": 4, "error_kind": "target"},
+    "tiny": {**SHARED_PRESETS["tiny"], "width": 32, "depth": 1, "heads": 4, "denoiser_width": 64,
+             "denoiser_depth": 1, "denoiser_heads": 4, "head_steps": 2, "error_kind": "target"},
+}
+
 
 def observation_of(batch: Batch) -> Batch:
     """The keys of a batch a policy may read (never ``actions``, ``action_mask`` or ``task_id``); a batch may lack
@@ -279,3 +290,23 @@ class RegressionPolicy(Policy):
         del rng
         return self.module.apply(params, observation_of(observation))[:, -1]
 
+
+
+class GenerativePolicy(Policy):
+    """A generative head (BC-DP, flow matching): its module's training forward takes the observation, noisy
+    chunks (R, B, P, K, D), their times (R, B, P) and chunk mask (R, B, P, K); ``errors`` returns (R, B, P, K, D)
+    errors and their (R, B, P, K) mask (``GenerativeConfig``)."""
+
+    time_dtype: ClassVar[Any] = None  # of the times the module is initialised with (None: JAX's float)
+
+    def init(self, rng: jax.Array, batch: Batch) -> Params:
+        c = self.config
+        observation = observation_of(batch)
+        lead = (c.repeats, observation["obs_mask"].shape[0], c.head_steps)
+        return self.module.init(
+            rng,
+            observation,
+            jnp.zeros((*lead, c.chunk, c.action_dim)),
+            jnp.zeros(lead, self.time_dtype),
+            jnp.ones((*lead, c.chunk), bool),
+        )
