@@ -17,22 +17,25 @@ import sys
 
 if __package__ in (None, ""):  # run as a file: import the repository's `envs`, not this file
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-from envs.platform import CPU_SCHEDULER_FLAG  # noqa: E402  (importing jax does not start XLA yet)
+from envs.platform import CPU_SCHEDULER_FLAG  # importing jax does not start XLA yet
 
 # One XLA device: the benchmark measures one batched program (envs.platform.configure would split the CPU cores).
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_SCHEDULER_FLAG).strip()
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+import argparse
+import platform
+import time
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
 
-import envs  # noqa: E402
-from envs import camera  # noqa: E402
+import envs
+from envs import camera
+
+# What a batch too large for the device raises (XLA's RESOURCE_EXHAUSTED, or the host's); any other error is a bug.
+OUT_OF_MEMORY = (jax.errors.JaxRuntimeError, MemoryError)
 
 
 def _timed(compiled, *args, repeats: int) -> float:
@@ -121,12 +124,12 @@ def main() -> None:
                     compile_seconds, rate = bench_steps(env, batch, args.steps, args.repeats)
                     emit(f"| {suite} | MJX {label} | {batch} | {compile_seconds:.1f} | {rate:,.0f} | "
                          f"{rate * env.substeps:,.0f} |")
-                except Exception as error:  # e.g. out of memory at the largest batches
+                except OUT_OF_MEMORY as error:  # at the largest batches
                     emit(f"| {suite} | MJX {label} | {batch} | – | failed: {type(error).__name__} | – |")
             try:
                 compile_seconds, frames = bench_cameras(rendered, batch, args.repeats)
                 emit(f"| {suite} | 2 cameras only (frames/s) | {batch} | {compile_seconds:.1f} | {frames:,.0f} | – |")
-            except Exception as error:
+            except OUT_OF_MEMORY as error:
                 emit(f"| {suite} | 2 cameras only | {batch} | – | failed: {type(error).__name__} | – |")
     table = header + "\n" + "\n".join(rows) + "\n"
     if args.out:

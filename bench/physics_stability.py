@@ -26,22 +26,22 @@ import sys
 if __package__ in (None, ""):  # run as a file: import the repository's `envs`, not this file
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-from envs import platform as env_platform  # noqa: E402
+from envs import platform as env_platform
 
 env_platform.configure(os.environ.get("MEE_JAX_CACHE"))
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+import argparse
+import platform
+import time
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
 
-import envs  # noqa: E402
-from envs import scene  # noqa: E402
-from envs.core import MAX_SPEED  # noqa: E402
+import envs
+from envs import scene
+from envs.core import MAX_SPEED
 
 SPEED_THRESHOLDS = (20.0, 50.0, 100.0)
 
@@ -139,11 +139,11 @@ def bench_suite(name: str, batch: int, steps: int, chunk: int, seed: int, dump: 
 
 def format_results(results: list[dict], header: str) -> str:
     lines = [header, "",
-             f"Divergence = `info[\"physics_error\"]`: some |qvel| component above MAX_SPEED = {MAX_SPEED:g} "
-             "(m/s or rad/s) after a physics step, or a non-finite value. Speed columns: the largest |qvel| "
-             "component of each control step, over the env-steps that did not diverge.", "",
-             "| suite | envs × control steps | env-steps | divergences (tasks) | episodes ended | median speed | "
-             "99.9% speed | max speed | steps > " + " / > ".join(f"{th:g}" for th in SPEED_THRESHOLDS)
+             (f"Divergence = `info[\"physics_error\"]`: some |qvel| component above MAX_SPEED = {MAX_SPEED:g} "
+              "(m/s or rad/s) after a physics step, or a non-finite value. Speed columns: the largest |qvel| "
+              "component of each control step, over the env-steps that did not diverge."), "",
+             ("| suite | envs × control steps | env-steps | divergences (tasks) | episodes ended | median speed | "
+              "99.9% speed | max speed | steps > ") + " / > ".join(f"{th:g}" for th in SPEED_THRESHOLDS)
              + " | compile (s) | run (s) | env-steps/s |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
@@ -155,8 +155,8 @@ def format_results(results: list[dict], header: str) -> str:
             + f" | {r['compile_s']:.0f} | {r['run_s']:.0f} | {r['env_steps'] / r['run_s']:,.0f} |")
     events = [e for r in results for e in r["events"]]
     if events:
-        lines += ["", "Divergences (env-step where the bound was passed; speed = max |qvel| of that and the "
-                  "previous control step):", ""]
+        lines += ["", ("Divergences (env-step where the bound was passed; speed = max |qvel| of that and the "
+                       "previous control step):"), ""]
         lines += [f"- {e['suite']} task {e['task']}, env {e['env']}, bench step {e['step']}, episode step "
                   f"{e['episode_step']}: {e['speed_before']:.3g} → {e['max_speed']:.3g}" for e in events[:40]]
     return "\n".join(lines) + "\n"

@@ -22,8 +22,19 @@ import numpy as np
 from mujoco import mjx
 
 from envs import camera, predicates, robot, rotations, scene
-from envs.suites.base import (AT, CLOSE, IN, JOINT_KINDS, NO_GOAL, ON, OPEN, TURN_OFF, TURN_ON, SuiteSpec,
-                              placement_joints)
+from envs.suites.base import (
+    AT,
+    CLOSE,
+    IN,
+    JOINT_KINDS,
+    NO_GOAL,
+    ON,
+    OPEN,
+    TURN_OFF,
+    TURN_ON,
+    SuiteSpec,
+    placement_joints,
+)
 
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
@@ -57,7 +68,7 @@ class State:
     done: jax.Array
     info: dict[str, jax.Array]
 
-    def replace(self, **changes) -> "State":
+    def replace(self, **changes) -> State:
         return dataclasses.replace(self, **changes)
 
 
@@ -76,7 +87,7 @@ class Env:
             "".join(o.xml for o in suite.objects), gripper, mocap, equality, actuators, PHYSICS_DT)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.mjx_model = mjx.put_model(self.mj_model)
-        self.substeps = int(round(CONTROL_DT / PHYSICS_DT))
+        self.substeps = round(CONTROL_DT / PHYSICS_DT)
 
         model = self.mj_model
         body = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)

@@ -23,7 +23,8 @@ Diversity for demonstrations: ``noise_scale`` adds Gaussian noise to the motion 
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -55,8 +56,9 @@ PUSH_TIMEOUT = 80
 OPEN_TARGET, CLOSE_TARGET = 0.92, 0.01
 
 
-class Policy(NamedTuple):
-    """A batched policy: ``init(num_envs) -> carry``; ``step(carry, state, rng) -> (carry, actions (N, 7))``."""
+class ExpertPolicy(NamedTuple):
+    """A scripted expert as a batched ``envs.rollout`` policy: ``init(num_envs) -> carry``; ``step(carry, state,
+    rng) -> (carry, actions (N, 7))``."""
 
     init: Callable
     step: Callable
@@ -79,7 +81,7 @@ def _wrap_half_turn(angle: jax.Array) -> jax.Array:
     return (angle + np.pi / 2) % np.pi - np.pi / 2
 
 
-def expert_policy(env: Env, noise_scale: float = 0.0, timing_jitter: int = 0) -> Policy:
+def expert_policy(env: Env, noise_scale: float = 0.0, timing_jitter: int = 0) -> ExpertPolicy:
     """The scripted expert for ``env``'s suite (all tasks)."""
     objects = env.suite.objects
     grasp_kind = jnp.asarray([o.grasp_kind for o in objects])
@@ -104,8 +106,8 @@ def expert_policy(env: Env, noise_scale: float = 0.0, timing_jitter: int = 0) ->
         finger_axis = data.xmat[env.gripper_body][:, 1]
         current_finger_angle = jnp.arctan2(finger_axis[1], finger_axis[0])
         jitter_key, noise_key = jax.random.split(rng)
-        common = dict(goal=goal, data=data, tcp=tcp, phase=phase, timer=timer, jitter=carry["jitter"],
-                      current_finger_angle=current_finger_angle)
+        common = {"goal": goal, "data": data, "tcp": tcp, "phase": phase, "timer": timer,
+                  "jitter": carry["jitter"], "current_finger_angle": current_finger_angle}
 
         # Only the primitives the suite's tasks use are traced (a suite without articulations has no joints).
         primitive = goal(env.goal_primitive)
@@ -289,4 +291,4 @@ def expert_policy(env: Env, noise_scale: float = 0.0, timing_jitter: int = 0) ->
         rngs = jax.random.split(rng, state.done.shape[0])
         return jax.vmap(single)(carry, state, rngs)
 
-    return Policy(init, step)
+    return ExpertPolicy(init, step)
