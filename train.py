@@ -33,7 +33,6 @@ def main() -> None:
     print(f"run directory: {run_dir}")
     if config.eval_trials > 0:
         from mee_jax.evaluation.report import evaluate_run, format_table
-
         from mee_jax.evaluation.tensorboard import log_evaluation
 
         results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)

@@ -63,10 +63,11 @@ def main() -> None:
             print(f"{label}: cold {cold:.1f} s, warm {warm:.1f} s, {written} programs cached", flush=True)
 
     load = os.getloadavg()
+    caption = (f"Cold and warm start, {os.cpu_count()} CPU cores, load average {load[0]:.1f} / {load[1]:.1f} / "
+               f"{load[2]:.1f} (1 / 5 / 15 min) at the end. train.py: {args.steps} steps of the demo preset, no "
+               "evaluation; eval.py: one trial per Spatial task.")
     lines = [
-        f"Cold and warm start, {os.cpu_count()} CPU cores, load average {load[0]:.1f} / {load[1]:.1f} / "
-        f"{load[2]:.1f} (1 / 5 / 15 min) at the end. train.py: {args.steps} steps of the demo preset, no "
-        "evaluation; eval.py: one trial per Spatial task.",
+        caption,
         "",
         "| entry point | cold start (s) | warm start (s) | warm / cold | programs written to the cache |",
         "|---|---:|---:|---:|---:|",
