@@ -20,6 +20,9 @@ _MODULES = {
     "flow_matching": flow_matching,
 }
 POLICY_NAMES = tuple(_MODULES)
+# Regression heads predict the chunk directly; generative heads denoise it (and have a denoiser to size).
+REGRESSION_POLICIES = ("bc_rnn", "bc_transformer")
+GENERATIVE_POLICIES = ("bc_diffusion", "flow_matching")
 PRESET_NAMES = ("paper", "small", "tiny")
 
 
@@ -40,8 +43,10 @@ def make_policy(name: str, preset: str = "tiny", **overrides) -> Policy:
 
 
 __all__ = [
+    "GENERATIVE_POLICIES",
     "POLICY_NAMES",
     "PRESET_NAMES",
+    "REGRESSION_POLICIES",
     "Policy",
     "PolicyConfig",
     "example_batch",

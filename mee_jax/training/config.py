@@ -20,7 +20,7 @@ from envs import SUITES
 from mee_jax.batch import OBSERVATION_MODES
 from mee_jax.data.regimes import IMBALANCE_TASKS, DataRegime
 from mee_jax.losses import GRANULARITIES, Objective
-from mee_jax.models import POLICY_NAMES, PRESET_NAMES
+from mee_jax.models import GENERATIVE_POLICIES, POLICY_NAMES, PRESET_NAMES, REGRESSION_POLICIES
 
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -38,6 +38,11 @@ class TrainConfig:
     ``validation_fraction`` of each task's demos are held out when the dataset is built; every
     ``validate_every`` steps (0: never) the policy's action chunks on up to ``validation_windows`` held-out
     windows are compared with the expert's (``val_mse``, per dimension).
+
+    Policy: ``policy`` at ``model_preset``'s sizes. ``action_chunk`` replaces a regression policy's chunk length K
+    (1: the single-step BC-RNN / BC-Transformer of LIBERO's baselines, executed with ``replan_steps`` 1);
+    ``denoiser_depth`` the number of DiT blocks of a generative head (12: the paper's BC-DP; the ``paper`` preset
+    has 8).
 
     Objective: ``loss`` ∈ {mse, tmee, cw_tmee, ew_tmee}, MSE + ``alpha``·MEE after ``warmup_fraction`` of the
     steps, with bandwidths ``sigma``/``sigma_w`` (``adaptive_sigma_w``: Cw-TMEE's σ_w = √(N/1000)) and error
@@ -83,6 +88,8 @@ class TrainConfig:
     policy: str = "bc_transformer"
     model_preset: str = "paper"
     observation: str = "rgb"
+    action_chunk: int | None = None
+    denoiser_depth: int | None = None
     # objective
     loss: str = "tmee"
     alpha: float = 0.1
@@ -156,6 +163,7 @@ class TrainConfig:
         for name in ("augment_shift", "warmup_steps", "validate_every", "eval_trials"):
             _check_at_least(name, getattr(self, name), 0)
         _check_at_least("image_size", self.image_size, 8)
+        self._check_model_overrides()
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps} (leave it unset, or pass --steps none, to train "
                              f"for `epochs` epochs)")
@@ -170,6 +178,27 @@ class TrainConfig:
                 f"temporal_ensemble {self.temporal_ensemble} needs replan_steps 1 (it ensembles a prediction "
                 f"made at every step), got replan_steps {self.replan_steps}"
             )
+
+    def model_overrides(self) -> dict[str, int]:
+        """The policy config fields this run sets over its ``model_preset`` (``make_policy``'s overrides)."""
+        overrides = {"chunk": self.action_chunk, "denoiser_depth": self.denoiser_depth}
+        return {name: value for name, value in overrides.items() if value is not None}
+
+    def _check_model_overrides(self) -> None:
+        if self.action_chunk is not None:
+            _check_at_least("action_chunk", self.action_chunk, 1)
+            if self.policy not in REGRESSION_POLICIES:
+                raise ValueError(f"action_chunk is for the regression policies {', '.join(REGRESSION_POLICIES)}; "
+                                 f"policy {self.policy!r} keeps its preset's chunk (its head_steps depend on it)")
+            if self.replan_steps > self.action_chunk:
+                raise ValueError(f"replan_steps {self.replan_steps} exceeds action_chunk {self.action_chunk}: a "
+                                 f"chunk of {self.action_chunk} step(s) cannot be executed for longer (pass "
+                                 f"--replan-steps {self.action_chunk})")
+        if self.denoiser_depth is not None:
+            _check_at_least("denoiser_depth", self.denoiser_depth, 1)
+            if self.policy not in GENERATIVE_POLICIES:
+                raise ValueError(f"denoiser_depth is for the generative policies {', '.join(GENERATIVE_POLICIES)}; "
+                                 f"policy {self.policy!r} has no denoiser")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

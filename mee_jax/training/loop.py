@@ -125,7 +125,8 @@ def _prepare(config: TrainConfig):
     dataset_dir = dataset_dir_for(config)
     check_dataset_matches(dataset_dir, suite=config.suite, image_size=config.image_size,
                           needs_cameras="rgb" in config.observation)
-    window = make_policy(config.policy, config.model_preset).config  # history and chunk come from the preset
+    # history and chunk: the preset's, or the run's action_chunk
+    window = make_policy(config.policy, config.model_preset, **config.model_overrides()).config
     data = load_training_data(
         dataset_dir,
         batch_size=config.batch_size,

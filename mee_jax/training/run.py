@@ -41,7 +41,7 @@ def policy_for(config: TrainConfig, tokenizer: InstructionTokenizer, stats: Norm
         object_state_dim = len(stats.object_state_mean)
     return make_policy(config.policy, config.model_preset, vocab_size=tokenizer.vocab_size,
                        image_size=config.image_size, observation=config.observation,
-                       object_state_dim=object_state_dim)
+                       object_state_dim=object_state_dim, **config.model_overrides())
 
 
 def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun:
