@@ -1,4 +1,4 @@
-"""Importing the project must not start JAX's backend.
+"""Importing the project must not start JAX's backend; the console scripts run the entry points.
 
 The entry points set their XLA flags (the CPU scheduler flag without which some MJX programs hang, one host
 device per core) in ``envs.platform.configure`` after their imports. XLA reads the flags when the backend
@@ -41,3 +41,17 @@ def test_importing_every_module_leaves_the_xla_flags_to_the_entry_point():
     modules, devices = result.stdout.split()[-2:]
     assert int(modules) > 50  # the walk found the packages' modules
     assert devices == "3", "a module started the JAX backend at import time, before the entry point's flags"
+
+
+def test_console_scripts_name_the_entry_points_of_the_scripts():
+    import importlib
+    import tomllib
+
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    assert {"mee-jax-train", "mee-jax-eval", "mee-jax-study"} <= set(scripts)
+    for target in scripts.values():
+        module, function = target.split(":")
+        assert callable(getattr(importlib.import_module(module), function)), target
+    # train.py and eval.py run the same functions as the console scripts.
+    for script, target in (("train.py", scripts["mee-jax-train"]), ("eval.py", scripts["mee-jax-eval"])):
+        assert f"from {target.split(':')[0]} import main" in (REPO / script).read_text()
