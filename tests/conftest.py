@@ -1,11 +1,41 @@
 """Test-session setup that must happen before JAX is imported anywhere.
 
+* One temporary root for the whole session, removed when the session ends (see `_session_tmp_root`).
 * Four fake host devices, so data-parallel code (pmap / shard_map) is tested on a CPU.
 * The XLA CPU scheduler flag without which some MJX programs hang on small CPUs (see docs/architecture.md).
+* A persistent compilation cache in that root, shared by the pytest-xdist workers and the tests' subprocesses.
 """
 
 import os
+import shutil
 import tempfile
+
+# pytest-xdist sets this in a worker before the worker imports this file; it is absent in the controller process
+# and in a run without workers (-n 0, -p no:xdist).
+_IS_XDIST_WORKER = "PYTEST_XDIST_WORKER" in os.environ
+_ROOT_VARIABLE = "MEE_JAX_TEST_TMPDIR"
+
+
+def _session_tmp_root() -> tuple[str, bool]:
+    """The session's temporary root, and whether this process made it (and so removes it when the session ends).
+
+    Everything that asks `tempfile` for a place lands in it: pytest's ``tmp_path`` (the controller picks the base
+    directory for every worker), the compilation cache below, and the empty ``tmp*tfds`` directory that
+    tensorflow-datasets makes each time a builder is constructed (``DatasetInfo.initialize_from_bucket``; about a
+    thousand a run). The controller makes it before it starts the workers, which inherit ``TMPDIR`` and the
+    variable naming the root, as does every subprocess a test starts. So one ``rmtree`` in the controller, after
+    the workers have stopped, leaves nothing in /tmp. To keep a failed test's files, pass ``--basetemp=DIR``.
+    """
+    if _IS_XDIST_WORKER and os.environ.get(_ROOT_VARIABLE):
+        return os.environ[_ROOT_VARIABLE], False
+    root = tempfile.mkdtemp(prefix="mee_jax_tests_")
+    os.environ[_ROOT_VARIABLE] = root
+    return root, True
+
+
+_TMP_ROOT, _OWNS_TMP_ROOT = _session_tmp_root()
+os.environ["TMPDIR"] = _TMP_ROOT
+tempfile.tempdir = _TMP_ROOT  # `tempfile` may have read TMPDIR already
 
 _FLAGS = (
     "--xla_force_host_platform_device_count=4",
@@ -14,8 +44,12 @@ _FLAGS = (
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *_FLAGS]).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-# Identical programs compiled again (each train() run, the killed-and-resumed subprocess) load from this cache.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="mee_jax_test_jax_cache_"))
+# Identical programs compiled again (each train() run, the killed-and-resumed subprocess, the same MJX suite in
+# several modules) load from this cache. The workers share it: most of what one compiles, the other compiles too.
+# JAX writes an entry in place (no lock unless jax_compilation_cache_max_size is set), so a worker can read an
+# entry the other is still writing; zlib then reports a truncated stream, and JAX warns and compiles the program
+# itself (jax_raise_persistent_cache_errors is off). A half-written entry is never loaded as a program.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_TMP_ROOT, "jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import gc  # noqa: E402  (JAX must see the flags above first)
@@ -36,3 +70,9 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+def pytest_unconfigure(config):
+    """Remove the session's temporary root: in the process that made it, after the workers (if any) have stopped."""
+    if _OWNS_TMP_ROOT:
+        shutil.rmtree(_TMP_ROOT, ignore_errors=True)
