@@ -1,10 +1,15 @@
 """T-MEE value+gradient: time and memory against N for the naive N×N×D form (JAX, PyTorch) and mee_jax's.
 
 The naive form is what the authors' PyTorch code computes: build all pairwise differences (N, N, D), the kernel
-matrix, then −log(mean(K) + 1e-8). Ours is ``mee_jax.tmee`` (dense for small N, blockwise custom VJP beyond).
+matrix, then −log(mean(K) + 1e-8). Ours is ``mee_jax.tmee`` with each of its methods: ``auto`` (the default),
+``gram`` (the streamed Gram form) and ``dense`` (autodiff through the differences, the reference). "dense Gram+lse"
+is the plain form a JAX user would write: centre the errors, a dense Gram matrix, ``logsumexp``, autodiff.
+``--baseline REV`` adds ``tmee`` with the kernel module (``mee_jax/_pairwise.py``) of git revision REV, so that a
+change to the kernel is timed side by side with its predecessor in one run.
 
     python bench/losses.py --out bench/results/losses.md            # CPU here, GPU on the device machine
     python bench/losses.py --sizes 512,3200 --repeats 3
+    python -m bench.losses --sizes 512,3200,12800 --repeats 3 --baseline 1449c2d
 
 Memory: for JAX, the compiled program's temporaries + arguments + outputs (XLA's memory analysis); for PyTorch
 on CUDA, ``torch.cuda.max_memory_allocated``; on CPU, PyTorch's is the size of its N×N×D difference tensor.
@@ -14,9 +19,13 @@ A form whose predicted footprint exceeds the device's memory is reported as "OOM
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import statistics
+import subprocess
+import tempfile
 import time
+import types
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
@@ -24,7 +33,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mee_jax import tmee  # noqa: E402
+from mee_jax import losses, tmee  # noqa: E402
 
 DIM = 7
 SIGMA = 0.5
@@ -34,6 +43,45 @@ def naive_tmee_jax(errors: jax.Array) -> jax.Array:
     differences = errors[:, None, :] - errors[None, :, :]
     kernels = jnp.exp(-jnp.sum(differences**2, axis=-1) / (2 * SIGMA**2))
     return -jnp.log(jnp.mean(kernels) + 1e-8)
+
+
+def dense_gram_tmee_jax(errors: jax.Array) -> jax.Array:
+    """Centred errors, a dense Gram matrix of squared distances (clamped at 0) and ``logsumexp``; autodiff."""
+    centred = errors - jnp.mean(errors, axis=0)
+    sq_norms = jnp.sum(jnp.square(centred), axis=1)
+    sq_dist = jnp.maximum(sq_norms[:, None] + sq_norms[None, :] - 2.0 * centred @ centred.T, 0.0)
+    n = errors.shape[0]
+    return 2.0 * jnp.log(n) - jax.nn.logsumexp(-sq_dist / (2 * SIGMA**2))
+
+
+def kernel_module_at(revision: str) -> types.ModuleType:
+    """``mee_jax/_pairwise.py`` as it was at git ``revision``, loaded as a module of its own."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    source = subprocess.run(
+        ["git", "show", f"{revision}:mee_jax/_pairwise.py"], cwd=root, capture_output=True, text=True, check=True
+    ).stdout
+    path = os.path.join(tempfile.mkdtemp(prefix="mee_jax_bench_"), f"_pairwise_at_{revision}.py")
+    with open(path, "w") as file:
+        file.write(source)
+    spec = importlib.util.spec_from_file_location(f"_pairwise_at_{revision}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def tmee_with_kernel(kernel: types.ModuleType):
+    """T-MEE whose pairwise sum is ``kernel``'s: the unjitted body of ``tmee``, traced while the losses module
+    refers to ``kernel`` (compile_jax traces it at once, inside ``lower``)."""
+
+    def loss(errors):
+        current = losses._pairwise
+        losses._pairwise = kernel
+        try:
+            return tmee.__wrapped__(errors, sigma=SIGMA)
+        finally:
+            losses._pairwise = current
+
+    return loss
 
 
 def naive_tmee_torch(errors):
@@ -59,7 +107,22 @@ def median_time(run, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench_jax(loss, errors: np.ndarray, repeats: int, memory_limit: float, predicted: float):
+def interleaved_medians(runs: dict, repeats: int) -> dict:
+    """Median seconds of each warmed-up ``run`` over ``repeats`` rounds, one call of each per round, so that every
+    form sees the same machine load (this CPU is shared)."""
+    for run in runs.values():
+        run()  # warm up
+    times = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, run in runs.items():
+            start = time.perf_counter()
+            run()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(samples) for name, samples in times.items()}
+
+
+def compile_jax(loss, errors: np.ndarray, memory_limit: float, predicted: float):
+    """(a call of the compiled value+gradient, or None if it would not fit; its footprint in bytes)."""
     if predicted > memory_limit:
         return None, predicted
     value_and_grad = jax.jit(jax.value_and_grad(loss))
@@ -73,7 +136,7 @@ def bench_jax(loss, errors: np.ndarray, repeats: int, memory_limit: float, predi
     def run():
         jax.block_until_ready(compiled(device_errors))
 
-    return median_time(run, repeats), footprint
+    return run, footprint
 
 
 def bench_torch(errors: np.ndarray, repeats: int, memory_limit: float):
@@ -83,7 +146,7 @@ def bench_torch(errors: np.ndarray, repeats: int, memory_limit: float):
         return "no torch", None
     device = "cuda" if torch.cuda.is_available() else "cpu"
     # The difference tensor, its square, the kernels and their gradients: ~3 live N×N×D float32 tensors.
-    predicted = 3 * errors.shape[0] ** 2 * DIM * 4
+    predicted = 3 * errors.shape[0] ** 2 * errors.shape[1] * 4
     if predicted > memory_limit:
         return None, predicted
     tensor = torch.tensor(errors, device=device, requires_grad=True)
@@ -100,7 +163,7 @@ def bench_torch(errors: np.ndarray, repeats: int, memory_limit: float):
         seconds = median_time(run, repeats)
     except torch.cuda.OutOfMemoryError:
         return None, predicted
-    peak = torch.cuda.max_memory_allocated() if device == "cuda" else errors.shape[0] ** 2 * DIM * 4
+    peak = torch.cuda.max_memory_allocated() if device == "cuda" else errors.shape[0] ** 2 * errors.shape[1] * 4
     return seconds, peak
 
 
@@ -124,42 +187,69 @@ def fmt_bytes(size) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="512,3200,12800,65536,1000000")
+    parser.add_argument("--dim", type=int, default=DIM, help="D, the error dimension (default: 7)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--max-ours", type=int, default=None, help="skip ours above this N (slow on CPU)")
+    parser.add_argument("--max-dense", type=int, default=None, help="skip ours (dense) above this N")
+    parser.add_argument("--baseline", default=None, metavar="REV",
+                        help="also time tmee with the kernel module of this git revision")
     parser.add_argument("--out", default=None, help="write the markdown table to this file")
     args = parser.parse_args()
 
+    dim = args.dim
     memory_limit = device_memory_bytes()
+    baseline = kernel_module_at(args.baseline) if args.baseline else None
+    baseline_columns = f" | ours at {args.baseline} ms | {args.baseline} / auto" if baseline else ""
     header = (
-        f"T-MEE value+gradient, D = {DIM}, float32, median of {args.repeats} — {describe_device()}\n\n"
+        f"T-MEE value+gradient, D = {dim}, float32, median of {args.repeats} rounds (the JAX forms of a row "
+        f"interleaved) — {describe_device()}\n\n"
         "| N | naive JAX ms | naive JAX MiB | naive PyTorch ms | naive PyTorch MiB "
-        "| ours (auto) ms | ours MiB | ours (dense) ms | PyTorch / ours |\n"
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+        "| ours (auto) ms | ours MiB | ours (gram) ms | ours (dense) ms | dense Gram+lse ms "
+        f"| dense Gram+lse / auto{baseline_columns} | PyTorch / ours |\n"
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if baseline else "") + "---:|"
     )
     rows = [header]
     print(header, flush=True)
+
+    def ratio(numerator, denominator) -> str:
+        if isinstance(numerator, float) and isinstance(denominator, float):
+            return f"{numerator / denominator:.2f}×"
+        return "–"
+
     for n in (int(s) for s in args.sizes.split(",")):
-        errors = np.random.default_rng(n).normal(size=(n, DIM)).astype(np.float32) * 0.5
-        naive_predicted = 4 * n * n * DIM * 4
-        naive_jax = bench_jax(naive_tmee_jax, errors, args.repeats, memory_limit, naive_predicted)
+        errors = np.random.default_rng(n).normal(size=(n, dim)).astype(np.float32) * 0.5
+        skip_ours = args.max_ours is not None and n > args.max_ours
+        skip_dense = skip_ours or (args.max_dense is not None and n > args.max_dense)
+        forms = {  # name: (loss, predicted bytes, skipped)
+            "naive JAX": (naive_tmee_jax, 4 * n * n * dim * 4, False),
+            "auto": (lambda e: tmee(e, sigma=SIGMA), 0, skip_ours),
+            "gram": (lambda e: tmee(e, sigma=SIGMA, method="gram"), 0, skip_ours),
+            "dense": (lambda e: tmee(e, sigma=SIGMA, method="dense"), 2 * n * n * 4, skip_dense),
+            "dense Gram+lse": (dense_gram_tmee_jax, 3 * n * n * 4, False),
+        }
+        if baseline:
+            forms["baseline"] = (tmee_with_kernel(baseline), 0, skip_ours)
+        runs, footprints, seconds = {}, {}, {}
+        for name, (loss, predicted, skip) in forms.items():
+            if skip:
+                seconds[name], footprints[name] = "skipped", None
+                continue
+            run, footprints[name] = compile_jax(loss, errors, memory_limit, predicted)
+            if run is None:
+                seconds[name] = None
+            else:
+                runs[name] = run
+        seconds |= interleaved_medians(runs, args.repeats)
         naive_torch = bench_torch(errors, args.repeats, memory_limit)
-        if args.max_ours is not None and n > args.max_ours:
-            ours = ("skipped", None)
-        else:
-            ours = bench_jax(lambda e: tmee(e, sigma=SIGMA), errors, args.repeats, memory_limit, 0)
-        ours_dense = bench_jax(
-            lambda e: tmee(e, sigma=SIGMA, method="dense"), errors, args.repeats, memory_limit, 2 * n * n * 4
-        )
-        speedup = (
-            f"{naive_torch[0] / ours[0]:.1f}×"
-            if isinstance(naive_torch[0], float) and isinstance(ours[0], float)
-            else "–"
-        )
         row = (
-            f"| {n:,} | {fmt_time(naive_jax[0])} | {fmt_bytes(naive_jax[1])} | {fmt_time(naive_torch[0])} "
-            f"| {fmt_bytes(naive_torch[1])} | {fmt_time(ours[0])} | {fmt_bytes(ours[1])} "
-            f"| {fmt_time(ours_dense[0])} | {speedup} |"
+            f"| {n:,} | {fmt_time(seconds['naive JAX'])} | {fmt_bytes(footprints['naive JAX'])} "
+            f"| {fmt_time(naive_torch[0])} | {fmt_bytes(naive_torch[1])} | {fmt_time(seconds['auto'])} "
+            f"| {fmt_bytes(footprints['auto'])} | {fmt_time(seconds['gram'])} | {fmt_time(seconds['dense'])} "
+            f"| {fmt_time(seconds['dense Gram+lse'])} | {ratio(seconds['dense Gram+lse'], seconds['auto'])} "
         )
+        if baseline:
+            row += f"| {fmt_time(seconds['baseline'])} | {ratio(seconds['baseline'], seconds['auto'])} "
+        row += f"| {ratio(naive_torch[0], seconds['auto'])} |"
         rows.append(row)
         print(row, flush=True)
     if args.out:

@@ -1,29 +1,51 @@
-"""Log of a weighted sum of Gaussian kernels over all pairs of two point sets, dense or blockwise.
+"""Log of a weighted sum of Gaussian kernels over all pairs of two point sets, dense or streamed.
 
 Every MEE objective in :mod:`mee_jax.losses` is one instance of
 
     L(x, y, a, b, σ) = log Σ_ij exp(a_i + b_j − ‖x_i − y_j‖² / 2σ²),
 
-with x: (N, D), y: (M, D), and log-weights a: (N,), b: (M,) (−inf drops a point). Two evaluations:
+with x: (N, D), y: (M, D), and log-weights a: (N,), b: (M,) (−inf drops a point). Evaluations:
 
 * ``dense``: builds the (N, M) logit matrix and lets JAX differentiate it. Exact, simple, O(N·M) memory: the
-  reference the streamed form is tested against.
+  reference the streamed forms are tested against.
 * ``blockwise``: streams over row blocks of x; the value keeps one (block, M) matrix alive at a time, and a
   custom VJP recomputes the blocks in the backward pass instead of storing them, so value and gradient need
-  O(block·M + (N + M)·D) memory. This is what makes N = 10⁶ errors fit on one GPU.
+  O(block·M + (N + M)·D) memory. This is what makes N = 10⁶ errors fit on one GPU. Squared distances are
+  Σ_d (x_id − y_jd)², exact to rounding at every distance; for D ≤ ``_UNROLL_MAX_DIM`` the sum runs over D outside
+  the (block, M) plane (one subtract and multiply-add per pair and dimension, vectorised along M), which on a CPU
+  was 4–6× faster than reducing a (block, M, D) broadcast over its short last axis (``bench/losses.py``).
+* ``gram``: the same streaming and custom VJP, with squared distances from the Gram form
+  ‖x_i‖² + ‖y_j‖² − 2 x_iᵀy_j, one matrix product per block (clamped at ≥ 0). As fast as ``blockwise`` at D = 7
+  and faster as D grows (the product beats the difference loop), but a logit carries an absolute rounding error
+  of up to a few ε·(‖x_i‖² + ‖y_j‖²)/2σ² (x, y centred, below): about 1.4·ε·K measured at K = max‖x‖²/2σ² ≈ 112,
+  where the difference form is exact to rounding of the distance itself.
+* ``auto`` (the default): ``blockwise`` for D ≤ ``_GRAM_MIN_DIM``; above it ``gram`` where its error is negligible
+  and ``blockwise`` elsewhere, decided at run time (``jax.lax.cond``, jit-safe): ``gram`` while
+  ε · max‖x̃‖²/2σ² ≤ ``_GRAM_TOLERANCE`` = 2⁻¹⁸ over the kept centred points x̃, ỹ (in float32: every kept point
+  within 8σ of the centre; its logits then off by ≲ 10⁻⁵; in float64 within ~2·10⁵σ). Under ``vmap`` with batched
+  points the condition becomes a select that evaluates both forms.
 
-``auto`` (the default) is the streamed form at every size, in one block while N·M ≤ 2²²: its analytic gradient
-(two matrix products with the pair weights) is several times faster than autodiff through the (N, M, D) differences
-of the dense form even where everything fits (``bench/losses.py``), and it is the same sum.
+Both streamed forms first centre the points: the sum depends only on differences, so x and y are both shifted by
+the mean c of the kept points of x and y together (dropped points, whatever they hold, count neither in c nor
+anywhere else: they are set to 0). This makes the Gram form's ‖x̃‖² the spread of the data, not its offset, and
+removes the cancellation of r_i x_i − (P y)_i in the gradient of data far from the origin; c is a constant of the
+gradient (L is invariant to a common shift, so its derivative through c is exactly 0).
 
-The gradient used by the custom VJP, with P_ij = exp(a_i + b_j − d_ij/2σ² − L) (the pair weights, Σ P = 1),
+The gradient used by the custom VJPs, with P_ij = exp(a_i + b_j − d_ij/2σ² − L) (the pair weights, Σ P = 1),
 r = P·1 and c = Pᵀ·1:
 
     ∂L/∂x_i = −(r_i x_i − (P y)_i) / σ²      ∂L/∂y_j = −(c_j y_j − (Pᵀ x)_j) / σ²
     ∂L/∂a_i = r_i                             ∂L/∂b_j = c_j          ∂L/∂σ = Σ_ij P_ij d_ij / σ³
 
-Squared distances are formed as Σ_d (x_id − y_jd)², not ‖x‖² + ‖y‖² − 2x·y, so that nearby points far from the
-origin do not lose their distance to cancellation.
+r and c come with the matrix products, as P·[y, 1] and Pᵀ·[x, 1]; the Gram form takes Σ P d from them too:
+Σ_i r_i‖x_i‖² + Σ_j c_j‖y_j‖² − 2 Σ_i x_iᵀ(P y)_i, which is off by ~ε·Σ_i r_i‖x_i‖² (a large relative error of
+∂L/∂σ where Σ P d is itself tiny, as when every pair but the self-pairs underflows). In both forms
+r_i x_i − (P y)_i leaves cancellation noise of order ε·r_i‖x_i‖ where the true gradient is ~0.
+
+Block size: about 2²² pairs per block; on a CPU about 2¹⁸ (a (block, M) float32 matrix of 1 MiB stays in a core's
+cache; 2²² pairs was 1.4–2× slower there), in 32 to 128 rows (N = 512 in one block of 512 rows was ~1.3× slower
+than in blocks of 128, N = 32,768 in blocks of 8 rows ~1.2× slower than of 32; measured on the shared 2-core CPU,
+so these are coarse optima).
 """
 
 from __future__ import annotations
@@ -34,10 +56,25 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-Method = Literal["auto", "dense", "blockwise"]
+Method = Literal["auto", "dense", "blockwise", "gram"]
+METHODS: tuple[str, ...] = ("auto", "dense", "blockwise", "gram")
 
-# Pairs held in memory at once by the blockwise form (rows × columns of one logit block): 2²² float32 = 16 MiB.
+# Pairs held in memory at once by a streamed form (rows × columns of one logit block): 2²² float32 = 16 MiB; on a
+# CPU about 2¹⁸ (1 MiB, which stays in a core's cache), in 32 to 128 rows (module docstring).
 _PAIRS_PER_BLOCK = 1 << 22
+_PAIRS_PER_BLOCK_CPU = 1 << 18
+_ROWS_PER_BLOCK_CPU = (32, 128)
+
+# The difference form sums over D outside the (block, M) plane up to this D (one fused loop per block; beyond it
+# the unrolled sum grows the program and was slower than reducing over the last axis: 6× at D = 700).
+_UNROLL_MAX_DIM = 64
+
+# ``auto`` considers the Gram form above this D (no faster than the difference form at D = 7, 1.4× at D = 28).
+_GRAM_MIN_DIM = 16
+
+# ``auto`` uses the Gram form while ε · max‖x̃‖²/2σ² ≤ this (x̃ the centred kept points): in float32, every kept
+# point within 8σ of the centre (2⁻¹⁸ / 2⁻²³ = 32 = 8²/2).
+_GRAM_TOLERANCE = 2.0**-18
 
 _HIGHEST = jax.lax.Precision.HIGHEST
 
@@ -52,89 +89,194 @@ def safe_logsumexp(logits: jax.Array, axis=None) -> jax.Array:
     return jnp.squeeze(result, axis=axis) if axis is not None else jnp.squeeze(result)
 
 
-def _block_logits(x_block, y, a_block, b, sigma):
+def _squared_distances(x_block, y, y_t):
+    """‖x_i − y_j‖² of one row block, (R, M), as Σ_d (x_id − y_jd)²; ``y_t`` is yᵀ, (D, M)."""
+    dim = x_block.shape[1]
+    if dim > _UNROLL_MAX_DIM:
+        return jnp.sum(jnp.square(x_block[:, None, :] - y[None, :, :]), axis=-1)
+    sq_dist = jnp.square(x_block[:, :1] - y_t[None, 0])
+    for d in range(1, dim):
+        sq_dist = sq_dist + jnp.square(x_block[:, d : d + 1] - y_t[None, d])
+    return sq_dist
+
+
+def _block_logits(x_block, y, a_block, b, sigma, y_t=None):
     """Logits a_i + b_j − ‖x_i − y_j‖²/2σ² and squared distances of one row block: (R, M) each."""
-    sq_dist = jnp.sum(jnp.square(x_block[:, None, :] - y[None, :, :]), axis=-1)
+    sq_dist = _squared_distances(x_block, y, y.T if y_t is None else y_t)
     return a_block[:, None] + b[None, :] - sq_dist / (2.0 * jnp.square(sigma)), sq_dist
 
 
 def _dense(x, y, a, b, sigma):
-    logits, _ = _block_logits(x, y, a, b, sigma)
-    return safe_logsumexp(logits)
+    """The reference: autodiff through the (N, M, D) differences, as written."""
+    sq_dist = jnp.sum(jnp.square(x[:, None, :] - y[None, :, :]), axis=-1)
+    return safe_logsumexp(a[:, None] + b[None, :] - sq_dist / (2.0 * jnp.square(sigma)))
 
 
-def _row_blocks(x, a, block_rows):
-    """Pads x, a to a multiple of ``block_rows`` (padding rows get a = −inf) and splits them into blocks."""
-    n, dim = x.shape
-    num_blocks = -(-n // block_rows)
-    pad = num_blocks * block_rows - n
-    x_blocks = jnp.pad(x, ((0, pad), (0, 0))).reshape(num_blocks, block_rows, dim)
-    a_blocks = jnp.pad(a, (0, pad), constant_values=-jnp.inf).reshape(num_blocks, block_rows)
-    return x_blocks, a_blocks
+# ---------------------------------------------------------------------------------------------------------
+# the streamed forms: one custom VJP, two ways of forming a block's logits
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
-def _blockwise(x, y, a, b, sigma, block_rows):
-    value, _ = _blockwise_fwd(x, y, a, b, sigma, block_rows)
+def _gram_block_logits(scaled_x_block, shifted_a_block, a_block, y, shifted_b, b):
+    """a_i + b_j − max(‖x_i‖² + ‖y_j‖² − 2 x_iᵀy_j, 0)/2σ² of one row block, (R, M), from x/σ², a − ‖x‖²/2σ² and
+    b − ‖y‖²/2σ²: the clamp at d ≥ 0 is the logit's bound a_i + b_j."""
+    cross = jnp.matmul(scaled_x_block, y.T, precision=_HIGHEST)  # x_iᵀy_j / σ²
+    logits = shifted_a_block[:, None] + shifted_b[None, :] + cross
+    return jnp.minimum(logits, a_block[:, None] + b[None, :])
+
+
+def _form_operands(form, x, y, a, b, sigma):
+    """(row operands, split into row blocks with x; column context) of a form's block logits."""
+    if form == "gram":
+        inv_var = 1.0 / jnp.square(sigma)
+        shifted_a = a - 0.5 * inv_var * jnp.sum(jnp.square(x), axis=1)
+        shifted_b = b - 0.5 * inv_var * jnp.sum(jnp.square(y), axis=1)
+        return (x * inv_var, shifted_a, a), (y, shifted_b, b)
+    return (x, a), (y, y.T, b, sigma)
+
+
+def _form_block_logits(form, rows, context):
+    """A row block's (R, M) logits, and for the difference form its squared distances (None for the Gram form,
+    whose Σ P d comes from the matrix products)."""
+    if form == "gram":
+        return _gram_block_logits(*rows, *context), None
+    (x_block, a_block), (y, y_t, b, sigma) = rows, context
+    return _block_logits(x_block, y, a_block, b, sigma, y_t)
+
+
+def _split_rows(rows, block_rows):
+    """Row operands (each (N, ...)) → (num_blocks, block_rows, ...), padded with zeros and log-weights −inf."""
+    n = rows[0].shape[0]
+    pad = -(-n // block_rows) * block_rows - n
+
+    def split(operand, fill):
+        widths = ((0, pad),) + ((0, 0),) * (operand.ndim - 1)
+        return jnp.pad(operand, widths, constant_values=fill).reshape(-1, block_rows, *operand.shape[1:])
+
+    # x (or x/σ²) pads with 0; every 1-D row operand is a log-weight (a − ‖x‖²/2σ², a) and pads with −inf.
+    return tuple(split(operand, 0.0 if operand.ndim == 2 else -jnp.inf) for operand in rows)
+
+
+def _with_ones(points):
+    """(n, D) → (n, D + 1) with a last column of ones: P·[y, 1] gives P·y and the row sums in one product."""
+    return jnp.concatenate([points, jnp.ones_like(points[:, :1])], axis=1)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _streamed(x, y, a, b, sigma, block_rows, form):
+    value, _ = _streamed_fwd(x, y, a, b, sigma, block_rows, form)
     return value
 
 
-def _blockwise_fwd(x, y, a, b, sigma, block_rows):
-    x_blocks, a_blocks = _row_blocks(x, a, block_rows)
+def _streamed_fwd(x, y, a, b, sigma, block_rows, form):
+    rows, context = _form_operands(form, x, y, a, b, sigma)
 
-    def row_block_lse(block):
-        x_block, a_block = block
-        logits, _ = _block_logits(x_block, y, a_block, b, sigma)
+    def row_block_lse(row_block):
+        logits, _ = _form_block_logits(form, row_block, context)
         return safe_logsumexp(logits, axis=1)
 
-    row_lse = jax.lax.map(row_block_lse, (x_blocks, a_blocks))
-    value = safe_logsumexp(row_lse.reshape(-1))
+    value = safe_logsumexp(jax.lax.map(row_block_lse, _split_rows(rows, block_rows)).reshape(-1))
     return value, (x, y, a, b, sigma, value)
 
 
-def _blockwise_bwd(block_rows, residuals, cotangent):
+def _streamed_bwd(block_rows, form, residuals, cotangent):
     x, y, a, b, sigma, value = residuals
-    n = x.shape[0]
-    x_blocks, a_blocks = _row_blocks(x, a, block_rows)
+    n, dim = x.shape
+    rows, context = _form_operands(form, x, y, a, b, sigma)
     finite_value = jnp.where(jnp.isfinite(value), value, 0.0)
+    y_ones = _with_ones(y)
 
     def accumulate(carry, block):
-        col_sum, pt_x, weighted_sq_dist = carry
-        x_block, a_block = block
-        logits, sq_dist = _block_logits(x_block, y, a_block, b, sigma)
+        pt_x_ones, weighted_sq_dist = carry
+        x_block, row_block = block
+        logits, sq_dist = _form_block_logits(form, row_block, context)
         pair_weights = jnp.exp(logits - finite_value)  # (R, M)
-        row_sum = jnp.sum(pair_weights, axis=1)
-        p_y = jnp.matmul(pair_weights, y, precision=_HIGHEST)
-        carry = (
-            col_sum + jnp.sum(pair_weights, axis=0),
-            pt_x + jnp.matmul(pair_weights.T, x_block, precision=_HIGHEST),
-            weighted_sq_dist + jnp.sum(pair_weights * sq_dist),
-        )
-        return carry, (row_sum, p_y)
+        pt_x_ones = pt_x_ones + jnp.matmul(pair_weights.T, _with_ones(x_block), precision=_HIGHEST)
+        if sq_dist is not None:
+            weighted_sq_dist = weighted_sq_dist + jnp.sum(pair_weights * sq_dist)
+        return (pt_x_ones, weighted_sq_dist), jnp.matmul(pair_weights, y_ones, precision=_HIGHEST)
 
     # Zeros derived from the inputs, so that inside shard_map they vary over the same mesh axes as the
     # accumulated sums (scan demands equal carry types).
-    zeros = (jnp.zeros_like(y[:, 0]), jnp.zeros_like(y), jnp.zeros_like(x[0, 0]))
-    (col_sum, pt_x, weighted_sq_dist), (row_sum, p_y) = jax.lax.scan(
-        accumulate, zeros, (x_blocks, a_blocks)
+    zeros = (jnp.zeros_like(y_ones), jnp.zeros_like(x[0, 0]))
+    x_blocks = _split_rows((x,), block_rows)[0]
+    (pt_x_ones, weighted_sq_dist), p_y_ones = jax.lax.scan(
+        accumulate, zeros, (x_blocks, _split_rows(rows, block_rows))
     )
-    row_sum = row_sum.reshape(-1)[:n]
-    p_y = p_y.reshape(-1, x.shape[1])[:n]
+    p_y_ones = p_y_ones.reshape(-1, dim + 1)[:n]
+    p_y, row_sum = p_y_ones[:, :dim], p_y_ones[:, dim]
+    pt_x, col_sum = pt_x_ones[:, :dim], pt_x_ones[:, dim]
     inv_var = 1.0 / jnp.square(sigma)
     grad_x = -(row_sum[:, None] * x - p_y) * inv_var
     grad_y = -(col_sum[:, None] * y - pt_x) * inv_var
+    if form == "gram":
+        # Σ_ij P_ij d_ij = Σ_i r_i‖x_i‖² + Σ_j c_j‖y_j‖² − 2 Σ_i x_iᵀ(P y)_i, clamped at ≥ 0 like d.
+        weighted_sq_dist = jnp.maximum(
+            jnp.sum(row_sum * jnp.sum(jnp.square(x), axis=1))
+            + jnp.sum(col_sum * jnp.sum(jnp.square(y), axis=1))
+            - 2.0 * jnp.sum(x * p_y),
+            0.0,
+        )
     grad_sigma = weighted_sq_dist / sigma**3
     return tuple(cotangent * g for g in (grad_x, grad_y, row_sum, col_sum, grad_sigma))
 
 
-_blockwise.defvjp(_blockwise_fwd, _blockwise_bwd)
+_streamed.defvjp(_streamed_fwd, _streamed_bwd)
 
 
-def resolve_method(method: Method) -> Literal["dense", "blockwise"]:
-    """The evaluation a ``method`` names: ``auto`` is the streamed form (module docstring)."""
-    if method not in ("auto", "dense", "blockwise"):
-        raise ValueError(f"method must be 'auto', 'dense' or 'blockwise', got {method!r}")
-    return "blockwise" if method == "auto" else method
+def _blockwise(x, y, a, b, sigma, block_rows):
+    return _streamed(x, y, a, b, sigma, block_rows, "difference")
+
+
+def _gram(x, y, a, b, sigma, block_rows):
+    return _streamed(x, y, a, b, sigma, block_rows, "gram")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the entry point
+
+
+def _centred(x, y, log_weight_x, log_weight_y):
+    """x and y shifted by the mean of their kept points (log-weight > −inf) together, dropped points set to 0.
+
+    The shift carries no gradient: the kernel sum is invariant to a common shift of x and y, so its derivative
+    through the shift is exactly 0, and a dropped point's values reach neither the shift nor anything else."""
+    keep_x, keep_y = log_weight_x > -jnp.inf, log_weight_y > -jnp.inf
+    kept_x = jnp.where(keep_x[:, None], x, jnp.zeros_like(x))
+    kept_y = jnp.where(keep_y[:, None], y, jnp.zeros_like(y))
+    count = jnp.sum(keep_x, dtype=x.dtype) + jnp.sum(keep_y, dtype=x.dtype)
+    centre = jax.lax.stop_gradient((jnp.sum(kept_x, axis=0) + jnp.sum(kept_y, axis=0)) / jnp.maximum(count, 1))
+    # The centre is rounded to one bit less than its dtype holds (any shift will do). Without an op between them,
+    # XLA fuses the centre's last multiply (the division by the count) into each consumer of x − c, and the CPU
+    # backend may contract multiply and subtract into a fused multiply-add in one fusion and not in another: x and
+    # y of a self-sum then differed by a rounding, and a point's distance to itself was ~ε·|x| instead of 0 (not
+    # small against a tiny σ). A rounded centre makes x − c one correctly rounded subtraction wherever it is fused.
+    finfo = jnp.finfo(x.dtype)
+    centre = jax.lax.reduce_precision(centre, exponent_bits=finfo.nexp, mantissa_bits=finfo.nmant - 1)
+    x = jnp.where(keep_x[:, None], x - centre, jnp.zeros_like(x))
+    y = jnp.where(keep_y[:, None], y - centre, jnp.zeros_like(y))
+    return x, y
+
+
+def gram_is_exact(x: jax.Array, y: jax.Array, sigma: jax.Array) -> jax.Array:
+    """Whether ``auto`` takes the Gram form for centred, masked points x, y: ε · max‖·‖²/2σ² ≤ ``_GRAM_TOLERANCE``
+    (a traced bool; module docstring)."""
+    spread = jnp.maximum(jnp.max(jnp.sum(jnp.square(x), axis=1)), jnp.max(jnp.sum(jnp.square(y), axis=1)))
+    return jnp.finfo(x.dtype).eps * spread / (2.0 * jnp.square(sigma)) <= _GRAM_TOLERANCE
+
+
+def resolve_method(method: Method) -> Method:
+    """Checks a ``method`` name and returns it."""
+    if method not in METHODS:
+        raise ValueError(f"method must be 'auto', 'dense', 'blockwise' or 'gram', got {method!r}")
+    return method
+
+
+def default_block_rows(n: int, m: int) -> int:
+    """Rows of x per block for N × M pairs: about 2²² pairs per block; on a CPU about 2¹⁸, in 32 to 128 rows."""
+    if jax.default_backend() == "cpu":
+        fewest, most = _ROWS_PER_BLOCK_CPU
+        return max(1, min(n, most, max(fewest, _PAIRS_PER_BLOCK_CPU // max(1, m))))
+    return max(1, min(n, _PAIRS_PER_BLOCK // max(1, m)))
 
 
 def log_kernel_sum(
@@ -153,9 +295,10 @@ def log_kernel_sum(
       x: (N, D) points. y: (M, D) points (pass the same array twice for a self-sum).
       log_weight_x: (N,) log-weights, −inf drops a point. log_weight_y: (M,) likewise.
       sigma: kernel bandwidth, > 0.
-      method: "dense" (autodiff, the reference), "blockwise", or "auto" (= "blockwise"; one block while
-        N·M ≤ 2²²).
-      block_rows: rows of x per block for the blockwise form, ≥ 1 (default: about 2²² pairs per block).
+      method: "dense" (autodiff, the reference), "blockwise" (streamed differences), "gram" (streamed Gram form),
+        or "auto" (the default: "blockwise" for D ≤ 16; above, "gram" while every kept point lies within 8σ of
+        their centre in float32, else "blockwise"; module docstring).
+      block_rows: rows of x per block for the streamed forms, ≥ 1 (default: :func:`default_block_rows`).
 
     Returns:
       A scalar; −inf if every pair is dropped.
@@ -165,12 +308,25 @@ def log_kernel_sum(
     """
     if block_rows is not None and block_rows <= 0:
         raise ValueError(f"block_rows must be >= 1, got {block_rows!r}")
+    method = resolve_method(method)
     sigma = jnp.asarray(sigma, x.dtype)
-    if resolve_method(method) == "dense":
+    if method == "dense":
         return _dense(x, y, log_weight_x, log_weight_y, sigma)
     if block_rows is None:
-        block_rows = max(1, min(x.shape[0], _PAIRS_PER_BLOCK // max(1, y.shape[0])))
+        block_rows = default_block_rows(x.shape[0], y.shape[0])
+    block_rows = min(int(block_rows), x.shape[0])  # more rows than points would only pad
     # Inside shard_map the points vary over the mesh axes and a scalar σ does not; the custom VJP's cotangent of σ
     # is computed from the points, so σ is given their type first (a no-op outside shard_map).
     sigma = sigma + jnp.zeros_like(x[0, 0])
-    return _blockwise(x, y, log_weight_x, log_weight_y, sigma, int(block_rows))
+    x, y = _centred(x, y, log_weight_x, log_weight_y)
+    operands = (x, y, log_weight_x, log_weight_y, sigma)
+    if method == "blockwise" or (method == "auto" and x.shape[1] <= _GRAM_MIN_DIM):
+        return _blockwise(*operands, block_rows)
+    if method == "gram":
+        return _gram(*operands, block_rows)
+    return jax.lax.cond(
+        gram_is_exact(x, y, sigma),
+        lambda *ops: _gram(*ops, block_rows),
+        lambda *ops: _blockwise(*ops, block_rows),
+        *operands,
+    )

@@ -227,9 +227,11 @@ def tmee(
         scalar, unchecked when a ``jax.Array``.
       where: (...) bool, samples to keep; default all.
       axis_name: compute the loss of the global batch over this ``pmap``/``shard_map`` axis.
-      method: "dense" (N×N logits, plain autodiff: the reference), "blockwise" (O(N·block) memory, custom VJP)
-        or "auto" (the default: blockwise, in one block while N² ≤ 2²²).
-      block_rows: rows per block for the blockwise form, ≥ 1.
+      method: "dense" (N×N logits, plain autodiff: the reference), "blockwise" (streamed differences, O(N·block)
+        memory, custom VJP), "gram" (streamed Gram form: faster for large D, exact only for errors within a few
+        σ of their mean) or "auto" (the default: blockwise; for D > 16, gram where it is exact; see
+        :mod:`mee_jax._pairwise`).
+      block_rows: rows per block for the streamed forms, ≥ 1 (default: :func:`mee_jax._pairwise.default_block_rows`).
 
     Returns:
       Scalar in :func:`_compute_dtype` of ``errors``; 0 when no sample is kept.
