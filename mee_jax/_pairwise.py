@@ -17,7 +17,7 @@ with x: (N, D), y: (M, D), and log-weights a: (N,), b: (M,) (−inf drops a poin
 * ``gram``: the same streaming and custom VJP, with squared distances from the Gram form
   ‖x_i‖² + ‖y_j‖² − 2 x_iᵀy_j, one matrix product per block (clamped at ≥ 0). As fast as ``blockwise`` at D = 7
   and faster as D grows (the product beats the difference loop), but a logit carries an absolute rounding error
-  of up to a few ε·(‖x_i‖² + ‖y_j‖²)/2σ² (x, y centred, below): about 1.4·ε·K measured at K = max‖x‖²/2σ² ≈ 112,
+  of up to a few ε·(‖x_i‖² + ‖y_j‖²)/2σ² (x, y centred, below): about 1.1·ε·K measured at K = max‖x‖²/2σ² ≈ 112,
   where the difference form is exact to rounding of the distance itself.
 * ``auto`` (the default): ``blockwise`` for D ≤ ``_GRAM_MIN_DIM``; above it ``gram`` where its error is negligible
   and ``blockwise`` elsewhere, decided at run time (``jax.lax.cond``, jit-safe): ``gram`` while
