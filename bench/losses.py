@@ -10,7 +10,7 @@ change to the kernel is timed side by side with its predecessor in one run.
 The peers (the ``bench`` extra): "PyTorch cdist+lse", what a careful PyTorch user writes (squared ``torch.cdist``
 distances and ``logsumexp``, N×N memory), and KeOps (``pykeops``: a ``LazyTensor`` Gaussian log-sum-exp, linear
 memory). A peer that is missing or fails to build or run is reported in its cell, with its error. The floor is
-N² pairs at the device's measured rate of one ``exp`` and three flops per pair (``exp_floor_pairs_per_second``);
+the time of N² pairs of one ``exp`` and three flops each (``exp_floor_run``), timed beside the JAX forms;
 "floor / auto" is the fraction of that rate that ours reaches.
 
     python bench/losses.py --out bench/results/losses.md            # CPU here, GPU on the device machine
@@ -121,18 +121,17 @@ def torch_module():
     return torch
 
 
-def exp_floor_pairs_per_second(repeats: int) -> float:
-    """The device's rate of pairs for one ``exp`` and three flops each, summed without storing the pairs.
+def exp_floor_run(n: int):
+    """A call of the exp-throughput floor at N: ``sum_ij exp(-(x_i - y_j)²)`` over N scalars each.
 
-    ``sum_ij exp(-(x_i - y_j)²)`` for scalars: the least work any exact Gaussian kernel sum does per pair.
-    Ours evaluates one such exponential per pair for the value and its gradient together (the custom VJP reuses
-    the forward's row sums), so N² pairs at this rate is the floor the table compares ``auto`` against."""
-    n = 65536 if jax.devices()[0].platform == "gpu" else 8192
+    One ``exp`` and three flops per pair, reduced without storing the pairs: the least work any exact Gaussian
+    kernel sum over N² pairs does. Ours evaluates one such exponential per pair for the value and its gradient
+    together (the custom VJP reuses the forward pass's row sums), so this is the floor "floor / auto" compares
+    ``auto`` against. It is timed in the same interleaved rounds as the JAX forms of its row."""
     x = jax.random.normal(jax.random.key(0), (n,))
     y = jax.random.normal(jax.random.key(1), (n,))
-    pair_sum = jax.jit(lambda a, b: jnp.sum(jnp.exp(-jnp.square(a[:, None] - b[None, :]))))
-    seconds = median_time(lambda: jax.block_until_ready(pair_sum(x, y)), max(repeats, 5))
-    return n * n / seconds
+    pair_sum = jax.jit(lambda a, b: jnp.sum(jnp.exp(-jnp.square(a[:, None] - b[None, :])))).lower(x, y).compile()
+    return lambda: jax.block_until_ready(pair_sum(x, y))
 
 
 def device_memory_bytes() -> float:
@@ -261,12 +260,11 @@ def main() -> None:
     memory_limit = device_memory_bytes()
     baseline = kernel_module_at(args.baseline) if args.baseline else None
     baseline_columns = f" | ours at {args.baseline} ms | {args.baseline} / auto" if baseline else ""
-    floor_rate = exp_floor_pairs_per_second(args.repeats)
     keops_missing = importlib.util.find_spec("pykeops") is None
     header = (
         f"T-MEE value+gradient, D = {dim}, float32, median of {args.repeats} rounds (the JAX forms of a row "
-        f"interleaved) — {describe_device()}; {torch_description()}. Floor: N² pairs at "
-        f"{floor_rate:.3g} pairs/s, the measured rate of one exp and three flops per pair.\n\n"
+        f"interleaved) — {describe_device()}; {torch_description()}. Floor: N² pairs of one "
+        "exp and three flops each, timed with the JAX forms.\n\n"
         "| N | naive JAX ms | naive JAX MiB | naive PyTorch ms | naive PyTorch MiB | PyTorch cdist+lse ms "
         "| KeOps ms | ours (auto) ms | ours MiB | ours (gram) ms | ours (dense) ms | dense Gram+lse ms "
         f"| dense Gram+lse / auto{baseline_columns} | naive PyTorch / auto | floor ms | floor / auto |\n"
@@ -304,12 +302,14 @@ def main() -> None:
                 seconds[name] = None
             else:
                 runs[name] = run
+        if not skip_ours:
+            runs["floor"] = exp_floor_run(n)
         seconds |= interleaved_medians(runs, args.repeats)
+        floor = seconds.get("floor", "skipped")
         naive_torch = bench_torch(errors, args.repeats, memory_limit)
         cdist_torch = bench_torch(errors, args.repeats, memory_limit, cdist_lse_tmee_torch, 4 * n * n * 4)
         keops = ("not installed", None) if keops_missing else bench_torch(
             errors, args.repeats, memory_limit, keops_tmee_torch, 4 * n * dim * 4)
-        floor = n * n / floor_rate
         row = (
             f"| {n:,} | {fmt_time(seconds['naive JAX'])} | {fmt_bytes(footprints['naive JAX'])} "
             f"| {fmt_time(naive_torch[0])} | {fmt_bytes(naive_torch[1])} | {fmt_time(cdist_torch[0])} "
