@@ -93,6 +93,7 @@ def test_long_tasks_start_with_their_joints_and_park_unused_fixtures(long_env, l
                                atol=1e-6)
 
 
+@pytest.mark.slow  # the initial-state program of the Goal suite
 def test_joint_predicates_and_conjunctions_on_hand_built_states(goal_env, goal_start):
     """Goal task 0 (open the middle drawer), 7 (turn on the stove) and 3 (open the top drawer AND put the bowl in
     it) on a reset state whose joint positions are set by hand (the bowl stays on the table)."""
@@ -113,6 +114,7 @@ def test_joint_predicates_and_conjunctions_on_hand_built_states(goal_env, goal_s
     assert not bool(goal_env.goal_reached(top_open, 3))  # a conjunction: the bowl is not in the drawer
 
 
+@pytest.mark.slow  # the initial-state program of the Goal suite
 def test_a_drawer_slides_only_along_its_joint_in_mujoco_c(goal_env, goal_start):
     """From a reset state, 20 N on the middle drawer: along +x it opens to its limit (damping 20 N·s/m: ~1 m/s);
     along y it stays put (placement damping 1e6 N·s/m: 2e-5 m/s, so under 0.1 mm in 2 s)."""

@@ -18,6 +18,9 @@ from envs import camera, experts, predicates, robot
 from envs.evaluate import evaluate_suite, initial_state_batch
 from envs.rollout import rollout
 
+# Every test here steps or resets a compiled MJX program (tens of seconds to compile on a small CPU).
+pytestmark = pytest.mark.slow
+
 NUM_ENVS = 2
 HORIZON = 40
 IMAGE_SIZE = 16
@@ -96,7 +99,6 @@ def test_initial_states_are_deterministic_and_seeded(spatial, start):
     assert not np.allclose(start.data.qpos[0], start.data.qpos[1])  # the trials differ from each other
 
 
-@pytest.mark.slow
 def test_stepping_is_deterministic(run_actions, start):
     actions = _random_actions(0)
     first, second = run_actions(start, actions)[1][0], run_actions(start, actions)[1][0]
@@ -163,7 +165,6 @@ def _c_data(env, state, index=0):
     return data
 
 
-@pytest.mark.slow
 def test_ray_caster_matches_mujoco_mj_ray(spatial, start):
     single = jax.tree.map(lambda x: x[0], start.data)
     data = _c_data(spatial, start)
@@ -210,7 +211,6 @@ def _assert_expert_success(success, num_tasks):
     assert per_task.mean(axis=1).min() >= 0.5, per_task.mean(axis=1)
 
 
-@pytest.mark.slow
 def test_spatial_expert_succeeds_in_an_evaluation_report(spatial):
     report = evaluate_suite(spatial, experts.expert_policy(spatial), trials=NUM_ENVS)
     json.dumps(report)  # JSON-able as eval.py writes it
@@ -220,7 +220,6 @@ def test_spatial_expert_succeeds_in_an_evaluation_report(spatial):
     assert report["success_rate"] == pytest.approx(np.mean([task["success_rate"] for task in report["tasks"]]))
 
 
-@pytest.mark.slow
 def test_object_expert_succeeds_and_recording_freezes_finished_episodes(object_env):
     steps = 100  # the expert needs about 80; unfinished episodes count as failures
     result = rollout(object_env, experts.expert_policy(object_env), initial_state_batch(object_env, 1),

@@ -336,6 +336,7 @@ def test_run_with_the_recipe_options_logs_its_schedule_and_restores(dataset_dir,
     assert load_run(run_dir).step == 9
 
 
+@pytest.mark.slow  # compiles a pixel policy's train step with the per-group entropies
 def test_train_step_logs_the_coupling_ratio_of_the_minority_to_the_majority_tasks():
     policy = make_policy("bc_transformer", "tiny", image_size=16)
     batch = synthetic_batch(0, batch_size=8, history=policy.history, chunk=policy.chunk, image_size=16)
