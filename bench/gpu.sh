@@ -5,7 +5,7 @@
 #
 #   bash bench/gpu.sh BUDGET_S STAGE...
 #
-# STAGE: losses   bench/losses.py, N = 3,200 to 65,536 (5 rounds), then 10^6 (1 round)
+# STAGE: losses   bench/losses.py, N = 3,200 to 65,536 (5 rounds), then 10^6 (1 round; its rows are in the log)
 #        envs     python -m bench.envs, all four suites, batches 1, 1,024 and 4,096, both 64-px cameras
 #        models   bench/models.py, every policy at the paper and tiny presets
 #        experts  the scripted experts' 2,000 episodes (4 suites × 10 tasks × 50 fixed states), timed
@@ -44,9 +44,11 @@ run_stage() {  # NAME COMMAND...: the command under the time left, its log and w
 for stage in "$@"; do
   case $stage in
     losses)
-      run_stage losses_a python3 bench/losses.py --sizes 3200,12800,65536 --repeats 5 --out "$out/losses_gpu.md"
+      # Blocks of 2^24 to 2^28 pairs beside the default 2^22: a GPU may want larger ones than the CPU's 2^18.
+      run_stage losses_a python3 bench/losses.py --sizes 3200,12800,65536 --repeats 5 --out "$out/losses_gpu.md" \
+        --block-pairs 16777216,67108864,268435456
       run_stage losses_b python3 bench/losses.py --sizes 1000000 --repeats 1 --max-dense 65536 \
-        --out "$out/losses_gpu.md";;
+        --block-pairs 67108864,268435456 --out "$out/losses_gpu.md";;
     envs)
       run_stage envs python3 -m bench.envs --suites spatial,object,goal,long --batches 1,1024,4096 --steps 20 \
         --repeats 2 --out "$out/envs_gpu.md";;

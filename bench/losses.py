@@ -25,6 +25,7 @@ A form whose predicted footprint exceeds the device's memory is reported as "OOM
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import math
 import os
@@ -253,6 +254,8 @@ def main() -> None:
     parser.add_argument("--max-dense", type=int, default=None, help="skip ours (dense) above this N")
     parser.add_argument("--baseline", default=None, metavar="REV",
                         help="also time tmee with the kernel module of this git revision")
+    parser.add_argument("--block-pairs", default="", metavar="P,...",
+                        help="also time ours (auto) with blocks of about P pairs each (rows = P // N), e.g. 67108864")
     parser.add_argument("--out", default=None, help="write the markdown table to this file")
     args = parser.parse_args()
 
@@ -260,6 +263,8 @@ def main() -> None:
     memory_limit = device_memory_bytes()
     baseline = kernel_module_at(args.baseline) if args.baseline else None
     baseline_columns = f" | ours at {args.baseline} ms | {args.baseline} / auto" if baseline else ""
+    block_pairs = [int(p) for p in args.block_pairs.split(",") if p]
+    baseline_columns += "".join(f" | ours, 2^{p.bit_length() - 1}-pair blocks ms" for p in block_pairs)
     keops_missing = importlib.util.find_spec("pykeops") is None
     header = (
         f"T-MEE value+gradient, D = {dim}, float32, median of {args.repeats} rounds (the JAX forms of a row "
@@ -269,7 +274,7 @@ def main() -> None:
         "| KeOps ms | ours (auto) ms | ours MiB | ours (gram) ms | ours (dense) ms | dense Gram+lse ms "
         f"| dense Gram+lse / auto{baseline_columns} | naive PyTorch / auto | floor ms | floor / auto |\n"
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
-        + ("---:|---:|" if baseline else "") + "---:|---:|---:|"
+        + ("---:|---:|" if baseline else "") + "---:|" * len(block_pairs) + "---:|---:|---:|"
     )
     rows = [header]
     print(header, flush=True)
@@ -292,6 +297,10 @@ def main() -> None:
         }
         if baseline:
             forms["baseline"] = (tmee_with_kernel(baseline), 0, skip_ours)
+        for pairs in block_pairs:
+            rows_per_block = max(1, min(n, pairs // n))
+            forms[f"blocks {pairs}"] = (
+                functools.partial(lambda e, r: tmee(e, sigma=SIGMA, block_rows=r), r=rows_per_block), 0, skip_ours)
         runs, footprints, seconds = {}, {}, {}
         for name, (loss, predicted, skip) in forms.items():
             if skip:
@@ -319,6 +328,7 @@ def main() -> None:
         )
         if baseline:
             row += f"| {fmt_time(seconds['baseline'])} | {ratio(seconds['baseline'], seconds['auto'])} "
+        row += "".join(f"| {fmt_time(seconds[f'blocks {pairs}'])} " for pairs in block_pairs)
         row += f"| {ratio(naive_torch[0], seconds['auto'])} | {fmt_time(floor)} | {ratio(floor, seconds['auto'])} |"
         rows.append(row)
         print(row, flush=True)
