@@ -4,6 +4,10 @@ The loop is resumable to the bit: the batch stream is a pure function of the ste
 the step key is ``fold_in(seed key, step)``, and the checkpoint holds the whole train state. A run killed at any
 point (SIGKILL included) and restarted with ``--resume`` continues from its last checkpoint and reproduces the
 losses an uninterrupted run logs from there on. SIGINT/SIGTERM save a checkpoint before exiting.
+
+The step is one ``jax.jit`` program over a mesh of this process's devices (:mod:`mee_jax.training.sharding`):
+the state replicated, each batch split along its windows, the metrics replicated scalars. The held-out
+validation runs jitted on the same mesh.
 """
 
 from __future__ import annotations
@@ -18,17 +22,16 @@ import time
 import jax
 import numpy as np
 import tqdm
-from flax import jax_utils
 
 from mee_jax.data import cache
 from mee_jax.data.checks import check_dataset_matches, describe_dataset
-from mee_jax.data.loader import load_training_data, split_for_devices, validation_batches
+from mee_jax.data.loader import load_training_data, validation_batches
 from mee_jax.models import make_policy
-from mee_jax.training import checkpoint
+from mee_jax.training import checkpoint, sharding
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.metrics import MetricsWriter, plot_curves
 from mee_jax.training.run import policy_for
-from mee_jax.training.step import init_state, make_train_step, optimizer_and_schedule
+from mee_jax.training.step import init_state, make_sharded_train_step, optimizer_and_schedule
 from mee_jax.training.validation import Validator
 
 CONFIG_FILE = "config.json"
@@ -74,9 +77,9 @@ def _stop_if_not_finite(step: int, metrics: dict, checkpoints) -> None:
 
     The train step leaves the state unchanged at such a step, and no checkpoint is written after it, so the
     run's last checkpoint is the last good state."""
-    if bool(metrics["finite"][0]):
+    if bool(metrics["finite"]):
         return
-    terms = {key: float(metrics[key][0]) for key in ("loss", "mse", "mee", "grad_norm") if key in metrics}
+    terms = {key: float(metrics[key]) for key in ("loss", "mse", "mee", "grad_norm") if key in metrics}
     bad = ", ".join(f"{key}={value}" for key, value in terms.items() if not math.isfinite(value))
     latest = checkpoints.latest_step()
     kept = f"the last good checkpoint is step {latest}" if latest is not None else "no checkpoint was written"
@@ -106,11 +109,6 @@ def _make_run_dir(run_dir: pathlib.Path) -> bool:
     return created
 
 
-def _first_replica(tree):
-    """Device 0's copy of a pmapped (replicated) pytree."""
-    return jax.tree.map(lambda x: x[0], tree)
-
-
 class _StopRequested(Exception):
     pass
 
@@ -121,7 +119,7 @@ def _raise_stop(signum, frame):
 
 def _prepare(config: TrainConfig):
     """Everything a run reads before it writes: its dataset (built on first use), the batches, the policy, the
-    held-out validator, the number of steps and the devices."""
+    held-out validator, the number of steps and the device mesh."""
     dataset_dir = dataset_dir_for(config)
     check_dataset_matches(dataset_dir, suite=config.suite, image_size=config.image_size,
                           needs_cameras="rgb" in config.observation)
@@ -136,15 +134,16 @@ def _prepare(config: TrainConfig):
         regime=config.regime(),
     )
     policy = policy_for(config, data.tokenizer, data.stats)
+    mesh = sharding.data_mesh()
+    if config.batch_size % mesh.size:
+        raise ValueError(f"batch_size {config.batch_size} does not split over {mesh.size} devices")
     validator = None
     if data.validation is not None and config.validate_every > 0:
         validator = Validator(policy, validation_batches(data.validation, policy.history, policy.chunk,
-                                                         min(config.batch_size, 256), config.validation_windows))
+                                                         min(config.batch_size, 256), config.validation_windows),
+                              mesh=mesh)
     total_steps = config.steps or config.epochs * data.loader.batches_per_epoch
-    devices = jax.local_devices()
-    if config.batch_size % len(devices):
-        raise ValueError(f"batch_size {config.batch_size} does not split over {len(devices)} devices")
-    return dataset_dir, data, policy, validator, total_steps, devices
+    return dataset_dir, data, policy, validator, total_steps, mesh
 
 
 def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
@@ -166,7 +165,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         raise FileExistsError(f"{run_dir} already holds a run: pass --resume, or choose another --workdir")
     created = _make_run_dir(run_dir)  # before any work, so that a path that cannot be written fails at once
     try:
-        dataset_dir, data, policy, validator, total_steps, devices = _prepare(config)
+        dataset_dir, data, policy, validator, total_steps, mesh = _prepare(config)
     except BaseException:
         if created and not any(run_dir.iterdir()):  # nothing written: leave no directory behind
             run_dir.rmdir()
@@ -197,7 +196,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             return run_dir
         print(f"resuming {run_dir} at step {start_step}")
 
-    train_step = make_train_step(
+    train_step = make_sharded_train_step(
         policy,
         optimizer,
         config.objective(),
@@ -207,9 +206,9 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         augment_shift=config.augment_shift,
         color_jitter=config.color_jitter,
         coupling_tasks=tuple(data.regime_record.get("majority_tasks", ())),
-        devices=devices,
+        mesh=mesh,
     )
-    replicated = jax_utils.replicate(state, devices)
+    state = sharding.replicate(state, mesh)  # on the mesh before the first step, which donates it
     writer = MetricsWriter(run_dir, resume_step=start_step)
     stream = data.loader.from_batch(start_step)
     previous_handlers = {sig: signal.signal(sig, _raise_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -219,9 +218,9 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     unchecked = None  # (step, metrics) of the last step, checked for non-finite numbers one step late
     try:
         while step < total_steps:
-            batch = split_for_devices(next(stream), len(devices))
-            step_key = jax_utils.replicate(jax.random.fold_in(base_key, step), devices)
-            replicated, metrics = train_step(replicated, batch, step_key)
+            batch = sharding.shard_batch(next(stream), mesh)
+            step_key = sharding.replicate(jax.random.fold_in(base_key, step), mesh)
+            state, metrics = train_step(state, batch, step_key)
             if unchecked is not None:  # the previous step has finished computing by now, or soon will
                 _stop_if_not_finite(*unchecked, checkpoints)
             unchecked = (step, metrics)
@@ -231,13 +230,13 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             held_out = {}
             if validator is not None and (step % config.validate_every == 0 or step == total_steps):
                 vectors = [] if step == total_steps else None
-                held_out = validator(_first_replica(replicated).params, vectors)
+                held_out = validator(state.params, vectors)
                 held_out_shown = f"{held_out['val_mse']:.4f}"
                 if vectors:  # the final policy's held-out errors, for the study's error-distribution figure
                     np.save(run_dir / HELD_OUT_ERRORS_FILE, vectors[0].astype(np.float32))
             if step % config.log_every == 0 or step == total_steps:
                 _stop_if_not_finite(*unchecked, checkpoints)
-                logged = {key: float(value[0]) for key, value in jax.device_get(metrics).items() if key != "finite"}
+                logged = {key: float(value) for key, value in jax.device_get(metrics).items() if key != "finite"}
                 elapsed = time.perf_counter() - window_start
                 logged["examples_per_s"] = window_steps * config.batch_size / elapsed
                 logged |= held_out
@@ -250,10 +249,10 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
                 logged |= held_out
             if step % config.checkpoint_every == 0 or step == total_steps:
                 _stop_if_not_finite(*unchecked, checkpoints)
-                checkpoint.save(checkpoints, step, _first_replica(replicated), meta)
+                checkpoint.save(checkpoints, step, state, meta)
     except _StopRequested as stop:
         progress.write(f"{stop}: saving a checkpoint at step {step} before exiting")
-        checkpoint.save(checkpoints, step, _first_replica(replicated), meta)
+        checkpoint.save(checkpoints, step, state, meta)
         raise SystemExit(130) from None
     finally:
         progress.close()

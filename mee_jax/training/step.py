@@ -1,4 +1,8 @@
-"""The data-parallel train step: (train state, batch, rng) → (train state, metrics), pmapped over devices.
+"""The data-parallel train step: (train state, batch, rng) → (train state, metrics), per device.
+
+:func:`train_step_fn` is the step of one device, with collectives over an axis name, so that it runs under
+``jax.pmap`` (:func:`make_train_step`) and under ``jax.shard_map`` over a mesh (:func:`make_sharded_train_step`,
+what the training loop runs) alike.
 
 Each device holds a replica of the state and a 1/n slice of the global batch. Every loss term is a statistic of
 the *global* batch (MSE through ``psum``, MEE through an all-gather of the errors: :mod:`mee_jax.losses` with
@@ -20,8 +24,8 @@ from mee_jax import diagnostics
 from mee_jax.losses import Objective, error_samples
 from mee_jax.models import Policy
 from mee_jax.training.augment import augment_observation
+from mee_jax.training.sharding import AXIS, shard_step
 
-AXIS = "batch"
 # Folded into a device's key for the augmentation draws, apart from the policy's own noise draws.
 AUGMENT_STREAM = 0x617567
 
@@ -31,7 +35,8 @@ Metrics = dict[str, jax.Array]
 
 @flax.struct.dataclass
 class TrainState:
-    """Step counter, parameters and optimizer state (a pytree; replicated over devices under pmap)."""
+    """Step counter, parameters and optimizer state (a pytree; replicated over devices under pmap and
+    shard_map)."""
 
     step: jax.Array
     params: flax.core.FrozenDict | dict
@@ -105,7 +110,8 @@ def train_step_fn(
     color_jitter: float = 0.0,
     coupling_tasks: tuple[int, ...] = (),
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
-    """The per-device step (to be ``pmap``ped with ``axis_name``; see :func:`make_train_step`).
+    """The per-device step (to be ``pmap``ped or ``shard_map``ped with ``axis_name``; see
+    :func:`make_train_step` and :func:`make_sharded_train_step`).
 
     ``learning_rate`` is the schedule ``optimizer`` applies (:func:`optimizer_and_schedule` returns the two),
     logged as the ``learning_rate`` metric.
@@ -215,3 +221,30 @@ def make_train_step(
     step = train_step_fn(policy, optimizer, objective, total_steps, learning_rate, entropy_every, axis_name,
                          augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks)
     return jax.pmap(step, axis_name=axis_name, devices=devices, donate_argnums=(0,))
+
+
+def make_sharded_train_step(
+    policy: Policy,
+    optimizer: optax.GradientTransformation,
+    objective: Objective,
+    total_steps: int,
+    learning_rate: optax.Schedule,
+    entropy_every: int,
+    *,
+    augment_shift: int = 0,
+    color_jitter: float = 0.0,
+    coupling_tasks: tuple[int, ...] = (),
+    mesh: jax.sharding.Mesh,
+) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
+    """The step of :func:`train_step_fn` (same arguments; the axis is the mesh's) as one ``jax.jit`` program
+    over ``mesh`` with ``jax.shard_map`` (:func:`mee_jax.training.sharding.shard_step`), the state donated.
+
+    Inputs and outputs keep their global shapes: the state and the step key replicated
+    (:func:`mee_jax.training.sharding.replicate`), the batch of B windows split along B over the mesh (host
+    arrays are split by the program itself), the metrics scalars. Same step as :func:`make_train_step` on the
+    same devices, and as one device up to float reassociation.
+    """
+    (axis_name,) = mesh.axis_names
+    step = train_step_fn(policy, optimizer, objective, total_steps, learning_rate, entropy_every, axis_name,
+                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks)
+    return shard_step(step, mesh)

@@ -8,6 +8,10 @@ the entropy curves of runs with different objectives and bandwidths can be overl
 This is the open-loop check of behaviour cloning: a training loss that falls while the held-out error does not is
 memorisation; a held-out error that falls while success does not points at closed-loop effects (compounding
 errors, chunk execution) instead of the fit.
+
+During training the errors are computed on the loop's device mesh: one jitted program takes the replicated
+parameters and each batch split over the devices (:func:`mee_jax.training.sharding.place_for_evaluation`);
+JAX partitions it, and its random draws do not depend on the split.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 
 from mee_jax import diagnostics
 from mee_jax.models import Policy
+from mee_jax.training import sharding
 
 ACTION_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 VALIDATION_SEED = 0x76616C
@@ -49,15 +54,18 @@ def _squared_errors(policy: Policy):
 
 
 def held_out_errors(policy: Policy, params, batches: Sequence[dict], sums=None,
-                    vectors_out: list | None = None) -> dict[str, float]:
+                    vectors_out: list | None = None, mesh: jax.sharding.Mesh | None = None) -> dict[str, float]:
     """{"val_mse": mean over kept chunk steps and dimensions, "val_mse_<dim>": per dimension, "val_mse_free",
     "val_mse_holding", "val_entropy"} on ``batches`` (from ``mee_jax.data.loader.validation_batches``).
     ``sums``: a cached ``_squared_errors(policy)``. ``vectors_out``: a list that receives the kept error vectors,
-    an (N, D) array (prediction − expert, normalised units)."""
+    an (N, D) array (prediction − expert, normalised units). ``mesh``: the devices to compute on (``params``
+    replicated on them, as the training loop holds them); default: where ``params`` are."""
     sums = sums or _squared_errors(policy)
     total, count, phase_total, phase_count = 0.0, 0, 0.0, 0
     errors, kept_steps = [], []
     for index, batch in enumerate(batches):
+        if mesh is not None:
+            batch = sharding.place_for_evaluation(batch, mesh)
         squared, kept, per_phase, counts, batch_errors, mask = sums(
             params, batch, jax.random.fold_in(jax.random.key(VALIDATION_SEED), index))
         total, count = total + np.asarray(squared, np.float64), count + int(kept)
@@ -77,11 +85,12 @@ def held_out_errors(policy: Policy, params, batches: Sequence[dict], sums=None,
 
 
 class Validator:
-    """Held-out errors of one policy on one fixed set of batches, compiled once."""
+    """Held-out errors of one policy on one fixed set of host batches, compiled once, computed on ``mesh``
+    (see :func:`held_out_errors`)."""
 
-    def __init__(self, policy: Policy, batches: Sequence[dict]):
-        self.policy, self.batches = policy, list(batches)
+    def __init__(self, policy: Policy, batches: Sequence[dict], mesh: jax.sharding.Mesh | None = None):
+        self.policy, self.batches, self.mesh = policy, list(batches), mesh
         self._sums = _squared_errors(policy)
 
     def __call__(self, params, vectors_out: list | None = None) -> dict[str, float]:
-        return held_out_errors(self.policy, params, self.batches, self._sums, vectors_out)
+        return held_out_errors(self.policy, params, self.batches, self._sums, vectors_out, self.mesh)
