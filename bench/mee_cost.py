@@ -57,7 +57,7 @@ def bench(name: str, preset: str, batch_size: int, blocks: int, steps_per_block:
     runs = {}
     for loss in ("mse", "tmee"):
         config = dataclasses.replace(base, loss=loss)
-        step = make_train_step(policy, optimizer, config.objective(), NEVER, learning_rate,
+        step = make_train_step(policy, optimizer, config.objective, NEVER, learning_rate,
                                entropy_every=NEVER, devices=jax.local_devices()[:1])
         state = init_state(policy, optimizer, jax.random.key(0), {k: v[0, :1] for k, v in batch.items()})
         state = jax_utils.replicate(state, jax.local_devices()[:1])

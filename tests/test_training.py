@@ -120,9 +120,9 @@ def test_protocol_options_flags_and_old_configs():
         "--imbalance-minority-demos", "10", "--imbalance-tasks", "authors",
         "--action-noise", "impulse_element",
     ])
-    assert config.objective() == Objective(loss="cw_tmee", alpha=config.alpha, granularity="window",
-                                           adaptive_sigma_w=True)
-    regime = config.regime()
+    assert config.objective == Objective(loss="cw_tmee", alpha=config.alpha, granularity="window",
+                                         adaptive_sigma_w=True)
+    regime = config.data
     assert regime.imbalance_tasks == "authors" and regime.action_noise == "impulse_element"
     refused = (["--granularity", "episode"], ["--imbalance-tasks", "first"], ["--action-noise", "impulses"],
                ["--loss", "tmee", "--adaptive-sigma-w", "true"], ["--imbalance-tasks", "authors"])
@@ -130,9 +130,10 @@ def test_protocol_options_flags_and_old_configs():
         with pytest.raises(SystemExit) as exit_info:
             parse_args(flags)
         assert exit_info.value.code == 2, flags
-    # A config.json written before these fields existed loads to today's behaviour, equal to the defaults.
+    # A config.json written before these fields existed (flat, as before the nesting) loads to today's
+    # behaviour, equal to the defaults.
     for preset in PRESETS.values():
-        old = {k: v for k, v in preset.to_dict().items() if k not in ("imbalance_tasks", "adaptive_sigma_w")}
+        old = {k: v for k, v in preset.flags().items() if k not in ("imbalance_tasks", "adaptive_sigma_w")}
         assert TrainConfig.from_dict(json.loads(json.dumps(old))) == preset
 
 

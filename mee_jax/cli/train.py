@@ -37,7 +37,7 @@ def main() -> None:
         from mee_jax.evaluation.tensorboard import log_evaluation
 
         results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)
-        print(format_table({f"{config.policy} + {config.loss}": results}))
+        print(format_table({f"{config.policy} + {config.objective.loss}": results}))
         log_evaluation(run_dir, results)
 
 

@@ -167,13 +167,13 @@ def _markdown(study: dict, spec: StudySpec, trials: int, eval_seed: int | None, 
         + (f"dataset `{'/'.join(pathlib.Path(base.dataset_dir).parts[-2:])}`, " if base.dataset_dir else
            f"{base.demos_per_task} demos per task, ")
         + f"{base.steps or f'{base.epochs} epochs'} steps, batch {base.batch_size}, lr {base.learning_rate:g}, "
-        f"α {base.alpha:g} and σ {base.sigma:g} unless the objective sets them, warm-up fraction "
-        f"{base.warmup_fraction:.3g}.",
+        f"α {base.objective.alpha:g} and σ {base.objective.sigma:g} unless the objective sets them, warm-up "
+        f"fraction {base.objective.warmup_fraction:.3g}.",
         (f"Evaluation: {trials} initial states per task "
          f"({'the fixed evaluation set' if eval_seed is None else f'seed {eval_seed}'}), the same for every run."),
         "A seed sets the policy's initialisation and the batch order; the dataset and the regime's draws "
         + ("follow the seed (`--vary-data-seed`)." if spec.vary_data_seed else
-           f"are the same for every seed (data seed {base.data_seed})."),
+           f"are the same for every seed (data seed {base.data.seed})."),
         ("Rates are in %. *Over seeds*: mean and Student-t 95% interval of the per-seed rates. *Pooled*: all "
          "episodes of all seeds, Wilson 95% (evaluation noise only). *Δ vs MSE*: the per-seed difference to the "
          "MSE arm, its mean and t 95% interval; *inside the noise* when that interval contains 0."),
@@ -292,7 +292,8 @@ def _sensitivity_figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) ->
     for regime, arms in study["regimes"].items():
         for loss in sorted({arm.loss for arm in spec.arms if not arm.is_baseline}):
             grid_arms = [arm for arm in spec.arms if arm.loss == loss and arm.name in arms]
-            points = {(dict(a.settings).get("sigma", spec.base.sigma), dict(a.settings).get("alpha", spec.base.alpha)): a
+            default = spec.base.objective
+            points = {(dict(a.settings).get("sigma", default.sigma), dict(a.settings).get("alpha", default.alpha)): a
                       for a in grid_arms}
             if len({s for s, _ in points}) < 2 and len({a for _, a in points}) < 2:
                 continue

@@ -46,8 +46,7 @@ def check_cell_config(cell: RunSpec, run_dir: pathlib.Path) -> None:
     if path.exists():
         saved = TrainConfig.load(path)
         if saved != cell.config:
-            changed = {k: (v, getattr(cell.config, k)) for k, v in saved.to_dict().items()
-                       if getattr(cell.config, k) != v}
+            changed = saved.differences(cell.config)
             raise StudySpecError(f"{run_dir} was trained with another config than this study's "
                                  f"(field: (saved, now)): {changed}; use another --out or the original flags")
 

@@ -23,30 +23,21 @@ import dataclasses
 import itertools
 import re
 
-from mee_jax.data.noise import ACTION_NOISE_DRAWS, ACTION_NOISES, IMAGE_NOISES
-from mee_jax.data.regimes import IMBALANCE_TASKS
 from mee_jax.losses import MEE_LOSSES
-from mee_jax.training.config import PRESETS, TrainConfig
+from mee_jax.training.config import NESTED_FLAGS, PRESETS, TrainConfig, parse_flag
 
 LOSSES = ("mse", *MEE_LOSSES)
-def _boolean(text: str) -> bool:
-    if text.lower() not in ("true", "false", "1", "0"):
-        raise ValueError(text)
-    return text.lower() in ("true", "1")
-
-
-_boolean.__name__ = "boolean (true/false)"
-# Objective fields an arm may set, with their parsers.
-_OBJECTIVE_FIELDS = {"alpha": float, "sigma": float, "sigma_w": float, "warmup_fraction": float, "granularity": str,
-                     "adaptive_sigma_w": _boolean}
-# Regime part name -> (TrainConfig field, parser, allowed values or None).
+# Objective fields an arm may set: every field of mee_jax.Objective but the loss (the token's head). Their values
+# are parsed as train.py parses the flags of the same names (mee_jax.training.config.parse_flag).
+_OBJECTIVE_FIELDS = tuple(name for name, (group, _) in NESTED_FLAGS.items() if group == "objective" and name != "loss")
+# Regime part name -> the TrainConfig flag (a field of its DataRegime) it sets.
 _REGIME_PARTS = {
-    "few_shot": ("few_shot_fraction", float, None),
-    "imbalance": ("imbalance_minority_demos", int, None),
-    "action_noise": ("action_noise", str, ACTION_NOISES),
-    "action_noise_draw": ("action_noise_draw", str, ACTION_NOISE_DRAWS),
-    "image_noise": ("image_noise", str, IMAGE_NOISES),
-    "imbalance_tasks": ("imbalance_tasks", str, IMBALANCE_TASKS),
+    "few_shot": "few_shot_fraction",
+    "imbalance": "imbalance_minority_demos",
+    "action_noise": "action_noise",
+    "action_noise_draw": "action_noise_draw",
+    "image_noise": "image_noise",
+    "imbalance_tasks": "imbalance_tasks",
 }
 
 
@@ -162,11 +153,12 @@ def _format(value: object) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
-def _parse_value(token: str, key: str, text: str, parser: type) -> object:
+def _parse_value(token: str, flag: str, text: str) -> object:
+    """``text`` as train.py's ``--flag`` would parse it; a StudySpecError naming the token otherwise."""
     try:
-        return parser(text)
-    except ValueError:
-        raise StudySpecError(f"{token!r}: {key} must be a {parser.__name__}, got {text!r}") from None
+        return parse_flag(flag, text)
+    except ValueError as error:
+        raise StudySpecError(f"{token!r}: {error}") from None
 
 
 def parse_objectives(tokens: list[str]) -> tuple[Arm, ...]:
@@ -182,7 +174,7 @@ def parse_objectives(tokens: list[str]) -> tuple[Arm, ...]:
             if key not in _OBJECTIVE_FIELDS or not text:
                 raise StudySpecError(f"{token!r}: expected field=value with a field among "
                                      f"{', '.join(_OBJECTIVE_FIELDS)}, got {assignment!r}")
-            choices.append([(key, _parse_value(token, key, value, _OBJECTIVE_FIELDS[key])) for value in text.split("|")])
+            choices.append([(key, _parse_value(token, key, value)) for value in text.split("|")])
         arms += [Arm(loss, tuple(combination)) for combination in itertools.product(*choices)]
     return tuple(arms)
 
@@ -200,11 +192,8 @@ def parse_regimes(tokens: list[str]) -> tuple[Regime, ...]:
             if key not in _REGIME_PARTS or not text:
                 raise StudySpecError(f"unknown regime {part!r} in {token!r}; expected standard or "
                                      f"{', '.join(f'{k}=...' for k in _REGIME_PARTS)}")
-            field, parser, allowed = _REGIME_PARTS[key]
-            value = _parse_value(token, key, text, parser)
-            if allowed is not None and value not in allowed:
-                raise StudySpecError(f"unknown {key} {value!r} in {token!r}; choose from {', '.join(allowed)}")
-            fields.append((field, value))
+            field = _REGIME_PARTS[key]
+            fields.append((field, _parse_value(token, field, text)))
         regimes.append(Regime(re.sub(r"[^A-Za-z0-9_.=+-]", "_", token), tuple(fields)))
     return tuple(regimes)
 

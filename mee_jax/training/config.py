@@ -1,14 +1,23 @@
 """The one typed config of a training run, its presets, and the command line built from it.
 
 Every field of :class:`TrainConfig` is a flag of ``train.py`` (``--field-name value``); ``--preset`` picks the
-defaults the flags override. The resolved config is written as ``config.json`` next to the run's checkpoints,
-and :meth:`TrainConfig.from_dict` reads it back (eval.py does).
+defaults the flags override. Two fields are configs of their own, declared once where they are used: ``data``
+(:class:`~mee_jax.data.regimes.DataRegime`, the regime of the training split) and ``objective``
+(:class:`~mee_jax.losses.Objective`). Their fields keep flat names, :data:`NESTED_FLAGS` (``--sigma``,
+``--few-shot-fraction``, ``--data-seed`` for ``DataRegime.seed``): the flags, the study's ``--set`` keys, keyword
+arguments of ``TrainConfig(...)`` and ``dataclasses.replace`` (``replace(config, sigma=0.25)`` replaces
+``config.objective.sigma``) and attributes (``config.sigma``) all use them.
+
+The resolved config is written as ``config.json`` next to the run's checkpoints (nested like the dataclasses),
+and :meth:`TrainConfig.from_dict` reads it back (eval.py does), as well as the flat layout of runs written
+before the nesting.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import pathlib
@@ -24,15 +33,53 @@ from mee_jax.models import GENERATIVE_POLICIES, POLICY_NAMES, PRESET_NAMES, REGR
 
 LR_SCHEDULES = ("constant", "cosine")
 
+# The nested configs of a TrainConfig: field name -> type.
+NESTED_CONFIGS: dict[str, type] = {"data": DataRegime, "objective": Objective}
+# The flat name of a nested field where its own would be ambiguous at the top level.
+_RENAMED = {("data", "seed"): "data_seed"}
+# Flat name -> (nested config, its field), in declaration order: DataRegime's fields, then Objective's.
+NESTED_FLAGS: dict[str, tuple[str, str]] = {
+    _RENAMED.get((group, field.name), field.name): (group, field.name)
+    for group, kind in NESTED_CONFIGS.items()
+    for field in dataclasses.fields(kind)
+}
 
+
+def _nest(values: dict[str, Any]) -> dict[str, Any]:
+    """``TrainConfig`` keyword arguments with flat names (``sigma=...``) folded into its nested configs: each
+    replaces that field of the given nested config (``objective=...``), or of the default one."""
+    values = dict(values)
+    changes: dict[str, dict[str, Any]] = {}
+    for name, (group, field) in NESTED_FLAGS.items():
+        if name in values:
+            changes.setdefault(group, {})[field] = values.pop(name)
+    for group, fields in changes.items():
+        values[group] = dataclasses.replace(values.get(group, NESTED_CONFIGS[group]()), **fields)
+    return values
+
+
+def _accepts_flat_names(cls: type) -> type:
+    """Lets the dataclass's ``__init__`` (and so ``dataclasses.replace``) take :data:`NESTED_FLAGS` keywords."""
+    generated = cls.__init__
+
+    @functools.wraps(generated)
+    def __init__(self, **values):
+        generated(self, **_nest(values))
+
+    cls.__init__ = __init__
+    return cls
+
+
+@_accepts_flat_names
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """What to train, on what data, with which objective, for how long.
 
     Data: the dataset of ``suite`` with ``demos_per_task`` expert demonstrations per task at ``image_size``
     pixels, built under the cache directory on first use (or read from ``dataset_dir``), shaped by the regime
-    fields (``few_shot_fraction``, ``imbalance_minority_demos`` with ``imbalance_tasks``, ``image_noise``,
-    ``action_noise`` with ``action_noise_draw``) on its training split. ``observation`` (``rgb``, ``low_dim``, ``rgb_low_dim``; see
+    ``data`` (:class:`~mee_jax.data.regimes.DataRegime`: ``few_shot_fraction``, ``imbalance_minority_demos``
+    with ``imbalance_tasks``, ``image_noise``, ``action_noise`` with ``action_noise_draw``, its draws seeded by
+    ``data_seed``) on its training split. ``observation`` (``rgb``, ``low_dim``, ``rgb_low_dim``; see
     ``mee_jax.batch``) is what the policy sees besides proprioception and the instruction; a ``low_dim`` run
     trains on the suite's camera-less dataset and evaluates without rendering. The last
     ``validation_fraction`` of each task's demos are held out when the dataset is built; every
@@ -44,9 +91,9 @@ class TrainConfig:
     ``denoiser_depth`` the number of DiT blocks of a generative head (12: the paper's BC-DP; the ``paper`` preset
     has 8).
 
-    Objective: ``loss`` ∈ {mse, tmee, cw_tmee, ew_tmee}, MSE + ``alpha``·MEE after ``warmup_fraction`` of the
-    steps, with bandwidths ``sigma``/``sigma_w`` (``adaptive_sigma_w``: Cw-TMEE's σ_w = √(N/1000)) and error
-    ``granularity`` (see :class:`mee_jax.Objective`).
+    Objective: ``objective`` (:class:`mee_jax.Objective`): ``loss`` ∈ {mse, tmee, cw_tmee, ew_tmee}, MSE +
+    ``alpha``·MEE after ``warmup_fraction`` of the steps, with bandwidths ``sigma``/``sigma_w``
+    (``adaptive_sigma_w``: Cw-TMEE's σ_w = √(N/1000)) and error ``granularity``.
 
     The defaults follow the paper; where the authors' code differs, a field picks the authors' variant
     (``granularity`` chunk/window, ``adaptive_sigma_w``, ``imbalance_tasks`` authors, ``action_noise``
@@ -76,13 +123,7 @@ class TrainConfig:
     demos_per_task: int = 50
     image_size: int = 128
     dataset_dir: str | None = None
-    few_shot_fraction: float | None = None
-    imbalance_minority_demos: int | None = None
-    imbalance_tasks: str = "random"
-    image_noise: str | None = None
-    action_noise: str | None = None
-    action_noise_draw: str = "once"
-    data_seed: int = 0
+    data: DataRegime = dataclasses.field(default_factory=DataRegime)
     validation_fraction: float = 0.1
     # policy
     policy: str = "bc_transformer"
@@ -91,13 +132,7 @@ class TrainConfig:
     action_chunk: int | None = None
     denoiser_depth: int | None = None
     # objective
-    loss: str = "tmee"
-    alpha: float = 0.1
-    sigma: float = 0.5
-    sigma_w: float = 0.5
-    warmup_fraction: float = 1.0 / 3.0
-    granularity: str = "step"
-    adaptive_sigma_w: bool = False
+    objective: Objective = dataclasses.field(default_factory=Objective)
     # optimisation
     batch_size: int = 128
     epochs: int = 50
@@ -125,33 +160,21 @@ class TrainConfig:
     # evaluation after training (0 trials: none)
     eval_trials: int = 50
 
-    def objective(self) -> Objective:
-        return Objective(
-            loss=self.loss,
-            alpha=self.alpha,
-            sigma=self.sigma,
-            sigma_w=self.sigma_w,
-            warmup_fraction=self.warmup_fraction,
-            granularity=self.granularity,
-            adaptive_sigma_w=self.adaptive_sigma_w,
-        )
-
-    def regime(self) -> DataRegime:
-        return DataRegime(
-            few_shot_fraction=self.few_shot_fraction,
-            imbalance_minority_demos=self.imbalance_minority_demos,
-            imbalance_tasks=self.imbalance_tasks,
-            image_noise=self.image_noise,
-            action_noise=self.action_noise,
-            action_noise_draw=self.action_noise_draw,
-            seed=self.data_seed,
-        )
+    def __getattr__(self, name: str) -> Any:
+        """A nested field by its flat name (:data:`NESTED_FLAGS`): ``config.sigma`` is ``config.objective.sigma``,
+        ``config.data_seed`` is ``config.data.seed``. Only called for names that are not attributes."""
+        if name not in NESTED_FLAGS:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        group, field = NESTED_FLAGS[name]
+        return getattr(object.__getattribute__(self, group), field)
 
     def __post_init__(self):
         """Refuses any field out of its range, before anything is built or written (every message names the
-        field and the value): a NaN learning rate or bandwidth would otherwise train to NaN parameters."""
-        self.objective()  # validates the objective fields
-        self.regime()  # validates the regime fields
+        field and the value): a NaN learning rate or bandwidth would otherwise train to NaN parameters. The
+        nested configs have checked their own fields when they were made."""
+        for group, kind in NESTED_CONFIGS.items():
+            if not isinstance(getattr(self, group), kind):
+                raise TypeError(f"{group} must be a {kind.__name__}, got {getattr(self, group)!r}")
         _check_choice("suite", self.suite, SUITES)
         _check_choice("policy", self.policy, POLICY_NAMES)
         _check_choice("model_preset", self.model_preset, PRESET_NAMES)
@@ -201,14 +224,36 @@ class TrainConfig:
                                  f"policy {self.policy!r} has no denoiser")
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as JSON values, the nested configs as dicts of theirs (``config.json``'s layout)."""
         return dataclasses.asdict(self)
+
+    def flags(self) -> dict[str, Any]:
+        """Every field by its flag name, the nested ones flattened (the command line's view, and the layout of
+        ``config.json`` before the nesting)."""
+        return {name: getattr(getattr(self, group), field) if group else getattr(self, name)
+                for name, group, field in _flags()}
+
+    def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
+        """``{flag name: (this value, other's)}`` of the fields where the two differ."""
+        theirs = other.flags()
+        return {name: (value, theirs[name]) for name, value in self.flags().items() if value != theirs[name]}
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "config") -> TrainConfig:
-        known = {field.name for field in dataclasses.fields(cls)}
+        """The config of :meth:`to_dict`'s nested layout, or of the flat one of runs written before the nesting
+        (:data:`NESTED_FLAGS` at the top level). Fields a file lacks take their defaults."""
+        known = {field.name for field in dataclasses.fields(cls)} | set(NESTED_FLAGS)
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"{source}: unknown config keys {unknown}")
+        values = dict(values)
+        for group, kind in NESTED_CONFIGS.items():
+            if isinstance(values.get(group), dict):
+                fields = values[group]
+                unknown = sorted(set(fields) - {field.name for field in dataclasses.fields(kind)})
+                if unknown:
+                    raise ValueError(f"{source}: unknown {group} config keys {unknown}")
+                values[group] = kind(**fields)
         return cls(**values)
 
     def save(self, path: str | pathlib.Path) -> None:
@@ -217,6 +262,18 @@ class TrainConfig:
     @classmethod
     def load(cls, path: str | pathlib.Path) -> TrainConfig:
         return cls.from_dict(json.loads(pathlib.Path(path).read_text()), source=str(path))
+
+
+def _flags() -> list[tuple[str, str | None, str]]:
+    """(flag name, nested config or None, field) of every flag, in declaration order: a nested config's fields
+    where the config is declared."""
+    flags = []
+    for field in dataclasses.fields(TrainConfig):
+        if field.name in NESTED_CONFIGS:
+            flags += [(name, group, nested) for name, (group, nested) in NESTED_FLAGS.items() if group == field.name]
+        else:
+            flags.append((field.name, None, field.name))
+    return flags
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -298,13 +355,16 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
-def _field_type(field: dataclasses.Field) -> tuple[type, bool]:
-    """(base type, optional?) of a field annotation such as ``int | None``."""
-    hint = typing.get_type_hints(TrainConfig)[field.name]
+def _flag_type(group: str | None, field: str) -> tuple[type, bool]:
+    """(base type, optional?) of a field annotation such as ``int | None`` (``str`` for a ``Literal`` of names)."""
+    hint = typing.get_type_hints(NESTED_CONFIGS[group] if group else TrainConfig)[field]
     args = typing.get_args(hint)
-    if isinstance(hint, types.UnionType) and type(None) in args:
-        return next(a for a in args if a is not type(None)), True
-    return hint, False
+    optional = isinstance(hint, types.UnionType) and type(None) in args
+    if optional:
+        hint = next(a for a in args if a is not type(None))
+    if typing.get_origin(hint) is typing.Literal:
+        hint = type(typing.get_args(hint)[0])
+    return hint, optional
 
 
 _BOOLEANS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
@@ -326,6 +386,22 @@ def _parse_value(base: type, optional: bool, name: str):
     return parse
 
 
+def parse_flag(name: str, text: str) -> Any:
+    """``text`` as the value of ``--name`` (a flat field name, :func:`parse_args`'s parser and choices): what
+    the study's tokens use, so that a field's type is declared once. Raises ValueError naming the flag."""
+    flags = {flag: (group, field) for flag, group, field in _flags()}
+    if name not in flags:
+        raise ValueError(f"unknown flag --{name}")
+    try:
+        value = _parse_value(*_flag_type(*flags[name]), name)(text)
+    except argparse.ArgumentTypeError as error:
+        raise ValueError(str(error)) from None
+    choices = _flag_choices().get(name)
+    if choices is not None and value is not None and value not in choices:
+        raise ValueError(f"--{name}: {value!r} is not one of {', '.join(choices)}")
+    return value
+
+
 def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Namespace]:
     """The config of ``train.py``'s flags: ``--preset`` (default ``demo``) overridden by ``--field value``."""
     parser = argparse.ArgumentParser(description="Train a policy with MSE + MEE and evaluate it.")
@@ -334,15 +410,15 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Nam
     parser.add_argument("--resume", action="store_true", help="continue the run in --workdir from its last checkpoint")
     parser.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize()")
     choices = _flag_choices()
-    for field in dataclasses.fields(TrainConfig):
-        base, optional = _field_type(field)
-        flag = "--" + field.name.replace("_", "-")
-        parser.add_argument(flag, dest=field.name, type=_parse_value(base, optional, field.name), default=argparse.SUPPRESS,
-                            choices=choices.get(field.name), metavar=field.name.upper())
+    names = []
+    for name, group, field in _flags():
+        base, optional = _flag_type(group, field)
+        parser.add_argument("--" + name.replace("_", "-"), dest=name, type=_parse_value(base, optional, name),
+                            default=argparse.SUPPRESS, choices=choices.get(name), metavar=name.upper())
+        names.append(name)
     args = parser.parse_args(argv)
-    # Only the flags given (``--steps none`` sets None: train for ``epochs`` epochs).
-    overrides = {field.name: getattr(args, field.name) for field in dataclasses.fields(TrainConfig)
-                 if hasattr(args, field.name)}
+    # Only the flags given (``--steps none`` sets None: train for ``epochs`` epochs), by their flat names.
+    overrides = {name: getattr(args, name) for name in names if hasattr(args, name)}
     if args.preset == "paper-small" and "alpha" not in overrides:
         overrides.update(_paper_small_alpha(PRESETS[args.preset], overrides))
     try:

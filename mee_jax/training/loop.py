@@ -44,7 +44,7 @@ REGIME_FILE = "data_regime.json"
 def default_workdir(config: TrainConfig) -> pathlib.Path:
     """A new run directory under the cache, named by what it trains and when it started."""
     started = time.strftime("%Y%m%d-%H%M%S")
-    return cache.cache_dir() / "runs" / f"{config.suite}_{config.policy}_{config.loss}_seed{config.seed}_{started}"
+    return cache.cache_dir() / "runs" / f"{config.suite}_{config.policy}_{config.objective.loss}_seed{config.seed}_{started}"
 
 
 def dataset_dir_for(config: TrainConfig) -> pathlib.Path:
@@ -131,7 +131,7 @@ def _prepare(config: TrainConfig):
         history=window.history,
         chunk=window.chunk,
         seed=config.seed,
-        regime=config.regime(),
+        regime=config.data,
     )
     policy = policy_for(config, data.tokenizer, data.stats)
     mesh = sharding.data_mesh()
@@ -159,7 +159,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             raise FileNotFoundError(f"--resume: {config_path} does not exist (nothing to resume)")
         saved = TrainConfig.load(config_path)
         if saved != config:
-            changed = {k: (v, getattr(config, k)) for k, v in saved.to_dict().items() if getattr(config, k) != v}
+            changed = saved.differences(config)
             raise ValueError(f"--resume: {config_path} differs from the given config: {changed}")
     elif _has_checkpoints(run_dir):
         raise FileExistsError(f"{run_dir} already holds a run: pass --resume, or choose another --workdir")
@@ -199,7 +199,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     train_step = make_sharded_train_step(
         policy,
         optimizer,
-        config.objective(),
+        config.objective,
         total_steps,
         learning_rate,
         entropy_every=config.log_every,
