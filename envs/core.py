@@ -22,19 +22,8 @@ import numpy as np
 from mujoco import mjx
 
 from envs import camera, predicates, robot, rotations, scene
-from envs.suites.base import (
-    AT,
-    CLOSE,
-    IN,
-    JOINT_KINDS,
-    NO_GOAL,
-    ON,
-    OPEN,
-    TURN_OFF,
-    TURN_ON,
-    SuiteSpec,
-    placement_joints,
-)
+from envs.suites.base import SuiteSpec
+from envs.tables import SuiteTables, build_tables
 
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
@@ -73,7 +62,11 @@ class State:
 
 
 class Env:
-    """A task suite as an environment. Build with `envs.make`."""
+    """A task suite as an environment. Build with `envs.make`.
+
+    ``tables`` (`envs.tables.SuiteTables`): the suite's goals, objects, grasps and joints as arrays, with the
+    model ids that reset, step, the predicates and the scripted expert index.
+    """
 
     def __init__(self, suite: SuiteSpec, image_size: int = 64, render: bool = True):
         """``render=False``: the cameras are never rendered, and observations have no image keys (low-dim
@@ -89,73 +82,13 @@ class Env:
         self.mjx_model = mjx.put_model(self.mj_model)
         self.substeps = round(CONTROL_DT / PHYSICS_DT)
 
-        model = self.mj_model
-        body = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
-        joint = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-        self.gripper_body = body("gripper")
-        self.gripper_mocap = int(model.body_mocapid[body("gripper_target")])
-        self.gripper_qpos_adr = int(model.jnt_qposadr[joint("gripper_joint")])
-        self.finger_qpos_adr = tuple(int(model.jnt_qposadr[joint(f"finger_{s}")]) for s in ("left", "right"))
-        self.object_bodies = np.array([body(o.name) for o in suite.objects], np.int32)
-        self.object_qpos_adr = np.array([model.jnt_qposadr[joint(f"{o.name}_joint")] for o in suite.objects])
-        self.fixture_mocap = np.array([model.body_mocapid[body(f.name)] for f in suite.fixtures], np.int32)
-        self.geom_body = model.geom_bodyid.copy()
-
-        # Articulations (A,): every fixture's joints, in fixture order.
-        articulations = suite.articulations
-        self.joint_qpos_adr = np.array([model.jnt_qposadr[joint(a.joint)] for a in articulations], np.int32)
-        # Each moving part's placement joints (x, y) take its fixture's position at reset (see envs.suites.kitchen).
-        self.placement_qpos_adr = np.array(
-            [[model.jnt_qposadr[joint(name)] for name in placement_joints(a.body)] for a in articulations],
-            np.int32).reshape(-1, 2)
-        self.placement_fixture = np.array(
-            [k for k, f in enumerate(suite.fixtures) for _ in f.articulations], np.int32)
-        self.joint_body = np.array([body(a.body) for a in articulations], np.int32)
-        self.joint_lower = np.array([a.lower for a in articulations], np.float32)
-        self.joint_upper = np.array([a.upper for a in articulations], np.float32)
-        contact = lambda side, field: np.array([getattr(getattr(a, side), field) for a in articulations],
-                                               np.float32).reshape(-1, 3)
-        self.joint_open_point, self.joint_open_direction = contact("opening", "point"), contact("opening", "direction")
-        self.joint_close_point, self.joint_close_direction = (contact("closing", "point"),
-                                                              contact("closing", "direction"))
-        self.joint_open_back_off = np.array([a.opening.back_off for a in articulations], np.float32)
-        self.joint_close_back_off = np.array([a.closing.back_off for a in articulations], np.float32)
-
-        # Goal tables (T, G): G = the most predicates of any task; shorter tasks are padded with NO_GOAL.
-        # Indexed by task id (and goal index) inside jit.
-        object_index = {o.name: i for i, o in enumerate(suite.objects)}
-        joint_index = {a.joint: i for i, a in enumerate(articulations)}
-        regions = suite.regions
-        self.num_goals = max(len(task.goals) for task in suite.tasks)
-
-        def table(field, padding, dtype):
-            rows = [[field(g) for g in task.goals] + [padding] * (self.num_goals - len(task.goals))
-                    for task in suite.tasks]
-            return np.array(rows, dtype)
-
-        is_joint = lambda g: g.kind in JOINT_KINDS
-        region = lambda g: regions[g.target] if g.kind in (IN, AT) else None
-        target_body = lambda g: body(region(g).body) if region(g) else body(g.target) if g.target else 0
-        zeros3 = (0.0, 0.0, 0.0)
-        self.goal_kind = table(lambda g: g.kind, NO_GOAL, np.int32)
-        self.goal_primitive = table(lambda g: g.primitive, 0, np.int32)
-        self.goal_subject = table(lambda g: joint_index[g.subject] if is_joint(g) else object_index[g.subject], 0,
-                                  np.int32)  # object index, or articulation index for joint kinds
-        self.goal_subject_body = table(
-            lambda g: self.joint_body[joint_index[g.subject]] if is_joint(g) else body(g.subject), 0, np.int32)
-        self.goal_target_body = table(target_body, 0, np.int32)
-        self.goal_place_height = table(lambda g: g.place_height, 0.0, np.float32)
-        self.goal_place_offset = table(lambda g: (*g.place_offset, 0.0), zeros3, np.float32)
-        self.goal_entry = table(lambda g: g.entry or zeros3, zeros3, np.float32)
-        self.goal_has_entry = table(lambda g: g.entry is not None, False, bool)
-        self.goal_region_centre = table(lambda g: region(g).centre if region(g) else zeros3, zeros3, np.float32)
-        self.goal_region_half = table(lambda g: region(g).half if region(g) else zeros3, zeros3, np.float32)
-
+        # Every id and table the reset, the predicates and the expert index inside jit (envs.tables).
+        self.tables: SuiteTables = build_tables(suite, self.mj_model)
         self.cameras = {
-            "image": camera.Camera.from_model(model, "agentview", image_size, image_size),
-            "wrist_image": camera.Camera.from_model(model, "wrist", image_size, image_size),
+            "image": camera.Camera.from_model(self.mj_model, "agentview", image_size, image_size),
+            "wrist_image": camera.Camera.from_model(self.mj_model, "wrist", image_size, image_size),
         }
-        self.scene_geoms = camera.SceneGeoms.from_model(model)
+        self.scene_geoms = camera.SceneGeoms.from_model(self.mj_model)
         self._initial_states = jax.jit(jax.vmap(self.reset))
 
     # ------------------------------------------------------------------------------------------- public API
@@ -212,18 +145,19 @@ class Env:
         data = mjx.make_data(self.mjx_model)
         qpos = jnp.asarray(self.mj_model.qpos0)
         home = jnp.concatenate([jnp.asarray(robot.HOME_POSITION), jnp.asarray(robot.POINTING_DOWN)])
-        qpos = qpos.at[self.gripper_qpos_adr:self.gripper_qpos_adr + 7].set(home)
-        qpos = qpos.at[jnp.asarray(self.finger_qpos_adr)].set(robot.FINGER_OPEN)
+        hand, joints = self.tables.hand, self.tables.joints
+        qpos = qpos.at[hand.qpos_adr:hand.qpos_adr + 7].set(home)
+        qpos = qpos.at[jnp.asarray(hand.finger_qpos_adr)].set(robot.FINGER_OPEN)
         object_pose = jnp.concatenate([layout.object_position, rotations.yaw_quat(layout.object_yaw)], axis=1)
-        qpos = qpos.at[jnp.asarray(self.object_qpos_adr)[:, None] + jnp.arange(7)].set(object_pose)
-        if len(self.placement_qpos_adr):
-            qpos = qpos.at[jnp.asarray(self.placement_qpos_adr)].set(
-                layout.fixture_position[jnp.asarray(self.placement_fixture), :2])
+        qpos = qpos.at[jnp.asarray(self.tables.objects.qpos_adr)[:, None] + jnp.arange(7)].set(object_pose)
+        if self.tables.num_joints:
+            qpos = qpos.at[jnp.asarray(joints.placement_qpos_adr)].set(
+                layout.fixture_position[jnp.asarray(joints.placement_fixture), :2])
         if layout.joint_position is not None:
-            qpos = qpos.at[jnp.asarray(self.joint_qpos_adr)].set(layout.joint_position)
-        mocap_pos = data.mocap_pos.at[self.gripper_mocap].set(home[:3]).at[self.fixture_mocap].set(
+            qpos = qpos.at[jnp.asarray(joints.qpos_adr)].set(layout.joint_position)
+        mocap_pos = data.mocap_pos.at[hand.mocap].set(home[:3]).at[self.tables.fixture_mocap].set(
             layout.fixture_position)
-        mocap_quat = data.mocap_quat.at[self.gripper_mocap].set(home[3:])
+        mocap_quat = data.mocap_quat.at[hand.mocap].set(home[3:])
         data = data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
                             ctrl=jnp.full_like(data.ctrl, robot.FINGER_OPEN))
         data = mjx.forward(self.mjx_model, data)
@@ -242,7 +176,7 @@ class Env:
     def step(self, state: State, action: jax.Array) -> State:
         """One 20 Hz control step with a (7,) action in [-1, 1] (clipped; non-finite -> no-op)."""
         action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
-        data = robot.apply_action(state.data, action, self.gripper_body, self.gripper_mocap)
+        data = robot.apply_action(state.data, action, self.tables.hand.body, self.tables.hand.mocap)
         data, max_speed = self._simulate(data)
         physics_error = ~(max_speed <= MAX_SPEED) | ~jnp.all(jnp.isfinite(data.qpos))  # NaN fails the <=
         # A diverged simulation keeps its last good state, so neither runaway nor non-finite values reach
@@ -272,48 +206,31 @@ class Env:
 
         return jax.lax.fori_loop(0, self.substeps, physics_step, (data, jnp.zeros((), data.qvel.dtype)))
 
+    @property
+    def num_goals(self) -> int:
+        """The goals per task in the tables (padding included): the most of any task of the suite."""
+        return self.tables.num_goals
+
     def goal_reached(self, data: mjx.Data, task_id: jax.Array) -> jax.Array:
         """The task's success predicate on ``data`` (bool scalar): the conjunction of its goals."""
         return jnp.all(jnp.stack([self.predicate(data, task_id, g) for g in range(self.num_goals)]))
 
     def predicate(self, data: mjx.Data, task_id: jax.Array, goal: int) -> jax.Array:
         """Whether goal ``goal`` of task ``task_id`` holds in ``data`` (padding goals always hold)."""
-        entry = lambda table: jnp.asarray(table)[task_id, goal]
-        subject, target = entry(self.goal_subject_body), entry(self.goal_target_body)
-        in_contact = predicates.bodies_in_contact(data, self.geom_body, subject, target)
-        subject_position, target_position = data.xpos[subject], data.xpos[target]
-        target_rotation = data.xmat[target]
-        region_centre = target_position + target_rotation @ entry(self.goal_region_centre)
-        region_half = entry(self.goal_region_half)
-        satisfied = {
-            ON: predicates.on(subject_position, target_position, in_contact),
-            IN: predicates.inside(subject_position, region_centre, target_rotation, region_half, in_contact),
-            AT: predicates.inside(subject_position, region_centre, target_rotation, region_half, True),
-        }
-        if len(self.joint_qpos_adr):
-            articulation = entry(self.goal_subject)
-            q = data.qpos[jnp.asarray(self.joint_qpos_adr)[articulation]]
-            lower, upper = jnp.asarray(self.joint_lower)[articulation], jnp.asarray(self.joint_upper)[articulation]
-            satisfied |= {
-                OPEN: predicates.opened(q, lower, upper),
-                CLOSE: predicates.closed(q, lower, upper),
-                TURN_ON: predicates.turned_on(q, lower),
-                TURN_OFF: predicates.turned_off(q, lower),
-            }
-        kind = entry(self.goal_kind)
-        return jnp.select([kind == k for k in satisfied], list(satisfied.values()), kind == NO_GOAL)
+        return predicates.goal_holds(self.tables, data, task_id, goal)
 
     def object_state(self, data: mjx.Data) -> jax.Array:
         """(object_state_dim,) float32: object poses, fixture positions, joint positions (`object_state_layout`)."""
-        quat = data.xquat[self.object_bodies]
+        bodies = self.tables.objects.body
+        quat = data.xquat[bodies]
         quat = jnp.where(quat[:, :1] < 0, -quat, quat)  # q and -q are one rotation: keep w >= 0
-        objects = jnp.concatenate([data.xpos[self.object_bodies], quat], axis=1).reshape(-1)
-        fixtures = data.mocap_pos[self.fixture_mocap].reshape(-1)
-        joints = data.qpos[self.joint_qpos_adr]
+        objects = jnp.concatenate([data.xpos[bodies], quat], axis=1).reshape(-1)
+        fixtures = data.mocap_pos[self.tables.fixture_mocap].reshape(-1)
+        joints = data.qpos[self.tables.joints.qpos_adr]
         return jnp.concatenate([objects, fixtures, joints]).astype(jnp.float32)
 
     def _observe(self, data: mjx.Data) -> dict[str, jax.Array]:
-        obs = {"state": robot.proprioception(data, self.gripper_body, self.finger_qpos_adr),
+        obs = {"state": robot.proprioception(data, self.tables.hand.body, self.tables.hand.finger_qpos_adr),
                "object_state": self.object_state(data)}
         if self.render_images:
             obs |= {name: camera.render(self.scene_geoms, cam, data) for name, cam in self.cameras.items()}

@@ -5,7 +5,7 @@ origin is above b's, and their horizontal distance is under 3 cm; ``In(a, region
 inside the container's region box and a is in contact with the container.
 
 The predicates take plain arrays so they can be unit-tested on hand-built states; ``bodies_in_contact`` reads the
-contact list of an MJX ``Data``.
+contact list of an MJX ``Data``; ``goal_holds`` evaluates one goal of a task from the suite's tables.
 """
 
 from __future__ import annotations
@@ -14,6 +14,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
+
+from envs.suites.base import AT, CLOSE, IN, NO_GOAL, ON, OPEN, TURN_OFF, TURN_ON
+from envs.tables import SuiteTables
 
 ON_XY_TOLERANCE = 0.03
 # A contact "touches" when the geoms' signed distance is below this (resting contacts sit at about −1e-4 m).
@@ -71,3 +74,30 @@ def turned_on(q: jax.Array, lower: jax.Array) -> jax.Array:
 
 def turned_off(q: jax.Array, lower: jax.Array) -> jax.Array:
     return q - lower <= TURN_OFF_ANGLE
+
+
+def goal_holds(tables: SuiteTables, data: mjx.Data, task_id: jax.Array, goal: int) -> jax.Array:
+    """Whether goal ``goal`` of task ``task_id`` (int32 scalar, may be traced) holds in ``data`` (bool scalar).
+    Padding goals (``NO_GOAL``) always hold; the joint kinds exist only in suites with articulations."""
+    row = tables.goals.at(task_id, goal)
+    subject, target = row.subject_body, row.target_body
+    in_contact = bodies_in_contact(data, tables.geom_body, subject, target)
+    subject_position, target_position = data.xpos[subject], data.xpos[target]
+    target_rotation = data.xmat[target]
+    region_centre = target_position + target_rotation @ row.region_centre
+    region_half = row.region_half
+    satisfied = {
+        ON: on(subject_position, target_position, in_contact),
+        IN: inside(subject_position, region_centre, target_rotation, region_half, in_contact),
+        AT: inside(subject_position, region_centre, target_rotation, region_half, True),
+    }
+    if tables.num_joints:
+        joint = tables.joints.at(row.subject)  # the subject of a joint kind is an articulation index
+        q = data.qpos[joint.qpos_adr]
+        satisfied |= {
+            OPEN: opened(q, joint.lower, joint.upper),
+            CLOSE: closed(q, joint.lower, joint.upper),
+            TURN_ON: turned_on(q, joint.lower),
+            TURN_OFF: turned_off(q, joint.lower),
+        }
+    return jnp.select([row.kind == k for k in satisfied], list(satisfied.values()), row.kind == NO_GOAL)

@@ -61,9 +61,9 @@ def test_registry_and_task_tables(goal_env, long_env):
     for env in (goal_env, long_env):
         assert env.num_tasks == 10 and len(set(env.instructions)) == 10
         assert max(len(i.split()) for i in env.instructions) <= 20  # the tokenizer keeps 25 tokens
-        assert env.goal_kind.shape == (10, 2)
-    assert (long_env.goal_kind != NO_GOAL).all()  # every Long task is a conjunction of two goals
-    assert (goal_env.goal_kind != NO_GOAL).sum() == 11  # one Goal task has two ("open the top drawer and ...")
+        assert env.tables.goals.kind.shape == (10, 2)
+    assert (long_env.tables.goals.kind != NO_GOAL).all()  # every Long task is a conjunction of two goals
+    assert (goal_env.tables.goals.kind != NO_GOAL).sum() == 11  # one Goal task has two ("open the top drawer and ...")
 
 
 # ----------------------------------------------------------------------------------------------- fixtures

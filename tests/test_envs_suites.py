@@ -112,7 +112,7 @@ def test_random_actions_stay_stable(spatial, run_actions, start):
         state, (qpos, info) = run_actions(state, _random_actions(seed))
         assert np.isfinite(np.asarray(qpos)).all()
         assert not np.asarray(info["physics_error"]).any()
-    bowls = np.asarray(state.data.xpos)[:, spatial.object_bodies]
+    bowls = np.asarray(state.data.xpos)[:, spatial.tables.objects.body]
     assert (bowls[..., 2] > -0.01).all() and (np.abs(bowls[..., :2]) < 1.0).all()
 
 
@@ -197,7 +197,7 @@ def test_contact_extraction_matches_mujoco_c(spatial, run_actions, start):
     for bowl in ("bowl_target", "bowl_other"):
         for fixture in ("plate", "ramekin", "cookie_box", "stove", "cabinet"):
             expected = frozenset((body(bowl), body(fixture))) in touching_c
-            actual = bool(predicates.bodies_in_contact(single, spatial.geom_body, body(bowl), body(fixture)))
+            actual = bool(predicates.bodies_in_contact(single, spatial.tables.geom_body, body(bowl), body(fixture)))
             assert actual is expected, (bowl, fixture)
             checked += expected
     assert checked >= 2  # task 4: the target bowl in the cabinet's drawer, the other one on the ramekin

@@ -120,10 +120,11 @@ def test_env_without_rendering_has_no_image_keys_and_never_calls_the_renderer(mo
     assert list(layout)[:2] == ["bowl_target/position", "bowl_target/quaternion"]
     # The object state is the MuJoCo state: the target bowl's position and (w >= 0) orientation, the plate's place.
     data = state.data
-    np.testing.assert_allclose(state.obs["object_state"][:3], data.xpos[env.object_bodies[0]], atol=1e-6)
-    quaternion = np.asarray(data.xquat[env.object_bodies[0]])
+    np.testing.assert_allclose(state.obs["object_state"][:3], data.xpos[env.tables.objects.body[0]], atol=1e-6)
+    quaternion = np.asarray(data.xquat[env.tables.objects.body[0]])
     np.testing.assert_allclose(state.obs["object_state"][3:7], quaternion * np.sign(quaternion[0]), atol=1e-6)
-    np.testing.assert_allclose(state.obs["object_state"][14:17], data.mocap_pos[env.fixture_mocap[0]], atol=1e-6)
+    np.testing.assert_allclose(state.obs["object_state"][14:17], data.mocap_pos[env.tables.fixture_mocap[0]],
+                               atol=1e-6)
 
 
 def test_held_out_errors_per_dimension_and_phase_by_hand():
