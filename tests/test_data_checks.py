@@ -101,20 +101,20 @@ def _edit_step_shape(dataset_dir, keys, shape):
     [
         # same number of bytes as 16x16 (8*32 = 16*16): only the episode's image_size tells them apart
         (("observation/image", "observation/wrist_image"), (8, 32, 3),
-         r"episode 0: features.json declares 'steps/observation/image' with shape \(8, 32, 3\), but the episode's "
-         r"episode_metadata/image_size is 16: \(16, 16, 3\)"),
+         (r"episode 0: features.json declares 'steps/observation/image' with shape \(8, 32, 3\), but the episode's "
+          r"episode_metadata/image_size is 16: \(16, 16, 3\)")),
         (("observation/image", "observation/wrist_image"), (8, 8, 3),
-         r"episode 0: features.json declares 'steps/observation/image' with shape \(8, 8, 3\) \(192 values per "
-         r"step\), but the episode stores 768 values per step"),
+         (r"episode 0: features.json declares 'steps/observation/image' with shape \(8, 8, 3\) \(192 values per "
+          r"step\), but the episode stores 768 values per step")),
         (("observation/image",), (8, 32, 3),
-         r"features.json declares 'steps/observation/image' with shape \(8, 32, 3\) but "
-         r"'steps/observation/wrist_image' with \(16, 16, 3\)"),
+         (r"features.json declares 'steps/observation/image' with shape \(8, 32, 3\) but "
+          r"'steps/observation/wrist_image' with \(16, 16, 3\)")),
         (("action",), (6,),
-         r"features.json declares 'steps/action' with shape \(6,\), but the batch contract \(mee_jax/batch.py\) "
-         r"has \(7,\)"),
+         (r"features.json declares 'steps/action' with shape \(6,\), but the batch contract \(mee_jax/batch.py\) "
+          r"has \(7,\)")),
         (("observation/object_state",), (6,),  # 4 steps x 12 values = 8 "steps" of 6: decodes without the check
-         r"episode 0: features.json declares 'steps/observation/object_state' with shape \(6,\) \(6 values per "
-         r"step\), but the episode stores 48 values for its 4 steps \(12 per step\)"),
+         (r"episode 0: features.json declares 'steps/observation/object_state' with shape \(6,\) \(6 values per "
+          r"step\), but the episode stores 48 values for its 4 steps \(12 per step\)")),
     ],
 )
 def test_declared_shapes_that_do_not_fit_the_bytes_are_named(tmp_path, keys, shape, message):
@@ -172,8 +172,8 @@ def _set(index, value):
          r"key 'object_state_mean' has a non-finite value -inf at index 5"),
         ("state_std", _set(1, 0.0), r"key 'state_std' has 0.0 at index 1; it divides, so it must be > 0"),
         ("action_half_range", _set(3, -0.5), r"key 'action_half_range' has -0.5 at index 3"),
-        ("state_mean", lambda vector: vector[:7], r"keys of one quantity have different lengths: "
-                                                  r"\{'state_mean': 7, 'state_std': 8\}"),
+        ("state_mean", lambda vector: vector[:7], (r"keys of one quantity have different lengths: "
+                                                   r"\{'state_mean': 7, 'state_std': 8\}")),
         ("action_passthrough", lambda vector: [0.5] * len(vector), r"key 'action_passthrough' must hold booleans"),
     ],
 )

@@ -176,7 +176,7 @@ def test_empty_selection_gives_zero_and_zero_gradient():
     errors = random_errors(7, (10, 7))
     where = np.zeros(10, bool)
     for loss in LOSSES.values():
-        value, grad = jax.value_and_grad(lambda e: loss(e, where=where))(errors)
+        value, grad = jax.value_and_grad(lambda e, loss=loss: loss(e, where=where))(errors)
         assert value == 0 and np.all(grad == 0)
     assert mse(errors, 0 * errors, where=where) == 0
 
@@ -214,7 +214,7 @@ def test_objective_dropped_nan_reaches_neither_value_nor_gradient(name, granular
     objective = Objective(loss=name, alpha=0.3, granularity=granularity)
     for step in (0, 5):  # before and after the switch at step 3 of 9
 
-        def total(e):
+        def total(e, step=step):
             return objective(e, where, step=step, total_steps=9)[0]
 
         value, grad = jax.value_and_grad(total)(garbage)
@@ -292,7 +292,7 @@ def test_weighted_gradients_match_finite_differences(name, method):
 def test_sigma_gradient_matches_finite_differences():
     errors = random_errors(10, (20, 4))
     for method in ("dense", "blockwise"):
-        grad = jax.grad(lambda s: tmee(errors, sigma=s, method=method, block_rows=6))(0.7)
+        grad = jax.grad(lambda s, method=method: tmee(errors, sigma=s, method=method, block_rows=6))(0.7)
         step = 1e-5
         expected = (np_tmee(errors, 0.7 + step) - np_tmee(errors, 0.7 - step)) / (2 * step)
         np.testing.assert_allclose(grad, expected, rtol=1e-3)
@@ -311,7 +311,7 @@ def test_extreme_inputs_stay_finite_and_exact(name, scale, sigma):
     expected = NP_REFERENCES[name](errors, *bandwidths.values())
     for method in ("dense", "blockwise"):
         value, grad = jax.value_and_grad(
-            lambda e: LOSSES[name](e, **bandwidths, method=method, block_rows=10)
+            lambda e, method=method: LOSSES[name](e, **bandwidths, method=method, block_rows=10)
         )(errors)
         assert np.isfinite(value) and np.all(np.isfinite(grad)), (method, value)
         np.testing.assert_allclose(value, expected, rtol=1e-4, atol=1e-4)
@@ -382,7 +382,7 @@ def test_16_bit_errors_at_extreme_bandwidths(dtype_name, name, scale, sigma):
     expected = NP_REFERENCES[name](reference_errors, *bandwidths.values())
     for method in ("dense", "blockwise"):
         value, grad = jax.value_and_grad(
-            lambda e: LOSSES[name](e, **bandwidths, method=method, block_rows=10)
+            lambda e, method=method: LOSSES[name](e, **bandwidths, method=method, block_rows=10)
         )(errors)
         assert value.dtype == jnp.float32 and grad.dtype == dtype
         assert np.isfinite(value) and np.all(np.isfinite(np.asarray(grad, np.float32))), (method, value)
@@ -397,7 +397,7 @@ def test_float64_inputs_stay_float64_with_x64():
     errors64 = np.random.default_rng(41).normal(size=(12, 3)) * 0.5
     with jax.enable_x64(True):
         for name, loss in LOSSES.items():
-            value, grad = jax.value_and_grad(lambda e: loss(e))(errors64)
+            value, grad = jax.value_and_grad(loss)(errors64)
             expected, expected_grad = np_reference(name, errors64)
             assert value.dtype == grad.dtype == jnp.float64, name
             np.testing.assert_allclose(value, expected, rtol=1e-12)
@@ -640,7 +640,7 @@ def test_objective_is_mse_plus_alpha_mee(name):
     kept = errors[where]
     expected_mse = (kept.astype(np.float64) ** 2).mean()
     expected_mee = NP_REFERENCES[name](kept, 0.8, 0.6) if name != "tmee" else np_tmee(kept, 0.8)
-    before, terms_before = objective(errors, where, step=0, total_steps=9)
+    before, _ = objective(errors, where, step=0, total_steps=9)
     after, terms_after = objective(errors, where, step=3, total_steps=9)
     np.testing.assert_allclose(before, expected_mse, rtol=1e-5)
     np.testing.assert_allclose(after, expected_mse + 0.3 * expected_mee, rtol=1e-5)

@@ -111,7 +111,7 @@ def test_init_is_deterministic(tiny, batch):
 def test_overfits_a_tiny_batch(tiny, batch):
     """Adam on the masked MSE of the errors; generative heads draw the same noise and times at every step."""
     optimizer = optax.adam(3e-3)
-    loss = lambda params: masked_mse(*tiny.policy.errors(params, batch, KEY))  # noqa: E731
+    loss = lambda params: masked_mse(*tiny.policy.errors(params, batch, KEY))
 
     @jax.jit
     def step(params, state):

@@ -315,7 +315,9 @@ def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_
 
 
 def test_train_cli_help_runs():
-    out = subprocess.run([sys.executable, "train.py", "--help"], cwd=REPO, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "train.py", "--help"], cwd=REPO, capture_output=True, text=True, check=False
+    )
     assert out.returncode == 0 and "--loss" in out.stdout and "--resume" in out.stdout
     assert json.dumps(PRESETS["demo"].to_dict())
 
