@@ -48,14 +48,48 @@ def restore(checkpoints: ocp.CheckpointManager, like_state: Any, step: int | Non
 
 def restore_params(run_dir: str | pathlib.Path, like_params: Any, step: int) -> Any:
     """Only the parameters of checkpoint ``step`` of a run, as host arrays structured like ``like_params``
-    (arrays or ``jax.ShapeDtypeStruct``s): the optimizer state is neither read nor needed."""
+    (arrays or ``jax.ShapeDtypeStruct``s): the optimizer state is neither read nor needed.
+
+    The checkpoint's parameter tree and shapes must be those of ``like_params``: orbax restores a saved array
+    of another shape without a word (an embedding of 13 rows into a policy built for 7), so a policy rebuilt
+    from a config that no longer matches its checkpoint would otherwise run with the wrong parameters.
+    """
     directory = pathlib.Path(run_dir).absolute() / CHECKPOINT_DIR
-    checkpoints = ocp.CheckpointManager(directory, item_handlers={"state": ocp.PyTreeCheckpointHandler()})
+    checkpoints = ocp.CheckpointManager(
+        directory, item_handlers={"state": ocp.PyTreeCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()}
+    )
+    saved = checkpoints.item_metadata(step)["state"]
+    saved_params = getattr(saved, "tree", saved)["params"]
+    check_parameter_shapes(_shapes(saved_params), _shapes(like_params), f"{run_dir} checkpoint {step}")
     abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_params)
     restored = checkpoints.restore(
         step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore({"params": abstract}, partial_restore=True))
     )
     return restored["state"]["params"]
+
+
+def _shapes(params: Any) -> dict[str, tuple[int, ...]]:
+    """``{"['params']['head']['kernel']": (64, 7), ...}`` for a tree of arrays or array metadata."""
+    leaves = jax.tree_util.tree_leaves_with_path(params)
+    return {jax.tree_util.keystr(path): tuple(leaf.shape) for path, leaf in leaves}
+
+
+def check_parameter_shapes(
+    saved: dict[str, tuple[int, ...]], expected: dict[str, tuple[int, ...]], source: str, *, shown: int = 3
+) -> None:
+    """Refuses a checkpoint whose parameters (path -> shape) are not those of the policy to restore into,
+    naming ``source``, the first ``shown`` differing paths and both shapes of each."""
+    problems = [f"{path} is {saved[path]} in the checkpoint but {expected[path]} in the policy"
+                for path in expected if path in saved and saved[path] != expected[path]]
+    problems += [f"{path} {expected[path]} is missing from the checkpoint"
+                 for path in expected if path not in saved]
+    problems += [f"{path} {saved[path]} is in the checkpoint but not in the policy"
+                 for path in saved if path not in expected]
+    if problems:
+        more = f" (and {len(problems) - shown} more)" if len(problems) > shown else ""
+        listed = "; parameter ".join(problems[:shown])
+        raise ValueError(f"{source}: its parameters do not fit the policy its config builds (another "
+                         f"vocabulary size, model preset, policy or observation?): parameter {listed}{more}")
 
 
 def restore_meta(run_dir: str | pathlib.Path, step: int | None = None) -> tuple[int, dict]:

@@ -46,7 +46,9 @@ def policy_for(config: TrainConfig, tokenizer: InstructionTokenizer, stats: Norm
 
 def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun:
     """The policy and parameters of a run directory's checkpoint (the latest by default); the optimizer state
-    is not read."""
+    is not read. A checkpoint whose parameter tree or shapes differ from the policy its config rebuilds (a
+    tokenizer or preset changed after training) is a ``ValueError`` naming the run, the parameter and both
+    shapes."""
     step, meta = checkpoint.restore_meta(run_dir, step)
     config = TrainConfig.from_dict(meta["config"], source=f"{run_dir} checkpoint {step}")
     tokenizer = InstructionTokenizer.from_dict(meta["tokenizer"])
