@@ -94,6 +94,23 @@ def test_videos_are_gifs_of_both_cameras_up_to_the_episode_end(run_dir, tmp_path
 
 
 @pytest.mark.slow
+def test_videos_as_mp4_have_one_frame_per_control_step(run_dir, tmp_path):
+    import imageio.v2 as imageio
+
+    paths = record_run_videos(run_dir, suites=["spatial"], videos=2, video_dir=tmp_path, video_format="mp4")
+    assert [path.name.rsplit("_", 1)[0] for path in paths] == ["spatial_task00", "spatial_task01"]
+    for path in paths:
+        assert path.name.endswith(("_success.mp4", "_failure.mp4"))
+        frames = np.stack(imageio.mimread(path, format="FFMPEG", memtest=False))
+        assert frames.shape[1:] == (2 * IMAGE_SIZE, 2 * 2 * IMAGE_SIZE, 3)  # agent view | wrist view, 2x
+        # Every control step is a frame (MP4 keeps repeats); a failed episode runs to the 220-step limit.
+        assert len(frames) == 220 if path.name.endswith("_failure.mp4") else 1 <= len(frames) < 220
+    with pytest.raises(ValueError, match=r"video format 'avi': expected one of \('gif', 'mp4'\)"):
+        record_run_videos(run_dir, suites=["spatial"], videos=1, video_dir=tmp_path / "avi", video_format="avi")
+    assert not (tmp_path / "avi").exists()
+
+
+@pytest.mark.slow
 def test_videos_of_a_camera_policy_keep_its_image_size(run_dir, tmp_path):
     with pytest.raises(ValueError, match=f"looks at {IMAGE_SIZE}-px camera images"):
         record_run_videos(run_dir, suites=["spatial"], videos=1, video_dir=tmp_path, image_size=2 * IMAGE_SIZE)

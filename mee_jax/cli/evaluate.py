@@ -3,6 +3,7 @@
     python eval.py --policy expert --suites spatial,object --trials 50 --out results.json
     python eval.py --checkpoint RUN_DIR --suites spatial --trials 50 --out results.json [--image-noise gaussian]
     python eval.py --checkpoint RUN_DIR --suites spatial --trials 5 --videos 3     # + GIFs of 3 episodes
+    python eval.py --checkpoint RUN_DIR --suites spatial --trials 5 --videos 3 --video-format mp4   # MP4s
 
 Prints per-task and per-suite success and writes the JSON report (``envs.evaluate.evaluate_suites``'s schema,
 with a Wilson 95% interval ``ci95`` per task and suite for checkpoints). ``--seed`` other than 0 draws initial
@@ -20,6 +21,7 @@ import time
 
 import envs
 from envs import evaluate, experts, platform
+from envs.video import VIDEO_FORMATS, require_writer
 from mee_jax.data.cache import cache_dir
 from mee_jax.evaluation.report import add_intervals, evaluate_run, format_table, record_run_videos
 from mee_jax.evaluation.tensorboard import log_evaluation
@@ -54,8 +56,10 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="initial-state seed (0 = the fixed evaluation set)")
     parser.add_argument("--out", help="JSON report path")
     parser.add_argument("--videos", type=int, default=0,
-                        help="checkpoints: also write GIFs of trial 0 of the first N tasks of each suite")
-    parser.add_argument("--video-dir", help="where the GIFs go (default: RUN_DIR/videos)")
+                        help="checkpoints: also write videos of trial 0 of the first N tasks of each suite")
+    parser.add_argument("--video-format", choices=VIDEO_FORMATS, default="gif",
+                        help="file format of the videos (mp4: H.264, through imageio-ffmpeg)")
+    parser.add_argument("--video-dir", help="where the videos go (default: RUN_DIR/videos)")
     parser.add_argument("--video-size", type=_at_least(8, int),
                         help="camera pixels of the videos of a low-dim policy (default: the run's image size)")
     parser.add_argument("--tasks-per-batch", type=int,
@@ -77,6 +81,11 @@ def main() -> None:
     suites = args.suites.split(",")
     if args.videos and not args.checkpoint:
         parser.error("--videos needs --checkpoint (for expert episodes use python -m envs.show)")
+    if args.videos:
+        try:
+            require_writer(args.video_format)
+        except ImportError as error:  # before the evaluation, not after it
+            parser.error(str(error))
     if execution and not args.checkpoint:
         parser.error("--binarize-gripper, --replan-steps and --temporal-ensemble need --checkpoint")
     unknown = [name for name in suites if name not in envs.SUITES]
@@ -104,7 +113,7 @@ def main() -> None:
     if args.checkpoint and args.videos > 0:
         for path in record_run_videos(args.checkpoint, suites=suites, videos=args.videos, video_dir=args.video_dir,
                                       seed=args.seed, image_noise=args.image_noise, execution=execution,
-                                      image_size=args.video_size):
+                                      image_size=args.video_size, video_format=args.video_format):
             print(f"video: {path}")
 
 

@@ -127,13 +127,16 @@ def record_run_videos(
     rng_seed: int = 0,
     execution: dict | None = None,
     image_size: int | None = None,
+    video_format: str = "gif",
 ) -> list[pathlib.Path]:
-    """GIFs of trial 0 of the first ``videos`` tasks of each suite, named ``{suite}_task{k}_{success|failure}``,
-    under ``video_dir`` (default ``RUN_DIR/videos``); returns their paths. ``execution``: as in
-    :func:`evaluate_run`. ``image_size``: camera pixels of the videos of a policy that does not observe the
-    cameras (default: the run's image size)."""
+    """Videos (``video_format``: ``"gif"`` or ``"mp4"``) of trial 0 of the first ``videos`` tasks of each suite,
+    named ``{suite}_task{k}_{success|failure}.{video_format}``, under ``video_dir`` (default ``RUN_DIR/videos``);
+    returns their paths. ``execution``: as in :func:`evaluate_run`. ``image_size``: camera pixels of the videos
+    of a policy that does not observe the cameras (default: the run's image size)."""
     from envs.core import EVALUATION_SEED
-    from mee_jax.evaluation.videos import record_episodes, write_gif
+    from mee_jax.evaluation.videos import record_episodes, require_writer, write_video
+
+    require_writer(video_format)
 
     run = load_run(run_dir)
     folder = pathlib.Path(video_dir) if video_dir is not None else pathlib.Path(run_dir) / "videos"
@@ -145,7 +148,7 @@ def record_run_videos(
                                    seed=EVALUATION_SEED if seed is None else seed, rng_seed=rng_seed)
         for task, (frames, success) in enumerate(episodes):
             outcome = "success" if success else "failure"
-            paths.append(write_gif(frames, folder / f"{name}_task{task:02d}_{outcome}.gif"))
+            paths.append(write_video(frames, folder / f"{name}_task{task:02d}_{outcome}.{video_format}"))
     return paths
 
 

@@ -1,23 +1,25 @@
-"""Videos of evaluation episodes: agent view and wrist view side by side, one GIF per episode.
+"""Videos of evaluation episodes: agent view and wrist view side by side, one GIF or MP4 per episode.
 
 A recorded rollout keeps every frame of every episode, so it runs separately from the success-rate
 evaluation (which would otherwise hold tasks × trials × steps images) and only for the episodes asked for:
-trial ``trial`` of each chosen task, from the same initial states the evaluation uses.
+trial ``trial`` of each chosen task, from the same initial states the evaluation uses. The files are written by
+``envs.video.write_video``, the writer ``python -m envs.show`` uses too.
 """
 
 from __future__ import annotations
 
-import pathlib
 from collections.abc import Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from PIL import Image
 
 from envs.core import Env
 from envs.rollout import rollout
+from envs.video import VIDEO_FORMATS, require_writer, write_video
+
+__all__ = ["VIDEO_FORMATS", "record_episodes", "require_writer", "write_video"]
 
 
 def record_episodes(env: Env, policy: Any, params: Any, task_ids: Sequence[int], *, seed: int, trial: int = 0,
@@ -37,12 +39,3 @@ def record_episodes(env: Env, policy: Any, params: Any, task_ids: Sequence[int],
     lengths, successes = np.asarray(result.length), np.asarray(result.success)
     return [(frames[i, :max(int(lengths[i]), 1)], bool(successes[i])) for i in range(len(task_ids))]
 
-
-def write_gif(frames: np.ndarray, path: str | pathlib.Path, scale: int = 2, fps: int = 20) -> pathlib.Path:
-    """Writes frames (T, H, W, 3) uint8 as a looping GIF, each pixel upscaled ``scale`` times."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    size = (frames.shape[2] * scale, frames.shape[1] * scale)
-    images = [Image.fromarray(frame).resize(size, Image.NEAREST) for frame in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
-    return path
