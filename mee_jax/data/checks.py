@@ -14,6 +14,7 @@ from typing import Any
 import tensorflow_datasets as tfds
 
 from envs import SUITES
+from mee_jax.data.layout import OURS, DatasetLayout
 from mee_jax.data.rlds import CAMERA_STEP_KEYS, first_episode_metadata, step_feature
 
 
@@ -59,7 +60,8 @@ def describe_dataset(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
 
 
 def check_dataset_matches(
-    dataset_dir: str | pathlib.Path, *, suite: str, image_size: int, needs_cameras: bool
+    dataset_dir: str | pathlib.Path, *, suite: str, image_size: int, needs_cameras: bool,
+    layout: DatasetLayout = OURS,
 ) -> None:
     """Raises ``ValueError`` naming the dataset directory, the field, the dataset's value and the run's value
     unless the dataset at ``dataset_dir`` (the directory holding ``dataset_info.json``) fits a run of ``suite``
@@ -72,9 +74,20 @@ def check_dataset_matches(
       ``image_size`` x ``image_size`` pixels (``episode_metadata/image_size``, else the shape in
       ``features.json``; not compared where neither tells). Without it the image size is not compared: a
       camera-less run reads no image.
+    * An external ``layout`` (a LIBERO or Bridge release) names the cameras: with ``needs_cameras`` it must
+      have both, and their size is not compared, since the reader resizes them to ``image_size``.
     """
-    dataset = describe_dataset(dataset_dir)
     where = f"dataset {pathlib.Path(dataset_dir)}"
+    if layout.external:
+        missing = [part for part in ("image", "wrist_image") if part not in layout.camera_keys]
+        if needs_cameras and missing:
+            raise ValueError(
+                f"{where} has no {' or '.join(missing)} camera (dataset layout {layout.name!r}), but the run's "
+                "observation needs both cameras (--observation rgb or rgb_low_dim); train a camera-less policy "
+                "(--observation low_dim) on a dataset with an object state, or use a dataset with both cameras"
+            )
+        return
+    dataset = describe_dataset(dataset_dir)
     if dataset["suite"] in SUITES and dataset["suite"] != suite:
         raise ValueError(f"{where} has suite {dataset['suite']!r}, but the run asks for --suite {suite}")
     if not needs_cameras:

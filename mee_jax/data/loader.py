@@ -25,6 +25,7 @@ import numpy as np
 
 from mee_jax.batch import TOKEN_LENGTH
 from mee_jax.data import noise
+from mee_jax.data.layout import OURS, DatasetLayout
 from mee_jax.data.regimes import DataRegime, apply_regime
 from mee_jax.data.rlds import DatasetError, Episode, read_episodes
 from mee_jax.data.stats import (
@@ -320,15 +321,19 @@ def load_training_data(
     seed: int = 0,
     regime: DataRegime | None = None,
     drop_remainder: bool = True,
+    layout: DatasetLayout = OURS,
+    image_size: int | None = None,
 ) -> TrainingData:
     """Reads the dataset, applies ``regime`` (default: the standard one) to its training split; returns the
     loader, the statistics and the held-out (``split == "validation"``) episodes as a store.
 
     The statistics and tokenizer saved next to the dataset are used when present (our datasets); a missing one
-    (an external RLDS dataset) is computed from all its training episodes (``saved_statistics``).
+    (an external RLDS dataset) is computed from all its training episodes (``saved_statistics``). ``layout``
+    and ``image_size``: an external dataset's keys, and the size its images are resized to
+    (``rlds.read_episodes``).
     """
     dataset_dir = pathlib.Path(dataset_dir)
-    episodes = read_episodes(dataset_dir)
+    episodes = read_episodes(dataset_dir, layout=layout, image_size=image_size)
     training = [episode for episode in episodes if episode.split != "validation"]
     held_out = [episode for episode in episodes if episode.split == "validation"]
     if not training:

@@ -5,7 +5,8 @@ action, reward, discount, is_first, is_last, is_terminal, language_instruction}`
 read through one path. Our own datasets are written as ``array_record`` with ``Tensor`` features (images
 zlib-compressed), which tensorflow-datasets writes and reads without TensorFlow. Reading an external dataset
 stored as tfrecord (a real LIBERO or Bridge download) goes through ``as_dataset`` and needs TensorFlow
-(``pip install 'mee-jax[rlds]'``).
+(``pip install 'mee-jax[rlds]'``); a :class:`mee_jax.data.layout.DatasetLayout` says where such a dataset keeps
+its cameras and state, and its images are resized to the run's size as they are read.
 
 On disk a dataset is the usual TFDS directory ``<root>/<name>/<version>/`` (``dataset_info.json``,
 ``features.json``, the ``.array_record`` shards); the normalisation statistics and the tokenizer are saved
@@ -25,6 +26,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from mee_jax.batch import ACTION_DIM, STATE_DIM
+from mee_jax.data.layout import OURS, DatasetLayout, pad_state, resize_images
 
 # 1.1.0: ``observation/object_state``, optional cameras, ``episode_metadata/split``.
 VERSION = "1.1.0"
@@ -308,16 +310,32 @@ def _text(value: Any) -> str:
     return value.decode("utf-8") if isinstance(value, bytes) else str(value)
 
 
-def _episode_from_example(example: dict, *, where: str) -> Episode:
+def _episode_from_example(example: dict, *, where: str, layout: DatasetLayout = OURS,
+                          image_size: int | None = None) -> Episode:
     """Stacks the decoded steps of one RLDS example (from a data source or ``as_dataset``) into an
-    ``Episode``."""
+    ``Episode``, taking the cameras, state and object state from ``layout``'s keys. For an external layout
+    every key it names must be present, the state is zero-padded to ``STATE_DIM`` and the images are resized
+    to ``image_size`` (None: kept)."""
     steps = _nested_get(example, "steps", where)
     steps = list(steps)
     if not steps:
         raise DatasetError(f"{where}: key 'steps' is empty")
-    columns = {key: [_nested_get(step, key, where) for step in steps] for key in REQUIRED_STEP_KEYS}
-    optional = {key: np.stack([_nested_get(step, key, where) for step in steps])
-                for key in OPTIONAL_STEP_KEYS if _has_key(steps[0], key)}
+    ours = {"observation/state": layout.state, "observation/image": layout.image,
+            "observation/wrist_image": layout.wrist_image, "observation/object_state": layout.object_state}
+    columns = {key: [_nested_get(step, ours.get(key, key), where) for step in steps] for key in REQUIRED_STEP_KEYS}
+    optional = {key: np.stack([_nested_get(step, ours[key], where) for step in steps])
+                for key in OPTIONAL_STEP_KEYS
+                if ours[key] is not None and (layout.external or _has_key(steps[0], ours[key]))}
+    if layout.external:
+        state = np.stack(columns["observation/state"])
+        if state.ndim != 2 or state.shape[1] != layout.state_dim:
+            raise DatasetError(f"{where}: key {layout.state!r} has per-step shape {state.shape[1:]}, but dataset "
+                               f"layout {layout.name!r} says state_dim {layout.state_dim}")
+        columns["observation/state"] = pad_state(state, where=where, key=layout.state)
+        if image_size is not None:
+            for key in CAMERA_STEP_KEYS:
+                if key in optional:
+                    optional[key] = resize_images(np.asarray(optional[key], np.uint8), image_size)
     metadata = {
         key: _text(value) if isinstance(value, bytes) else value
         for key, value in example.get("episode_metadata", {}).items()
@@ -363,12 +381,17 @@ def step_tensor_features(features: F.FeaturesDict) -> dict[str, F.Tensor]:
     return flat
 
 
-def check_declared_shapes(features: F.FeaturesDict, *, dataset: str) -> None:
+def check_declared_shapes(features: F.FeaturesDict, *, dataset: str, layout: DatasetLayout = OURS) -> None:
     """Raises ``DatasetError`` naming ``dataset``, the feature and both shapes unless the step shapes declared
     in ``features.json`` fit the batch contract (state and action sizes; cameras ``(H, W, 3)``, both alike).
+    For an external ``layout``, every key it names must be declared, the state with ``layout.state_dim``
+    values, and the cameras may differ in size (each is resized to the run's).
 
     Checked before decoding, so that an edited ``features.json`` is named instead of failing deep in TFDS.
     """
+    if layout.external:
+        _check_layout_keys(features, dataset=dataset, layout=layout)
+        return
     tensors = step_tensor_features(features)
     for key, expected in CONTRACT_STEP_SHAPES.items():
         if key in tensors and tuple(tensors[key].shape) != expected:
@@ -388,6 +411,26 @@ def check_declared_shapes(features: F.FeaturesDict, *, dataset: str) -> None:
             f"dataset {dataset!r}: features.json declares 'steps/observation/image' with shape "
             f"{cameras['observation/image']} but 'steps/observation/wrist_image' with {cameras['observation/wrist_image']}"
         )
+
+
+def _check_layout_keys(features: F.FeaturesDict, *, dataset: str, layout: DatasetLayout) -> None:
+    """The external-layout half of :func:`check_declared_shapes`."""
+    named = {"state": layout.state, "action": "action", **layout.camera_keys, "object_state": layout.object_state}
+    for part, key in named.items():
+        if key is None:
+            continue
+        feature = step_feature(features, key)
+        if feature is None:
+            raise DatasetError(f"dataset {dataset!r}: dataset layout {layout.name!r} reads its {part} from "
+                               f"'steps/{key}', which features.json does not declare")
+        shape = tuple(getattr(feature, "shape", ()) or ())
+        expected = {"state": (layout.state_dim,), "action": (ACTION_DIM,)}.get(part)
+        if expected is not None and shape != expected:
+            raise DatasetError(f"dataset {dataset!r}: features.json declares 'steps/{key}' with shape {shape}, "
+                               f"but dataset layout {layout.name!r} expects {expected}")
+        if part in ("image", "wrist_image") and (len(shape) != 3 or shape[-1] != 3):
+            raise DatasetError(f"dataset {dataset!r}: features.json declares 'steps/{key}' with shape {shape}, "
+                               "but a camera must be (H, W, 3)")
 
 
 def _proto_values(feature: Any) -> Any:
@@ -531,22 +574,25 @@ def _examples(builder: tfds.core.DatasetBuilder, split: str) -> Iterator[dict]:
     yield from tfds.as_numpy(builder.as_dataset(split=split))
 
 
-def read_episodes(dataset_dir: str | pathlib.Path, split: str = "train") -> list[Episode]:
+def read_episodes(dataset_dir: str | pathlib.Path, split: str = "train", *, layout: DatasetLayout = OURS,
+                  image_size: int | None = None) -> list[Episode]:
     """All episodes of an RLDS dataset directory (the one holding ``dataset_info.json``), validated.
 
-    Works for our datasets and for external RLDS datasets with the LIBERO feature names. Where the metadata
-    has no ``task_id`` (external datasets), tasks are numbered by their sorted distinct instructions.
+    Works for our datasets and for external RLDS datasets: with the LIBERO feature names as they are, with
+    other names through ``layout`` (``mee_jax.data.layout``), whose images are then resized to ``image_size``
+    as each episode is read (None: kept) and whose state is zero-padded to the contract's size. Where the
+    metadata has no ``task_id`` (external datasets), tasks are numbered by their sorted distinct instructions.
     """
     dataset_dir = pathlib.Path(dataset_dir)
     if not (dataset_dir / "dataset_info.json").exists():
         raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
     builder = tfds.builder_from_directory(str(dataset_dir))
     name = builder.info.full_name
-    check_declared_shapes(builder.info.features, dataset=name)
+    check_declared_shapes(builder.info.features, dataset=name, layout=layout)
     episodes = []
     for index, example in enumerate(_examples(builder, split)):
         where = f"dataset {name!r}, episode {index}"
-        episode = _episode_from_example(example, where=where)
+        episode = _episode_from_example(example, where=where, layout=layout, image_size=image_size)
         validate_episode(episode, dataset=name, index=index)
         episodes.append(episode)
     if not episodes:

@@ -74,6 +74,16 @@ class CheckpointPolicy:
         return {"params": params, **history, "obs_mask": jnp.zeros((num_envs, t), bool),
                 "execution": execution}
 
+    def _check_resolution(self, observation: dict) -> None:
+        """Camera images must have the size the policy was trained at (shapes are static: checked at trace
+        time, so a jitted step pays nothing)."""
+        s = self.image_size
+        for key in ("image", "wrist_image"):
+            if key in observation and tuple(observation[key].shape[-3:-1]) != (s, s):
+                height, width = observation[key].shape[-3:-1]
+                raise ValueError(f"observation {key!r} is {height}x{width} px, but the policy was trained at "
+                                 f"{s}x{s} (the run's image_size): render or resize the cameras to {s} px")
+
     def init(self, num_envs: int) -> dict:
         raise TypeError("CheckpointPolicy needs its parameters: pass initial_carry(params, n) to the rollout")
 
@@ -81,6 +91,7 @@ class CheckpointPolicy:
         noise_rng, act_rng = jax.random.split(rng)
         keys = observation_keys(self.policy.config.observation)
         current = {key: state.obs[key] for key in keys}
+        self._check_resolution(current)
         current["state"] = normalize_state(current["state"], self.stats)
         if "object_state" in current:
             current["object_state"] = normalize_object_state(current["object_state"], self.stats)

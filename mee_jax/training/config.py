@@ -18,6 +18,7 @@ from typing import Any
 
 from envs import SUITES
 from mee_jax.batch import OBSERVATION_MODES
+from mee_jax.data.layout import check_layout_name
 from mee_jax.data.regimes import IMBALANCE_TASKS, DataRegime
 from mee_jax.losses import GRANULARITIES, Objective
 from mee_jax.models import GENERATIVE_POLICIES, POLICY_NAMES, PRESET_NAMES, REGRESSION_POLICIES
@@ -30,7 +31,9 @@ class TrainConfig:
     """What to train, on what data, with which objective, for how long.
 
     Data: the dataset of ``suite`` with ``demos_per_task`` expert demonstrations per task at ``image_size``
-    pixels, built under the cache directory on first use (or read from ``dataset_dir``), shaped by the regime
+    pixels, built under the cache directory on first use (or read from ``dataset_dir``, whose keys
+    ``dataset_layout`` names: ``mee_jax``, ours; ``libero`` or ``bridge``, those releases, their images resized
+    to ``image_size``; or a JSON file, see ``mee_jax.data.layout``), shaped by the regime
     fields (``few_shot_fraction``, ``imbalance_minority_demos`` with ``imbalance_tasks``, ``image_noise``,
     ``action_noise`` with ``action_noise_draw``) on its training split. ``observation`` (``rgb``, ``low_dim``, ``rgb_low_dim``; see
     ``mee_jax.batch``) is what the policy sees besides proprioception and the instruction; a ``low_dim`` run
@@ -76,6 +79,7 @@ class TrainConfig:
     demos_per_task: int = 50
     image_size: int = 128
     dataset_dir: str | None = None
+    dataset_layout: str = "mee_jax"
     few_shot_fraction: float | None = None
     imbalance_minority_demos: int | None = None
     imbalance_tasks: str = "random"
@@ -163,6 +167,10 @@ class TrainConfig:
         for name in ("augment_shift", "warmup_steps", "validate_every", "eval_trials"):
             _check_at_least(name, getattr(self, name), 0)
         _check_at_least("image_size", self.image_size, 8)
+        check_layout_name(self.dataset_layout)
+        if self.dataset_layout != "mee_jax" and self.dataset_dir is None:
+            raise ValueError(f"dataset_layout {self.dataset_layout!r} is for an external dataset: pass its "
+                             "--dataset-dir (the expert datasets built here have the mee_jax layout)")
         self._check_model_overrides()
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps} (leave it unset, or pass --steps none, to train "

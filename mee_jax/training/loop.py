@@ -22,6 +22,7 @@ from flax import jax_utils
 
 from mee_jax.data import cache
 from mee_jax.data.checks import check_dataset_matches, describe_dataset
+from mee_jax.data.layout import resolve_layout
 from mee_jax.data.loader import load_training_data, split_for_devices, validation_batches
 from mee_jax.models import make_policy
 from mee_jax.training import checkpoint
@@ -119,12 +120,24 @@ def _raise_stop(signum, frame):
     raise _StopRequested(signal.Signals(signum).name)
 
 
+def _check_training_resolution(store, config: TrainConfig, dataset_dir: pathlib.Path) -> None:
+    """The images a run trains on must have the size it is evaluated at (``image_size``: the environment
+    renders its cameras at that size), whatever the dataset declared."""
+    for key in ("image", "wrist_image"):
+        images = getattr(store, key)
+        if images is not None and images.shape[1:3] != (config.image_size, config.image_size):
+            raise ValueError(f"dataset {dataset_dir}: key 'observation/{key}' holds {images.shape[1]}x"
+                             f"{images.shape[2]} images, but the run trains and evaluates at --image-size "
+                             f"{config.image_size}")
+
+
 def _prepare(config: TrainConfig):
     """Everything a run reads before it writes: its dataset (built on first use), the batches, the policy, the
     held-out validator, the number of steps and the devices."""
+    layout = resolve_layout(config.dataset_layout)  # a bad layout file fails before a dataset is built
     dataset_dir = dataset_dir_for(config)
     check_dataset_matches(dataset_dir, suite=config.suite, image_size=config.image_size,
-                          needs_cameras="rgb" in config.observation)
+                          needs_cameras="rgb" in config.observation, layout=layout)
     # history and chunk: the preset's, or the run's action_chunk
     window = make_policy(config.policy, config.model_preset, **config.model_overrides()).config
     data = load_training_data(
@@ -134,7 +147,10 @@ def _prepare(config: TrainConfig):
         chunk=window.chunk,
         seed=config.seed,
         regime=config.regime(),
+        layout=layout,
+        image_size=config.image_size,
     )
+    _check_training_resolution(data.loader.store, config, dataset_dir)
     policy = policy_for(config, data.tokenizer, data.stats)
     validator = None
     if data.validation is not None and config.validate_every > 0:
