@@ -142,7 +142,10 @@ def _per_device(x: jax.ShapeDtypeStruct) -> jax.ShapeDtypeStruct:
     return jax.ShapeDtypeStruct((1, *x.shape), x.dtype)
 
 
-@pytest.mark.parametrize("name", ["bc_rnn", "bc_transformer", "bc_diffusion", "flow_matching"])
+# One policy in the fast tier; the other three compile a model each (about 10 s apiece on 2 cores).
+@pytest.mark.parametrize("name", [pytest.param("bc_rnn", marks=pytest.mark.slow), "bc_transformer",
+                                  pytest.param("bc_diffusion", marks=pytest.mark.slow),
+                                  pytest.param("flow_matching", marks=pytest.mark.slow)])
 def test_window_granularity_gives_one_sample_per_window_of_every_policy(name):
     """Every policy's errors have a window axis before K, so "window" makes N = B samples (R·B for the
     generative heads' R noise draws), each of T·K·D (P·K·D) entries. Shapes only: nothing is compiled."""
