@@ -6,9 +6,10 @@ History steps before the episode start repeat the first observation and have ``o
 past the episode end repeat the last action and have ``action_mask`` False (so do all chunk steps of padded
 history steps).
 
-The episodes are held in memory, concatenated step by step, already normalised, so a batch is a handful of
-NumPy gathers. (An LIBERO-sized suite at 128x128 is ~7 GB of images; a lazy reader is the way to go beyond
-RAM.)
+By default the episodes are held in memory, concatenated step by step, already normalised, so a batch is a
+handful of NumPy gathers (``EpisodeStore``). A LIBERO-sized suite at 128x128 is ~7 GB of images: beyond RAM,
+``data_source="array_record"`` reads the episodes a batch needs from the dataset's files instead
+(``mee_jax.data.disk_store``), with the same batches.
 """
 
 from __future__ import annotations
@@ -19,12 +20,13 @@ import pathlib
 import queue
 import threading
 from collections.abc import Iterator, Sequence
+from typing import Protocol
 
 import jax
 import numpy as np
 
 from mee_jax.batch import TOKEN_LENGTH
-from mee_jax.data import noise
+from mee_jax.data import disk_store, noise
 from mee_jax.data.layout import OURS, DatasetLayout
 from mee_jax.data.regimes import DataRegime, apply_regime
 from mee_jax.data.rlds import DatasetError, Episode, read_episodes
@@ -63,6 +65,15 @@ class EpisodeStore:
     @property
     def num_steps(self) -> int:
         return len(self.actions)
+
+    def windows(self, steps: np.ndarray, history: int, chunk: int) -> Batch:
+        """The windows ending at the flat step indices ``steps`` (B,): ``gather_windows``."""
+        return gather_windows(self, steps, history, chunk)
+
+    def frame_shape(self, key: str) -> tuple[int, ...] | None:
+        """The per-step shape of ``key`` (``"image"``, ``"state"``...), None where the store has none."""
+        value = getattr(self, key)
+        return None if value is None else value.shape[1:]
 
 
 def build_store(
@@ -118,21 +129,29 @@ def build_store(
     )
 
 
+def window_times(time: np.ndarray, length: np.ndarray, history: int, chunk: int) -> tuple[np.ndarray, ...]:
+    """Episode-time indices of the windows ending at episode time ``time`` (B,) of episodes of ``length`` (B,):
+    ``(obs_time (B, T), obs_mask (B, T), action_time (B, T, K), action_mask (B, T, K))``, padding clamped to the
+    first observation and the last action (``mee_jax.batch``'s contract). Shared by the in-memory and the
+    on-disk store, so that both give the same windows."""
+    length = length[:, None, None]  # (B, 1, 1)
+    history_time = time[:, None] + np.arange(1 - history, 1)  # (B, T), episode time, < 0 is padding
+    obs_mask = history_time >= 0
+    obs_time = np.maximum(history_time, 0)
+    chunk_time = obs_time[:, :, None] + np.arange(chunk)  # (B, T, K)
+    action_mask = obs_mask[:, :, None] & (chunk_time < length)
+    return obs_time, obs_mask, np.minimum(chunk_time, length - 1), action_mask
+
+
 def gather_windows(store: EpisodeStore, steps: np.ndarray, history: int, chunk: int) -> Batch:
     """The batch of windows ending at the flat step indices ``steps`` (B,), per the ``mee_jax.batch``
     contract."""
     episode = store.step_episode[steps]
-    start = store.episode_start[episode][:, None]  # (B, 1)
-    length = store.episode_length[episode][:, None, None]  # (B, 1, 1)
-    history_time = (steps[:, None] - start) + np.arange(
-        1 - history, 1
-    )  # (B, T), episode time, < 0 is padding
-    obs_mask = history_time >= 0
-    clamped_time = np.maximum(history_time, 0)
-    obs_index = start + clamped_time
-    chunk_time = clamped_time[:, :, None] + np.arange(chunk)  # (B, T, K)
-    action_mask = obs_mask[:, :, None] & (chunk_time < length)
-    action_index = start[:, :, None] + np.minimum(chunk_time, length - 1)
+    start = store.episode_start[episode]  # (B,)
+    obs_time, obs_mask, action_time, action_mask = window_times(
+        steps - start, store.episode_length[episode], history, chunk)
+    obs_index = start[:, None] + obs_time
+    action_index = start[:, None, None] + action_time
     optional = {key: np.take(getattr(store, key), obs_index, axis=0)
                 for key in ("image", "wrist_image", "object_state") if getattr(store, key) is not None}
     return {
@@ -146,6 +165,18 @@ def gather_windows(store: EpisodeStore, steps: np.ndarray, history: int, chunk: 
     }
 
 
+class WindowStore(Protocol):
+    """What ``BatchLoader`` and ``validation_batches`` sample from: ``EpisodeStore`` (in memory) or
+    ``mee_jax.data.disk_store.DiskEpisodeStore`` (read by record index from the ``array_record`` files)."""
+
+    @property
+    def num_steps(self) -> int: ...
+
+    def windows(self, steps: np.ndarray, history: int, chunk: int) -> Batch: ...
+
+    def frame_shape(self, key: str) -> tuple[int, ...] | None: ...
+
+
 @dataclasses.dataclass(frozen=True)
 class BatchLoader:
     """Shuffled batches of windows: epoch e visits every step once in the order of ``default_rng([seed, e])``.
@@ -156,7 +187,7 @@ class BatchLoader:
     resumed run sees the same noise as an uninterrupted one.
     """
 
-    store: EpisodeStore
+    store: WindowStore
     batch_size: int
     history: int
     chunk: int
@@ -187,7 +218,7 @@ class BatchLoader:
         order = np.random.default_rng([self.seed, epoch]).permutation(self.store.num_steps)
         for index in range(start, self.batches_per_epoch):
             steps = order[index * self.batch_size : (index + 1) * self.batch_size]
-            batch = gather_windows(self.store, steps, self.history, self.chunk)
+            batch = self.store.windows(steps, self.history, self.chunk)
             if self.action_noise is not None:
                 rng = np.random.default_rng([self.seed, epoch, index, _PER_BATCH_ACTION_NOISE])
                 batch["actions"] = noise.corrupt_normalized_actions(self.action_noise, batch["actions"], rng)
@@ -309,7 +340,7 @@ class TrainingData:
     tokenizer: InstructionTokenizer
     regime_record: dict
     dataset_dir: pathlib.Path
-    validation: EpisodeStore | None = None  # the held-out demonstrations (clean, never in the regime)
+    validation: WindowStore | None = None  # the held-out demonstrations (clean, never in the regime)
 
 
 def load_training_data(
@@ -323,6 +354,8 @@ def load_training_data(
     drop_remainder: bool = True,
     layout: DatasetLayout = OURS,
     image_size: int | None = None,
+    data_source: str = "memory",
+    max_cached_episodes: int | None = None,
 ) -> TrainingData:
     """Reads the dataset, applies ``regime`` (default: the standard one) to its training split; returns the
     loader, the statistics and the held-out (``split == "validation"``) episodes as a store.
@@ -331,17 +364,31 @@ def load_training_data(
     (an external RLDS dataset) is computed from all its training episodes (``saved_statistics``). ``layout``
     and ``image_size``: an external dataset's keys, and the size its images are resized to
     (``rlds.read_episodes``).
+
+    ``data_source`` (one of ``disk_store.DATA_SOURCES``): ``"memory"`` holds every episode in RAM
+    (``EpisodeStore``); ``"array_record"`` reads them by record index from the dataset's files into a cache of
+    ``max_cached_episodes`` (default ``disk_store.DEFAULT_MAX_CACHED_EPISODES``) decoded episodes
+    (``disk_store.DiskEpisodeStore``), for datasets larger than memory. Both give the same batches.
     """
     dataset_dir = pathlib.Path(dataset_dir)
-    episodes = read_episodes(dataset_dir, layout=layout, image_size=image_size)
-    training = [episode for episode in episodes if episode.split != "validation"]
-    held_out = [episode for episode in episodes if episode.split == "validation"]
-    if not training:
-        raise DatasetError(f"dataset {str(dataset_dir)!r}: every episode is in the validation split")
-    stats, tokenizer = saved_statistics(dataset_dir, training)
-    selected, record = apply_regime(training, regime or DataRegime(), dataset=str(dataset_dir))
-    store = build_store(selected, stats, tokenizer, dataset=str(dataset_dir))
-    validation = build_store(held_out, stats, tokenizer, dataset=str(dataset_dir)) if held_out else None
+    if data_source not in disk_store.DATA_SOURCES:
+        raise ValueError(f"data_source must be one of {', '.join(disk_store.DATA_SOURCES)}; got {data_source!r}")
+    if data_source == "array_record":
+        opened = disk_store.open_disk_stores(
+            dataset_dir, regime=regime, layout=layout, image_size=image_size,
+            max_cached_episodes=max_cached_episodes or disk_store.DEFAULT_MAX_CACHED_EPISODES)
+        store, validation = opened.training, opened.validation
+        stats, tokenizer, record = opened.stats, opened.tokenizer, opened.regime_record
+    else:
+        episodes = read_episodes(dataset_dir, layout=layout, image_size=image_size)
+        training = [episode for episode in episodes if episode.split != "validation"]
+        held_out = [episode for episode in episodes if episode.split == "validation"]
+        if not training:
+            raise DatasetError(f"dataset {str(dataset_dir)!r}: every episode is in the validation split")
+        stats, tokenizer = saved_statistics(dataset_dir, training)
+        selected, record = apply_regime(training, regime or DataRegime(), dataset=str(dataset_dir))
+        store = build_store(selected, stats, tokenizer, dataset=str(dataset_dir))
+        validation = build_store(held_out, stats, tokenizer, dataset=str(dataset_dir)) if held_out else None
     regime = regime or DataRegime()
     per_batch_noise = regime.action_noise if regime.action_noise_draw == "per_batch" else None
     loader = BatchLoader(store, batch_size, history, chunk, seed=seed, drop_remainder=drop_remainder,
@@ -349,7 +396,7 @@ def load_training_data(
     return TrainingData(loader, stats, tokenizer, record, dataset_dir, validation)
 
 
-def validation_batches(store: EpisodeStore, history: int, chunk: int, batch_size: int,
+def validation_batches(store: WindowStore, history: int, chunk: int, batch_size: int,
                        max_windows: int) -> list[Batch]:
     """A fixed set of held-out windows, at most ``max_windows`` steps evenly spaced over all held-out steps, in
     batches of ``batch_size`` (the last one padded by repeating its first window, with ``action_mask`` False, so
@@ -361,7 +408,7 @@ def validation_batches(store: EpisodeStore, history: int, chunk: int, batch_size
     for first in range(0, len(steps), batch_size):
         chosen = steps[first:first + batch_size]
         padding = batch_size - len(chosen)
-        batch = gather_windows(store, np.concatenate([chosen, np.full(padding, chosen[0])]), history, chunk)
+        batch = store.windows(np.concatenate([chosen, np.full(padding, chosen[0])]), history, chunk)
         batch["action_mask"][len(chosen):] = False
         batches.append(batch)
     return batches

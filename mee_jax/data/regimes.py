@@ -172,35 +172,49 @@ def _select(episodes: Sequence[Episode], regime: DataRegime, dataset: str) -> tu
     return sorted(kept), extra
 
 
-def apply_regime(
+def select_regime(
     episodes: Sequence[Episode], regime: DataRegime, *, dataset: str = "?"
-) -> tuple[list[Episode], dict]:
-    """The episodes a run under ``regime`` trains on, and the record of the regime for the run's config."""
+) -> tuple[list[int], dict]:
+    """The positions (in ``episodes``, ascending) of the demonstrations a run under ``regime`` trains on, and
+    the record of the regime for the run's config. Reads only each episode's ``task_id`` and ``episode_id``,
+    so a lazy store can select from an index of its episodes without their steps."""
     if not episodes:
         raise DatasetError(f"dataset {dataset!r}: no episodes to apply the regime to")
     kept, extra = _select(episodes, regime, dataset)
-    selected = [episodes[position] for position in kept]
-    corrupted = []
-    for position, episode in zip(kept, selected):
-        changes = {}
-        if regime.image_noise is not None:
-            if episode.image is None or episode.wrist_image is None:
-                raise DatasetError(f"dataset {dataset!r}: image_noise {regime.image_noise!r} needs both cameras, "
-                                   f"episode {episode.episode_id!r} lacks one (a low-dim dataset?)")
-            rng = np.random.default_rng([regime.seed, _IMAGE_NOISE, position])
-            changes["image"] = noise.corrupt_images(regime.image_noise, episode.image, rng)
-            changes["wrist_image"] = noise.corrupt_images(regime.image_noise, episode.wrist_image, rng)
-        if regime.action_noise is not None and regime.action_noise_draw == "once":
-            rng = np.random.default_rng([regime.seed, _ACTION_NOISE, position])
-            changes["action"] = noise.corrupt_actions(regime.action_noise, episode.action, rng)
-        corrupted.append(dataclasses.replace(episode, **changes) if changes else episode)
     counts: dict[int, int] = defaultdict(int)
-    for episode in corrupted:
-        counts[episode.task_id] += 1
+    for position in kept:
+        counts[episodes[position].task_id] += 1
     record = {
         **regime.to_dict(),
         **extra,
         "demos_per_task": {str(task): count for task, count in sorted(counts.items())},
-        "kept_episode_ids": [episode.episode_id for episode in corrupted],
+        "kept_episode_ids": [episodes[position].episode_id for position in kept],
     }
-    return corrupted, record
+    return kept, record
+
+
+def corrupt_episode(episode: Episode, position: int, regime: DataRegime, *, dataset: str = "?") -> Episode:
+    """``episode`` (at ``position`` in the training split) with the regime's image and once-drawn action noise.
+
+    The noise is drawn from streams seeded by ``position`` alone, so corrupting one episode when it is read
+    (the on-disk store) gives the same arrays as corrupting all of them up front (``apply_regime``)."""
+    changes = {}
+    if regime.image_noise is not None:
+        if episode.image is None or episode.wrist_image is None:
+            raise DatasetError(f"dataset {dataset!r}: image_noise {regime.image_noise!r} needs both cameras, "
+                               f"episode {episode.episode_id!r} lacks one (a low-dim dataset?)")
+        rng = np.random.default_rng([regime.seed, _IMAGE_NOISE, position])
+        changes["image"] = noise.corrupt_images(regime.image_noise, episode.image, rng)
+        changes["wrist_image"] = noise.corrupt_images(regime.image_noise, episode.wrist_image, rng)
+    if regime.action_noise is not None and regime.action_noise_draw == "once":
+        rng = np.random.default_rng([regime.seed, _ACTION_NOISE, position])
+        changes["action"] = noise.corrupt_actions(regime.action_noise, episode.action, rng)
+    return dataclasses.replace(episode, **changes) if changes else episode
+
+
+def apply_regime(
+    episodes: Sequence[Episode], regime: DataRegime, *, dataset: str = "?"
+) -> tuple[list[Episode], dict]:
+    """The episodes a run under ``regime`` trains on, and the record of the regime for the run's config."""
+    kept, record = select_regime(episodes, regime, dataset=dataset)
+    return [corrupt_episode(episodes[position], position, regime, dataset=dataset) for position in kept], record

@@ -546,6 +546,57 @@ def _read_records(path: pathlib.Path, first_only: bool = False) -> list[bytes]:
         ) from None
 
 
+def decode_record(record: bytes, features: F.FeaturesDict, *, where: str) -> dict:
+    """The decoded example of one serialised ``array_record`` episode, first checked against the declared
+    feature shapes (``check_stored_sizes``); errors name ``where`` (the dataset and episode)."""
+    check_stored_sizes(record, features, where=where)
+    try:
+        return features.deserialize_example_np(record)
+    except ValueError as error:  # a shape mismatch check_stored_sizes could not see
+        raise DatasetError(f"{where}: cannot decode the episode: {' '.join(str(error).split())}") from None
+
+
+def episode_from_record(record: bytes, features: F.FeaturesDict, *, dataset: str, index: int,
+                        layout: DatasetLayout = OURS, image_size: int | None = None) -> Episode:
+    """Episode ``index`` of ``dataset`` from its serialised record, decoded and validated as
+    :func:`read_episodes` does (its ``task_id`` is the stored one: -1 where the metadata has none)."""
+    where = f"dataset {dataset!r}, episode {index}"
+    example = decode_record(record, features, where=where)
+    episode = _episode_from_example(example, where=where, layout=layout, image_size=image_size)
+    validate_episode(episode, dataset=dataset, index=index)
+    return episode
+
+
+def open_shards(dataset_dir: str | pathlib.Path, split: str = "train") -> tuple[tfds.core.DatasetBuilder, list]:
+    """The TFDS builder of an ``array_record`` dataset directory and one random-access
+    ``ArrayRecordReader`` per shard of ``split``, in episode order (the caller closes them). A dataset stored
+    otherwise (tfrecord), a missing split or an unreadable shard is a ``DatasetError`` naming it."""
+    from array_record.python import array_record_module
+
+    dataset_dir = pathlib.Path(dataset_dir)
+    if not (dataset_dir / "dataset_info.json").exists():
+        raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
+    builder = tfds.builder_from_directory(str(dataset_dir))
+    file_format = builder.info.file_format
+    if file_format is None or file_format.value != "array_record":
+        raise DatasetError(f"dataset {str(dataset_dir)!r} is stored as {file_format.value if file_format else '?'}, "
+                           "not array_record: it cannot be read by record index (use --data-source memory)")
+    if split not in builder.info.splits:
+        raise DatasetError(f"dataset {str(dataset_dir)!r} has no split {split!r}")
+    readers = []
+    for path in builder.info.splits[split].filepaths:
+        path = pathlib.Path(str(path))
+        if not path.exists():
+            raise DatasetFileError(f"{path}: missing array_record file of the dataset (deleted? rebuild the dataset)")
+        try:
+            # Random access: no readahead (the default reads ahead for a sequential scan).
+            readers.append(array_record_module.ArrayRecordReader(str(path), "readahead_buffer_size:0"))
+        except RuntimeError as error:
+            raise DatasetFileError(f"{path}: unreadable array_record file, truncated or corrupt (rebuild the "
+                                   f"dataset): {' '.join(str(error).split())}") from None
+    return builder, readers
+
+
 def _examples(builder: tfds.core.DatasetBuilder, split: str) -> Iterator[dict]:
     """The decoded examples of ``split``; for ``array_record`` datasets each is checked against the declared
     feature shapes (``check_stored_sizes``) before TFDS decodes it."""
@@ -556,12 +607,7 @@ def _examples(builder: tfds.core.DatasetBuilder, split: str) -> Iterator[dict]:
         index = 0
         for path in builder.info.splits[split].filepaths:
             for record in _read_records(pathlib.Path(str(path))):
-                where = f"dataset {name!r}, episode {index}"
-                check_stored_sizes(record, features, where=where)
-                try:
-                    yield features.deserialize_example_np(record)
-                except ValueError as error:  # a shape mismatch check_stored_sizes could not see
-                    raise DatasetError(f"{where}: cannot decode the episode: {' '.join(str(error).split())}") from None
+                yield decode_record(record, features, where=f"dataset {name!r}, episode {index}")
                 index += 1
         return
     try:

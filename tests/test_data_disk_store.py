@@ -1,0 +1,62 @@
+"""The on-disk store (``mee_jax.data.disk_store``) yields the in-memory store's batches, with a bounded cache."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from mee_jax.data import loader, rlds
+from mee_jax.data.regimes import DataRegime
+from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
+
+
+@pytest.fixture(scope="module")
+def toy_dataset(tmp_path_factory):
+    """Eight episodes of 3-9 steps over three tasks, the last two held out; statistics saved beside them."""
+    episodes = [synthetic_episode(seed, num_steps=3 + seed % 7, image_size=8, task_id=seed % 3,
+                                  split="validation" if seed >= 8 else "train") for seed in range(10)]
+    dataset_dir = rlds.write_dataset(episodes, root=tmp_path_factory.mktemp("disk"), name="toy", image_size=8,
+                                     object_state_dim=SYNTHETIC_OBJECT_STATE_DIM)
+    loader.save_dataset_statistics(dataset_dir, [e for e in episodes if e.split == "train"])
+    return dataset_dir
+
+
+def _both(dataset_dir, **kwargs):
+    memory = loader.load_training_data(dataset_dir, **kwargs)
+    disk = loader.load_training_data(dataset_dir, data_source="array_record", max_cached_episodes=2, **kwargs)
+    return memory, disk
+
+
+def _assert_same_batches(first, second, count):
+    for a, b in itertools.islice(zip(first, second), count):
+        assert set(a) == set(b)
+        for key in a:
+            assert a[key].dtype == b[key].dtype, key
+            assert np.array_equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("regime", [
+    None,
+    DataRegime(few_shot_fraction=0.5, seed=1),
+    DataRegime(image_noise="salt_and_pepper", action_noise="cauchy"),
+    DataRegime(action_noise="impulse", action_noise_draw="per_batch"),
+], ids=["standard", "few_shot", "noise_once", "noise_per_batch"])
+def test_the_disk_store_yields_the_in_memory_batches_within_its_cache(toy_dataset, regime):
+    memory, disk = _both(toy_dataset, batch_size=5, history=3, chunk=4, seed=2, regime=regime,
+                         drop_remainder=False)
+    assert disk.regime_record == memory.regime_record
+    assert disk.loader.store.num_steps == memory.loader.store.num_steps
+    per_epoch = memory.loader.batches_per_epoch
+    _assert_same_batches(iter(memory.loader), iter(disk.loader), 2 * per_epoch + 1)  # over epoch boundaries
+    _assert_same_batches(memory.loader.from_batch(per_epoch + 1), disk.loader.from_batch(per_epoch + 1), 2)
+    store = disk.loader.store
+    assert 0 < store.cached_episodes <= store.max_cached_episodes == 2
+    assert store.decoded_episodes > store.num_episodes  # evicted and decoded again: the bound held
+    _assert_same_batches(loader.validation_batches(memory.validation, 3, 4, 4, 10),
+                         loader.validation_batches(disk.validation, 3, 4, 4, 10), 10)
+    assert disk.loader.store.frame_shape("image") == memory.loader.store.frame_shape("image") == (8, 8, 3)
+
+
+def test_a_bad_data_source_is_named(toy_dataset):
+    with pytest.raises(ValueError, match=r"data_source must be one of memory, array_record; got 'disk'"):
+        loader.load_training_data(toy_dataset, batch_size=2, history=1, chunk=1, data_source="disk")
