@@ -141,9 +141,9 @@ def test_the_config_names_a_bad_layout_before_anything_runs():
 
 def test_training_images_of_another_size_than_the_run_are_an_error():
     config = dataclasses.replace(PRESETS["demo-rgb"], image_size=16)
-    store = types.SimpleNamespace(image=np.zeros((3, 16, 16, 3), np.uint8), wrist_image=None)
+    store = types.SimpleNamespace(frame_shape={"image": (16, 16, 3), "wrist_image": None}.get)
     _check_training_resolution(store, config, pathlib.Path("d"))  # the run's size: fine
-    store = types.SimpleNamespace(image=np.zeros((3, 32, 32, 3), np.uint8), wrist_image=None)
+    store = types.SimpleNamespace(frame_shape={"image": (32, 32, 3), "wrist_image": None}.get)
     with pytest.raises(ValueError, match=r"dataset d: key 'observation/image' holds 32x32 images, but the run "
                                          r"trains and evaluates at --image-size 16"):
         _check_training_resolution(store, config, pathlib.Path("d"))

@@ -27,6 +27,7 @@ from typing import Any
 
 from envs import SUITES
 from mee_jax.batch import OBSERVATION_MODES
+from mee_jax.data.disk_store import DATA_SOURCES
 from mee_jax.data.layout import check_layout_name
 from mee_jax.data.regimes import IMBALANCE_TASKS, DataRegime
 from mee_jax.losses import GRANULARITIES, Objective
@@ -87,7 +88,10 @@ class TrainConfig:
     trains on the suite's camera-less dataset and evaluates without rendering. The last
     ``validation_fraction`` of each task's demos are held out when the dataset is built; every
     ``validate_every`` steps (0: never) the policy's action chunks on up to ``validation_windows`` held-out
-    windows are compared with the expert's (``val_mse``, per dimension).
+    windows are compared with the expert's (``val_mse``, per dimension). ``data_source`` (``memory``,
+    ``array_record``) is where batches come from: every episode held in RAM, or read by record index from the
+    dataset's ``array_record`` files into a small cache (``mee_jax.data.disk_store``), for a dataset larger than
+    memory; both give the same batches.
 
     Policy: ``policy`` at ``model_preset``'s sizes. ``action_chunk`` replaces a regression policy's chunk length K
     (1: the single-step BC-RNN / BC-Transformer of LIBERO's baselines, executed with ``replan_steps`` 1);
@@ -127,6 +131,7 @@ class TrainConfig:
     image_size: int = 128
     dataset_dir: str | None = None
     dataset_layout: str = "mee_jax"
+    data_source: str = "memory"
     data: DataRegime = dataclasses.field(default_factory=DataRegime)
     validation_fraction: float = 0.1
     # policy
@@ -191,6 +196,7 @@ class TrainConfig:
             _check_at_least(name, getattr(self, name), 0)
         _check_at_least("image_size", self.image_size, 8)
         check_layout_name(self.dataset_layout)
+        _check_choice("data_source", self.data_source, DATA_SOURCES)
         if self.dataset_layout != "mee_jax" and self.dataset_dir is None:
             raise ValueError(f"dataset_layout {self.dataset_layout!r} is for an external dataset: pass its "
                              "--dataset-dir (the expert datasets built here have the mee_jax layout)")
@@ -410,6 +416,14 @@ def parse_flag(name: str, text: str) -> Any:
     return value
 
 
+# Help lines of ``train.py --help`` (the other flags are described in ``TrainConfig``'s docstring).
+FLAG_HELP = {
+    "data_source": "memory: hold every episode in RAM (default); array_record: read the episodes each batch needs "
+                   "from the dataset's array_record files (datasets larger than memory; same batches). "
+                   "One of: memory, array_record",
+}
+
+
 def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Namespace]:
     """The config of ``train.py``'s flags: ``--preset`` (default ``demo``) overridden by ``--field value``."""
     parser = argparse.ArgumentParser(description="Train a policy with MSE + MEE and evaluate it.")
@@ -422,7 +436,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Nam
     for name, group, field in _flags():
         base, optional = _flag_type(group, field)
         parser.add_argument("--" + name.replace("_", "-"), dest=name, type=_parse_value(base, optional, name),
-                            default=argparse.SUPPRESS, choices=choices.get(name), metavar=name.upper())
+                            default=argparse.SUPPRESS, choices=choices.get(name), metavar=name.upper(),
+                            help=FLAG_HELP.get(name))
         names.append(name)
     args = parser.parse_args(argv)
     # Only the flags given (``--steps none`` sets None: train for ``epochs`` epochs), by their flat names.
@@ -461,4 +476,5 @@ def _flag_choices() -> dict[str, tuple[str, ...]]:
         "image_noise": tuple(IMAGE_NOISES),
         "action_noise": tuple(ACTION_NOISES),
         "action_noise_draw": tuple(ACTION_NOISE_DRAWS),
+        "data_source": DATA_SOURCES,
     }

@@ -122,10 +122,10 @@ def _check_training_resolution(store, config: TrainConfig, dataset_dir: pathlib.
     """The images a run trains on must have the size it is evaluated at (``image_size``: the environment
     renders its cameras at that size), whatever the dataset declared."""
     for key in ("image", "wrist_image"):
-        images = getattr(store, key)
-        if images is not None and images.shape[1:3] != (config.image_size, config.image_size):
-            raise ValueError(f"dataset {dataset_dir}: key 'observation/{key}' holds {images.shape[1]}x"
-                             f"{images.shape[2]} images, but the run trains and evaluates at --image-size "
+        shape = store.frame_shape(key)  # (H, W, 3), None: no such camera
+        if shape is not None and shape[:2] != (config.image_size, config.image_size):
+            raise ValueError(f"dataset {dataset_dir}: key 'observation/{key}' holds {shape[0]}x"
+                             f"{shape[1]} images, but the run trains and evaluates at --image-size "
                              f"{config.image_size}")
 
 
@@ -147,6 +147,7 @@ def _prepare(config: TrainConfig):
         regime=config.data,
         layout=layout,
         image_size=config.image_size,
+        data_source=config.data_source,
     )
     _check_training_resolution(data.loader.store, config, dataset_dir)
     policy = policy_for(config, data.tokenizer, data.stats)
