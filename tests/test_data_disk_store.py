@@ -1,11 +1,15 @@
 """The on-disk store (``mee_jax.data.disk_store``) yields the in-memory store's batches, with a bounded cache."""
 
 import itertools
+import json
+import shutil
 
 import numpy as np
 import pytest
+from rlds_layouts import write_release
 
 from mee_jax.data import loader, rlds
+from mee_jax.data.layout import LAYOUTS
 from mee_jax.data.regimes import DataRegime
 from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
 
@@ -60,3 +64,24 @@ def test_the_disk_store_yields_the_in_memory_batches_within_its_cache(toy_datase
 def test_a_bad_data_source_is_named(toy_dataset):
     with pytest.raises(ValueError, match=r"data_source must be one of memory, array_record; got 'disk'"):
         loader.load_training_data(toy_dataset, batch_size=2, history=1, chunk=1, data_source="disk")
+
+
+def test_an_external_release_reads_the_same_from_disk(tmp_path):
+    # Bridge's layout: keys mapped, state padded, images resized, no task ids and no saved statistics.
+    directory, _ = write_release(tmp_path, "bridge", 32)
+    kwargs = {"batch_size": 4, "history": 2, "chunk": 3, "seed": 5, "layout": LAYOUTS["bridge"], "image_size": 16}
+    memory, disk = _both(directory, **kwargs)
+    assert np.array_equal(disk.stats.state_mean, memory.stats.state_mean)
+    assert disk.tokenizer.to_dict() == memory.tokenizer.to_dict()
+    _assert_same_batches(iter(memory.loader), iter(disk.loader), 2 * memory.loader.batches_per_epoch)
+    assert disk.loader.store.frame_shape("wrist_image") is None
+
+
+def test_a_dataset_not_stored_as_array_record_is_refused_in_one_line(toy_dataset, tmp_path):
+    copy = tmp_path / "toy" / toy_dataset.name
+    shutil.copytree(toy_dataset, copy)
+    info = json.loads((copy / "dataset_info.json").read_text())
+    (copy / "dataset_info.json").write_text(json.dumps({**info, "fileFormat": "tfrecord"}))
+    with pytest.raises(rlds.DatasetError, match=r"is stored as tfrecord, not array_record: it cannot be read by "
+                                                r"record index \(use --data-source memory\)$"):
+        loader.load_training_data(copy, batch_size=2, history=1, chunk=1, data_source="array_record")
