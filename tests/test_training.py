@@ -195,6 +195,16 @@ def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
     assert (run_dir / "curves.png").stat().st_size > 10_000  # written by train() itself at the end
 
 
+@pytest.mark.slow
+def test_a_run_reading_array_record_trains_on_the_batches_of_one_reading_memory(dataset_dir, tmp_path):
+    config = tiny_config(dataset_dir, steps=3, checkpoint_every=3)
+    memory = read_metrics(train(config, tmp_path / "memory") / "metrics.jsonl")
+    disk = read_metrics(train(dataclasses.replace(config, data_source="array_record"), tmp_path / "disk")
+                        / "metrics.jsonl")
+    assert [row["loss"] for row in disk] == [row["loss"] for row in memory]
+    assert TrainConfig.load(tmp_path / "disk" / "config.json").data_source == "array_record"
+
+
 @pytest.mark.parametrize("field, value", [
     ("learning_rate", float("nan")), ("learning_rate", 0.0), ("learning_rate", -1e-3), ("sigma", float("nan")),
     ("sigma_w", 0.0), ("alpha", float("nan")), ("alpha", -1.0), ("b1", 1.0), ("b2", -0.1),
@@ -202,7 +212,7 @@ def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
     ("validation_fraction", 1.0), ("steps", 0), ("steps", -5), ("demos_per_task", 0), ("batch_size", 0),
     ("image_size", 4), ("eval_trials", -1), ("suite", "kitchen"), ("policy", "bc_mlp"), ("model_preset", "huge"),
     ("observation", "depth"), ("granularity", "nope"), ("warmup_fraction", float("nan")),
-    ("imbalance_tasks", "nope"), ("adaptive_sigma_w", "maybe"),
+    ("imbalance_tasks", "nope"), ("adaptive_sigma_w", "maybe"), ("data_source", "disk"),
 ])
 def test_config_refuses_out_of_range_values(field, value):
     with pytest.raises(ValueError, match=field):
