@@ -199,8 +199,8 @@ def test_run_writes_config_metrics_checkpoints_and_plot(dataset_dir, tmp_path):
 def test_a_run_reading_array_record_trains_on_the_batches_of_one_reading_memory(dataset_dir, tmp_path):
     config = tiny_config(dataset_dir, steps=3, checkpoint_every=3)
     memory = read_metrics(train(config, tmp_path / "memory") / "metrics.jsonl")
-    disk = read_metrics(train(dataclasses.replace(config, data_source="array_record"), tmp_path / "disk")
-                        / "metrics.jsonl")
+    on_disk = dataclasses.replace(config, data_source="array_record", data_cache_episodes=2)
+    disk = read_metrics(train(on_disk, tmp_path / "disk") / "metrics.jsonl")
     assert [row["loss"] for row in disk] == [row["loss"] for row in memory]
     assert TrainConfig.load(tmp_path / "disk" / "config.json").data_source == "array_record"
 
@@ -213,6 +213,7 @@ def test_a_run_reading_array_record_trains_on_the_batches_of_one_reading_memory(
     ("image_size", 4), ("eval_trials", -1), ("suite", "kitchen"), ("policy", "bc_mlp"), ("model_preset", "huge"),
     ("observation", "depth"), ("granularity", "nope"), ("warmup_fraction", float("nan")),
     ("imbalance_tasks", "nope"), ("adaptive_sigma_w", "maybe"), ("data_source", "disk"),
+    ("data_cache_episodes", 0),
 ])
 def test_config_refuses_out_of_range_values(field, value):
     with pytest.raises(ValueError, match=field):

@@ -91,7 +91,7 @@ class TrainConfig:
     windows are compared with the expert's (``val_mse``, per dimension). ``data_source`` (``memory``,
     ``array_record``) is where batches come from: every episode held in RAM, or read by record index from the
     dataset's ``array_record`` files into a small cache (``mee_jax.data.disk_store``), for a dataset larger than
-    memory; both give the same batches.
+    memory, holding at most ``data_cache_episodes`` decoded episodes; both give the same batches.
 
     Policy: ``policy`` at ``model_preset``'s sizes. ``action_chunk`` replaces a regression policy's chunk length K
     (1: the single-step BC-RNN / BC-Transformer of LIBERO's baselines, executed with ``replan_steps`` 1);
@@ -132,6 +132,7 @@ class TrainConfig:
     dataset_dir: str | None = None
     dataset_layout: str = "mee_jax"
     data_source: str = "memory"
+    data_cache_episodes: int = 32
     data: DataRegime = dataclasses.field(default_factory=DataRegime)
     validation_fraction: float = 0.1
     # policy
@@ -197,6 +198,7 @@ class TrainConfig:
         _check_at_least("image_size", self.image_size, 8)
         check_layout_name(self.dataset_layout)
         _check_choice("data_source", self.data_source, DATA_SOURCES)
+        _check_at_least("data_cache_episodes", self.data_cache_episodes, 1)
         if self.dataset_layout != "mee_jax" and self.dataset_dir is None:
             raise ValueError(f"dataset_layout {self.dataset_layout!r} is for an external dataset: pass its "
                              "--dataset-dir (the expert datasets built here have the mee_jax layout)")
@@ -421,6 +423,8 @@ FLAG_HELP = {
     "data_source": "memory: hold every episode in RAM (default); array_record: read the episodes each batch needs "
                    "from the dataset's array_record files (datasets larger than memory; same batches). "
                    "One of: memory, array_record",
+    "data_cache_episodes": "with --data-source array_record: how many decoded, normalised episodes to keep in "
+                           "memory (default 32); a batch touching more decodes them again",
 }
 
 

@@ -148,6 +148,7 @@ def _prepare(config: TrainConfig):
         layout=layout,
         image_size=config.image_size,
         data_source=config.data_source,
+        max_cached_episodes=config.data_cache_episodes,
     )
     _check_training_resolution(data.loader.store, config, dataset_dir)
     policy = policy_for(config, data.tokenizer, data.stats)
