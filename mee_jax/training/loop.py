@@ -164,10 +164,9 @@ def _prepare(config: TrainConfig):
     return dataset_dir, data, policy, validator, total_steps, mesh
 
 
-def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
-    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl,
-    summary.json and curves.png when finished, :data:`REGIME_FILE`, and :data:`HELD_OUT_ERRORS_FILE` when it
-    validates)."""
+def _checked_run_dir(config: TrainConfig, workdir: str | pathlib.Path | None, resume: bool) -> pathlib.Path:
+    """The run directory, after the checks that need no work: ``--resume`` of a run that exists with this very
+    config, or a fresh run where no checkpoints are (a second run must not mix with the first)."""
     if workdir is None and resume:
         raise ValueError("--resume needs the --workdir of the run to continue")
     run_dir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
@@ -181,6 +180,29 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             raise ValueError(f"--resume: {config_path} differs from the given config: {changed}")
     elif _has_checkpoints(run_dir):
         raise FileExistsError(f"{run_dir} already holds a run: pass --resume, or choose another --workdir")
+    return run_dir
+
+
+def _checkpoint_meta(config: TrainConfig, data, dataset_dir: pathlib.Path, total_steps: int) -> dict:
+    """What every checkpoint carries besides the train state, so that a run restores without its dataset: the
+    config, the normalisation statistics, the tokenizer, the data regime and where the dataset came from."""
+    return {
+        "config": config.to_dict(),
+        "stats": data.stats.to_dict(),
+        "tokenizer": data.tokenizer.to_dict(),
+        "regime": data.regime_record,
+        "dataset_dir": str(dataset_dir),
+        "dataset": describe_dataset(dataset_dir),
+        "total_steps": total_steps,
+    }
+
+
+def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
+    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl,
+    summary.json and curves.png when finished, :data:`REGIME_FILE`, and :data:`HELD_OUT_ERRORS_FILE` when it
+    validates)."""
+    run_dir = _checked_run_dir(config, workdir, resume)
+    config_path = run_dir / CONFIG_FILE
     created = _make_run_dir(run_dir)  # before any work, so that a path that cannot be written fails at once
     try:
         dataset_dir, data, policy, validator, total_steps, mesh = _prepare(config)
@@ -195,15 +217,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     base_key = jax.random.key(config.seed)
     first_batch = next(data.loader.from_batch(0))
     state = init_state(policy, optimizer, base_key, {k: v[:1] for k, v in first_batch.items()})
-    meta = {
-        "config": config.to_dict(),
-        "stats": data.stats.to_dict(),
-        "tokenizer": data.tokenizer.to_dict(),
-        "regime": data.regime_record,
-        "dataset_dir": str(dataset_dir),
-        "dataset": describe_dataset(dataset_dir),
-        "total_steps": total_steps,
-    }
+    meta = _checkpoint_meta(config, data, dataset_dir, total_steps)
     checkpoints = checkpoint.manager(run_dir, keep=config.keep_checkpoints)
     start_step = 0
     if resume and checkpoints.latest_step() is not None:
