@@ -217,6 +217,21 @@ def isotropic_inertia(mjcf: str, free_bodies_xml: str) -> str:
     return mjcf
 
 
+MAX_CONTACT_POINTS = 64  # the default contact budget (`contact_points`)
+_CONTACT_POINTS = re.compile(r"<!-- max_contact_points (\d+) -->")
+
+
+def contact_points(count: int) -> str:
+    """A marker for a suite's static MJCF that sets its ``max_contact_points`` (default ``MAX_CONTACT_POINTS``).
+
+    Why per suite: MJX gives every one of these contacts four constraint rows (pyramidal cone, condim 3) whether
+    it touches or not, and the Newton solver's Hessian costs rows × nv²; a contact that does not touch has a zero
+    row, so a budget above what can touch at once is pure cost. MJX keeps the most penetrating contacts, so a
+    budget at or above the number touching at once changes nothing (bench/results/envs_cpu.md).
+    """
+    return f"<!-- max_contact_points {int(count)} -->"
+
+
 AGENTVIEW_CAMERA = '<camera name="agentview" pos="0.8 0 0.65" xyaxes="0 1 0 -0.607 0 0.794" fovy="45"/>'
 
 
@@ -226,6 +241,7 @@ def assemble(name: str, static_xml: str, free_bodies_xml: str, gripper_xml: str,
 
     ``max_geom_pairs``/``max_contact_points`` bound how many candidate pairs/contacts MJX processes per
     collision function (it keeps the closest): this is what keeps many-object scenes fast. MuJoCo C ignores them.
+    A `contact_points` marker in ``static_xml`` sets the contact budget of a suite.
     The free bodies of ``free_bodies_xml`` get isotropic inertias (`isotropic_inertia`: MJX stability).
     """
     return isotropic_inertia(_mjcf(name, static_xml, free_bodies_xml, gripper_xml, mocap_xml, equality_xml,
@@ -234,13 +250,15 @@ def assemble(name: str, static_xml: str, free_bodies_xml: str, gripper_xml: str,
 
 def _mjcf(name: str, static_xml: str, free_bodies_xml: str, gripper_xml: str, mocap_xml: str,
           equality_xml: str, actuator_xml: str, timestep: float) -> str:
+    budget = _CONTACT_POINTS.search(static_xml)
+    max_contact_points = int(budget.group(1)) if budget else MAX_CONTACT_POINTS
     return f"""
 <mujoco model="{name}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{timestep}" iterations="6" ls_iterations="8" integrator="implicitfast" cone="pyramidal"/>
   <custom>
     <numeric name="max_geom_pairs" data="24"/>
-    <numeric name="max_contact_points" data="64"/>
+    <numeric name="max_contact_points" data="{max_contact_points}"/>
   </custom>
   <visual><global offwidth="256" offheight="256"/></visual>
   <asset><material name="default" rgba="1 1 1 1"/></asset>

@@ -55,6 +55,12 @@ FIXTURES = (kitchen.cabinet(), kitchen.stove(), kitchen.wine_rack())
 FIXTURE_HOME = np.array([[-0.33, -0.2], [-0.25, 0.2], [0.15, 0.33]], np.float32)
 FIXTURE_JITTER, OBJECT_JITTER, MAX_YAW = 0.01, 0.015, 0.3
 
+# The most contacts that can touch at once (MJX keeps the most penetrating ones; each contact costs four solver
+# rows whether it touches or not, `scene.contact_points`): every free body resting on one support (4 × 4), one of
+# them resting on another (the bowl on the plate or in a drawer, 4), both fingers on a grasped body (8) and the
+# hand on a fixture (4). Expert episodes peak at 24 (bench/results/envs_cpu.md); the default 64 only adds rows.
+CONTACT_POINTS = 32
+
 _ON_TABLE = 0.012  # release height above a table-level target's origin
 _ON_CABINET = kitchen.CABINET_TOP + PLACE_CLEARANCE
 _ON_STOVE = kitchen.STOVE_TOP + PLACE_CLEARANCE
@@ -93,7 +99,7 @@ def sample_layout(rng: jax.Array, task_id: jax.Array) -> Layout:
 SUITE = SuiteSpec(
     name="goal",
     max_steps=300,
-    static_xml=scene.table(),
+    static_xml=scene.table() + scene.contact_points(CONTACT_POINTS),
     fixtures=FIXTURES,
     objects=OBJECTS,
     tasks=TASKS,
