@@ -69,13 +69,13 @@ def report(suite: str) -> str:
     lines = [
         f"### {suite}",
         "",
-        f"{model.ngeom} geoms ({colliding} colliding), {model.nbody} bodies, nv = {model.nv}; solver "
+        (f"{model.ngeom} geoms ({colliding} colliding), {model.nbody} bodies, nv = {model.nv}; solver "
         f"{mujoco.mjtSolver(option.solver).name.removeprefix('mjSOL_').lower()}, {option.iterations} iterations, "
         f"{option.ls_iterations} line-search iterations, "
         f"{mujoco.mjtIntegrator(option.integrator).name.removeprefix('mjINT_').lower()}, "
         f"{mujoco.mjtCone(option.cone).name.removeprefix('mjCONE_').lower()} cone; caps: max_geom_pairs "
         f"{max_pairs}, max_contact_points {_numeric(model, 'max_contact_points')}; MJX ncon = {data._impl.ncon}, "
-        f"nefc = {data._impl.nefc}.",
+        f"nefc = {data._impl.nefc}."),
         "",
         "| pair type | candidate pairs | evaluated |",
         "|---|---:|---:|",
