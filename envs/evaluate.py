@@ -5,6 +5,8 @@ tasks × trials, from the fixed evaluation initial states (or fresh ones from an
 from __future__ import annotations
 
 import operator
+import sys
+import time
 from collections.abc import Callable
 
 import jax
@@ -37,14 +39,23 @@ def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SE
     everything = initial_state_batch(env, trials, seed)
     batch = tasks_per_batch * trials
     parts = [slice(first, first + batch) for first in range(0, env.num_tasks * trials, batch)]
-    success = np.concatenate([
-        np.asarray(rollout(env, policy, spread_over_devices(jax.tree.map(operator.itemgetter(part), everything)),
-                           env.max_steps, jax.random.PRNGKey(rng_seed), policy_carry=policy_carry).success)
-        for part in parts])
+    began, done = time.perf_counter(), []
+    for part in parts:
+        states = spread_over_devices(jax.tree.map(operator.itemgetter(part), everything))
+        done.append(np.asarray(rollout(env, policy, states, env.max_steps, jax.random.PRNGKey(rng_seed),
+                                       policy_carry=policy_carry).success))
+        _show_progress(env.suite.name, np.concatenate(done), env.num_tasks * trials, time.perf_counter() - began)
+    success = np.concatenate(done)
     successes = success.reshape(env.num_tasks, trials).sum(axis=1)
     tasks = [{"instruction": instruction, "successes": int(s), "trials": trials, "success_rate": float(s) / trials}
              for instruction, s in zip(env.instructions, successes)]
     return {"success_rate": float(successes.sum()) / (trials * env.num_tasks), "tasks": tasks}
+
+
+def _show_progress(suite: str, success: np.ndarray, total: int, seconds: float) -> None:
+    """One line on stderr after each batch of episodes (a batch is one compiled rollout, so nothing finer)."""
+    print(f"{suite}: {success.size}/{total} episodes, {int(success.sum())} succeeded, {seconds:.0f} s",
+          file=sys.stderr, flush=True)
 
 
 def evaluate_suites(make_policy: Callable[[Env], object], suites: list[str], trials: int = 50,

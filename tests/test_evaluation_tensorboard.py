@@ -1,5 +1,6 @@
 """Evaluation success rates in the run's TensorBoard log, read back from the event file's bytes."""
 
+import json
 import struct
 
 import pytest
@@ -55,3 +56,12 @@ def test_the_event_file_holds_each_rate_at_the_checkpoint_step(tmp_path):
     log_evaluation(tmp_path, {**REPORT, "checkpoint_step": 8000}, "motion_blur")
     found = _scalars(folder)
     assert found["eval/average"] == (6000, 0.25) and found["eval_motion_blur/average"] == (8000, 0.25)
+
+
+def test_the_rates_are_appended_to_metrics_jsonl_after_the_training_rows(tmp_path):
+    (tmp_path / "metrics.jsonl").write_text('{"step": 5999, "loss": 0.5}\n')
+    log_evaluation(tmp_path, REPORT)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert rows == [{"step": 5999, "loss": 0.5},
+                    {"step": 5999, "checkpoint_step": 6000, "eval/average": 0.25, "eval/spatial/success_rate": 0.25,
+                     "eval/spatial/task00": 0.5, "eval/spatial/task01": 0.0}]

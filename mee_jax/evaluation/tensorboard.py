@@ -1,13 +1,16 @@
-"""Success rates of an evaluation into the run's TensorBoard log, next to its training curves.
+"""Success rates of an evaluation into the run's TensorBoard log and ``metrics.jsonl``, next to its training curves.
 
 ``eval.py --checkpoint RUN`` and ``train.py`` evaluate a checkpoint; this writes what they measured at the
 checkpoint's step, so that TensorBoard shows success against the step of every checkpoint evaluated (with
 ``eval.py --step N``, an earlier one). Tags: ``eval/<suite>/success_rate``, ``eval/<suite>/task<k>`` and
-``eval/average``; an evaluation under test-time image noise goes under ``eval_<noise>/`` instead.
+``eval/average``; an evaluation under test-time image noise goes under ``eval_<noise>/`` instead. The same rates
+are appended to ``RUN_DIR/metrics.jsonl`` as one row, with ``step`` the index of the checkpoint's last step (the
+file's convention: the training rows of a checkpoint of 6,000 steps end at step 5,999) and ``checkpoint_step``.
 """
 
 from __future__ import annotations
 
+import json
 import pathlib
 import uuid
 
@@ -24,7 +27,8 @@ def evaluation_scalars(report: dict, image_noise: str | None = None) -> dict[str
 
 
 def log_evaluation(run_dir: str | pathlib.Path, report: dict, image_noise: str | None = None) -> pathlib.Path:
-    """Appends the report's success rates at its ``checkpoint_step`` to ``RUN_DIR/tensorboard``; returns it."""
+    """Appends the report's success rates at its ``checkpoint_step`` to ``RUN_DIR/tensorboard`` (returned) and
+    one row to ``RUN_DIR/metrics.jsonl``."""
     from tensorboardX import SummaryWriter
 
     folder = pathlib.Path(run_dir) / "tensorboard"
@@ -36,6 +40,9 @@ def log_evaluation(run_dir: str | pathlib.Path, report: dict, image_noise: str |
             writer.add_scalar(tag, value, step)
     finally:
         writer.close()
+    row = {"step": step - 1, "checkpoint_step": step, **evaluation_scalars(report, image_noise)}
+    with (pathlib.Path(run_dir) / "metrics.jsonl").open("a") as metrics:
+        metrics.write(json.dumps(row) + "\n")
     return folder
 
 
