@@ -48,8 +48,9 @@ def _timed(compiled, *args, repeats: int) -> float:
     return best
 
 
-def bench_steps(env, batch: int, steps: int, repeats: int) -> tuple[float, float]:
-    """(compile seconds, control steps per second) of ``steps`` vmapped env steps in one scan."""
+def compile_steps(env, batch: int, steps: int):
+    """(compiled, its arguments, compile seconds) of ``steps`` vmapped control steps of random actions in one
+    scan, from ``batch`` resets (env i plays task i mod the suite's tasks)."""
     tasks = jnp.arange(batch) % env.num_tasks
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch), tasks)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, 7), minval=-1.0, maxval=1.0)
@@ -59,8 +60,13 @@ def bench_steps(env, batch: int, steps: int, repeats: int) -> tuple[float, float
 
     start = time.perf_counter()
     compiled = jax.jit(run).lower(states, actions).compile()
-    compile_seconds = time.perf_counter() - start
-    return compile_seconds, batch * steps / _timed(compiled, states, actions, repeats=repeats)
+    return compiled, (states, actions), time.perf_counter() - start
+
+
+def bench_steps(env, batch: int, steps: int, repeats: int) -> tuple[float, float]:
+    """(compile seconds, control steps per second) of ``steps`` vmapped env steps in one scan."""
+    compiled, call_args, compile_seconds = compile_steps(env, batch, steps)
+    return compile_seconds, batch * steps / _timed(compiled, *call_args, repeats=repeats)
 
 
 def bench_cameras(env, batch: int, repeats: int) -> tuple[float, float]:

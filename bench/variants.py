@@ -33,11 +33,11 @@ from envs.platform import CPU_SCHEDULER_FLAG  # importing jax does not start XLA
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_SCHEDULER_FLAG).strip()
 
 import jax
-import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
 import envs
+from bench.envs import compile_steps
 
 _GRIPPER_BIT = 4  # the gripper's contype (envs.scene)
 
@@ -73,20 +73,6 @@ def make_variant(suite: str, variant: str, render: bool):
     return env
 
 
-def compile_program(env, batch: int, steps: int):
-    """(compiled, args, compile seconds, env steps per call) of ``steps`` vmapped control steps in one scan."""
-    tasks = jnp.arange(batch) % env.num_tasks
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch), tasks)
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, 7), minval=-1.0, maxval=1.0)
-
-    def run(states, actions):
-        return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), states, actions)[0].obs["state"]
-
-    start = time.perf_counter()
-    compiled = jax.jit(run).lower(states, actions).compile()
-    return compiled, (states, actions), time.perf_counter() - start, batch * steps
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="goal")
@@ -101,7 +87,8 @@ def main() -> None:
     for batch in map(int, args.batches.split(",")):
         for variant in args.variants.split(","):
             env = make_variant(args.suite, variant, args.render)
-            compiled, call_args, seconds, env_steps = compile_program(env, batch, args.steps)
+            compiled, call_args, seconds = compile_steps(env, batch, args.steps)
+            env_steps = batch * args.steps
             jax.block_until_ready(compiled(*call_args))
             label = "spatial" if variant == "spatial" else f"{args.suite}: {variant}"
             print(f"compiled {label}, batch {batch}: {seconds:.1f} s", flush=True)
