@@ -9,7 +9,8 @@
 #        envs     python -m bench.envs, all four suites, batches 1, 1,024 and 4,096, both 64-px cameras
 #        models   bench/models.py, every policy at the paper and tiny presets
 #        experts  the scripted experts' 2,000 episodes (4 suites × 10 tasks × 50 fixed states), timed
-#        physics  bench/physics_stability.py: 10,000 random-action control steps × 64 envs per suite
+#        physics  bench/physics_stability.py: 10,000 random-action control steps × 64 envs per suite, the four
+#                 suites as four processes side by side
 #        mee_cost python -m bench.mee_cost at the paper presets, B = 128
 # A stage starts only while BUDGET_S seconds have not run out, and is stopped when they do.
 set -u
@@ -58,8 +59,13 @@ for stage in "$@"; do
       run_stage experts python3 eval.py --policy expert --suites spatial,object,goal,long --trials 50 \
         --tasks-per-batch 10 --seed 0 --out "$out/experts_gpu.json";;
     physics)
-      run_stage physics python3 bench/physics_stability.py --batch 64 --steps 10000 --budget-s 90 \
-        --out "$out/physics_stability_gpu.md";;
+      # One process per suite, sharing the card: at batch 64 each is bound by kernel latency, not by the GPU.
+      # PHYSICS_BUDGET_S caps each suite's stepping (default 420 s); the table says how many steps were run.
+      for suite in spatial object goal long; do
+        run_stage "physics_$suite" python3 bench/physics_stability.py --suites "$suite" --batch 64 --steps 10000 \
+          --budget-s "${PHYSICS_BUDGET_S:-420}" --out "$out/physics_stability_${suite}_gpu.md" &
+      done
+      wait;;
     mee_cost)
       run_stage mee_cost python3 -m bench.mee_cost --presets paper --batch-size 128 --blocks 5 --steps 5 \
         --out "$out/mee_cost_gpu.md";;

@@ -39,10 +39,12 @@ def test_each_nested_field_has_one_home_and_one_flat_name():
 def test_a_flat_config_json_of_an_existing_run_loads(tmp_path):
     path = tmp_path / "config.json"
     path.write_text(FLAT_DEMO_CONFIG)
-    assert TrainConfig.load(path) == PRESETS["demo"]
+    # That run kept no parameter average: a field missing from its file takes the class default, not the
+    # preset's (the demo preset has averaged since session 8).
+    assert TrainConfig.load(path) == dataclasses.replace(PRESETS["demo"], ema_decay=0.0)
     # Fields added since that run take their defaults.
     added_since = {"imbalance_majority_demos": 40, "imbalance_majority_tasks": 5, "dataset_layout": "mee_jax",
-                   "data_source": "memory", "data_cache_episodes": 32}
+                   "data_source": "memory", "data_cache_episodes": 32, "ema_decay": 0.999}
     assert PRESETS["demo"].flags() == json.loads(FLAT_DEMO_CONFIG) | added_since
     # What is written now is nested, and reads back.
     PRESETS["demo"].save(path)

@@ -1,6 +1,7 @@
 """The study tool: its tokens, its statistics against hand-computed cases, its report from hand-made cells, early
 refusal of a bad study, and a killed study that resumes to the same study.json."""
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -123,7 +124,8 @@ def _fake_cell(run_dir: pathlib.Path, task_successes: list[int], trials: int, ma
 
 def test_report_of_hand_made_cells(tmp_path):
     arms = parse_objectives(["mse", "tmee"])
-    spec = StudySpec(base=PRESETS["demo"], arms=arms, regimes=parse_regimes(["imbalance=10"]), seeds=(0, 1, 2))
+    no_average = dataclasses.replace(PRESETS["demo"], ema_decay=0.0)  # one evaluation file per cell
+    spec = StudySpec(base=no_average, arms=arms, regimes=parse_regimes(["imbalance=10"]), seeds=(0, 1, 2))
     # 4 tasks x 5 trials; tasks 0 and 1 are the majority. Seed 2 of tmee has not finished (no files).
     cells = {
         ("mse", 0): [5, 4, 1, 0], ("mse", 1): [3, 3, 0, 0], ("mse", 2): [5, 5, 2, 2],
@@ -147,6 +149,38 @@ def test_report_of_hand_made_cells(tmp_path):
     assert mse["imbalance"]["minority"]["per_seed"][0] == pytest.approx(0.1)
     assert mse["imbalance"]["minority"]["tasks"] == [2, 3]
     assert study["regimes"]["imbalance=10"]["mse"]["held_out"]["val_mse"]["mean"] == pytest.approx(0.02)
+
+
+def test_runs_with_a_parameter_average_are_also_evaluated_with_their_last_parameters(tmp_path):
+    from mee_jax.study.report import _markdown
+    from mee_jax.study.runner import eval_files
+
+    base = dataclasses.replace(PRESETS["demo"], ema_decay=0.999)
+    spec = StudySpec(base=base, arms=parse_objectives(["mse"]), regimes=parse_regimes(["standard"]), seeds=(0, 1, 2))
+    (cell,) = [c for c in spec.runs() if c.seed == 0]
+    assert eval_files(cell) == {"clean": "eval.json", "raw_params": "eval_raw_params.json"}
+    plain = StudySpec(base=dataclasses.replace(base, ema_decay=0.0), arms=parse_objectives(["mse"]),
+                      regimes=parse_regimes(["standard"]), seeds=(0,))
+    assert eval_files(plain.runs()[0]) == {"clean": "eval.json"}
+    # 2 tasks x 5 trials. Average: 6/10, 8/10, 5/10; last parameters: 4/10, 7/10, 5/10 -> Δ 0.2, 0.1, 0.0.
+    average = {0: [3, 3], 1: [4, 4], 2: [5, 0]}
+    last = {0: [2, 2], 1: [4, 3], 2: [3, 2]}
+    for seed, successes in average.items():
+        run_dir = tmp_path / "runs" / "standard" / "mse" / f"seed{seed}"
+        _fake_cell(run_dir, successes, 5)
+        tasks = [{"instruction": f"task {i}", "successes": s, "trials": 5, "success_rate": s / 5}
+                 for i, s in enumerate(last[seed])]
+        (run_dir / "eval_raw_params.json").write_text(json.dumps({"suites": {"spatial": {"tasks": tasks}}}))
+    study = summarise(spec, tmp_path)
+    entry = study["regimes"]["standard"]["mse"]
+    assert entry["success"]["raw_params"]["per_seed"] == {0: 0.4, 1: 0.7, 2: 0.5}
+    difference = entry["average_vs_last"]
+    assert difference["mean"] == pytest.approx(0.1) and difference["seeds"] == [0, 1, 2]
+    # t interval of (0.2, 0.1, 0.0): mean 0.1, sd 0.1, half-width t(0.975, 2) * 0.1 / sqrt(3) = 0.2484
+    assert difference["ci95"] == pytest.approx([0.1 - 0.24841, 0.1 + 0.24841], abs=1e-4)
+    text = _markdown(study, spec, 5, None, {})
+    assert "## Parameter average against the last step's parameters" in text
+    assert "| standard | mse | 3 | 63.3 | 53.3 | +10.0 | -14.8 to 34.8 | inside the noise |" in text
 
 
 def _tiny_dataset(root: pathlib.Path) -> pathlib.Path:

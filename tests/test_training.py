@@ -275,13 +275,19 @@ def test_evaluation_refuses_non_finite_parameters(dataset_dir, tmp_path):
     run_dir = train(tiny_config(dataset_dir, steps=3), tmp_path / "run")
     step, meta = checkpoint.restore_meta(run_dir)
     run = load_run(run_dir)
-    like = jax.eval_shape(lambda batch: init_state(run.policy, optimizer_for(run.config), jax.random.key(0), batch),
+    assert run.config.ema_decay > 0  # the demo's recipe: the average is what evaluation loads
+    like = jax.eval_shape(lambda batch: init_state(run.policy, optimizer_for(run.config), jax.random.key(0), batch,
+                                                   ema=True),
                           example_batch(run.policy.config))
     state, _ = checkpoint.restore(checkpoint.manager(run_dir), like)
-    poisoned = state.replace(params=jax.tree.map(lambda x: np.full_like(x, np.nan), state.params))
-    checkpoint.save(checkpoint.manager(run_dir), step + 1, poisoned, meta)
+    poison = jax.tree.map(lambda x: np.full_like(x, np.nan), state.params)
+    checkpoint.save(checkpoint.manager(run_dir), step + 1, state.replace(ema_params=poison), meta)
     with pytest.raises(ValueError, match="non-finite values"):
         load_run(run_dir)
+    load_run(run_dir, params="raw")  # the last step's parameters there are finite
+    checkpoint.save(checkpoint.manager(run_dir), step + 2, state.replace(params=poison), meta)
+    with pytest.raises(ValueError, match="non-finite values"):
+        load_run(run_dir, params="raw")
     assert load_run(run_dir, step).step == step  # the earlier checkpoint still loads
 
 

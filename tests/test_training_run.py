@@ -22,7 +22,7 @@ from mee_jax.training.step import init_state, optimizer_for
 EMBEDDING = "['params']['observation']['language']['words']['embedding']"
 _RNG = np.random.default_rng(0)
 STATS = compute_stats([_RNG.normal(size=(6, 8))], [_RNG.uniform(-1, 1, (6, 7))], [_RNG.normal(size=(6, 5))])
-CONFIG = dataclasses.replace(PRESETS["demo"], observation="low_dim", model_preset="tiny", eval_trials=0)
+CONFIG = dataclasses.replace(PRESETS["demo"], observation="low_dim", model_preset="tiny", eval_trials=0, ema_decay=0.0)
 FEW_WORDS = InstructionTokenizer.from_texts(["put the bowl on the plate"])
 MORE_WORDS = InstructionTokenizer.from_texts(["put the bowl on the plate", "open the top drawer of the cabinet"])
 

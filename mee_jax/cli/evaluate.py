@@ -25,6 +25,7 @@ from envs.video import VIDEO_FORMATS, require_writer
 from mee_jax.data.cache import cache_dir
 from mee_jax.evaluation.report import add_intervals, evaluate_run, format_table, record_run_videos
 from mee_jax.evaluation.tensorboard import log_evaluation
+from mee_jax.training.run import PARAMETER_CHOICES
 
 POLICIES = {"expert": experts.expert_policy}
 
@@ -52,6 +53,9 @@ def main() -> None:
     parser.add_argument("--image-noise", choices=("motion_blur", "salt_and_pepper", "gaussian"), default=None)
     parser.add_argument("--suites", default="spatial,object", help="comma-separated suite names")
     parser.add_argument("--step", type=_at_least(0, int), help="--checkpoint: evaluate this saved step (default: the latest)")
+    parser.add_argument("--params", choices=PARAMETER_CHOICES, default="deployed",
+                        help="--checkpoint: which parameters (deployed: the moving average of a run trained with "
+                             "--ema-decay, else the last step's; raw: the last step's; ema: the average)")
     parser.add_argument("--trials", type=_at_least(1, int), default=50, help="initial states per task")
     parser.add_argument("--seed", type=int, default=0, help="initial-state seed (0 = the fixed evaluation set)")
     parser.add_argument("--out", help="JSON report path")
@@ -86,19 +90,20 @@ def main() -> None:
             require_writer(args.video_format)
         except ImportError as error:  # before the evaluation, not after it
             parser.error(str(error))
-    if execution and not args.checkpoint:
-        parser.error("--binarize-gripper, --replan-steps and --temporal-ensemble need --checkpoint")
+    if (execution or args.params != "deployed") and not args.checkpoint:
+        parser.error("--binarize-gripper, --replan-steps, --temporal-ensemble and --params need --checkpoint")
     unknown = [name for name in suites if name not in envs.SUITES]
     if unknown:
         parser.error(f"--suites: unknown suite(s) {unknown}; choose from {list(envs.SUITES)}")
     if args.checkpoint:
         try:
             report = evaluate_run(args.checkpoint, suites=suites, trials=args.trials, seed=args.seed,
-                                  image_noise=args.image_noise, execution=execution, step=args.step)
+                                  image_noise=args.image_noise, execution=execution, step=args.step,
+                                  params=args.params)
         except (FileNotFoundError, ValueError) as error:  # no run there; settings the run cannot take
             parser.error(str(error))
         print(format_table({args.checkpoint: report}))
-        if args.seed == 0 and not execution:  # the fixed states, executed as trained: next to the curves
+        if args.seed == 0 and not execution and args.params == "deployed":  # as trained: next to the curves
             print(f"tensorboard: {log_evaluation(args.checkpoint, report, args.image_noise)}")
     else:
         # The expert reads privileged state only, so the cameras are skipped.

@@ -96,16 +96,18 @@ def evaluate_run(
     rng_seed: int = 0,
     execution: dict | None = None,
     step: int | None = None,
+    params: str = "deployed",
 ) -> dict:
     """Rolls out a run's checkpoint ``step`` (default: the latest) on ``suites`` × tasks × ``trials`` fixed
     initial states.
 
     ``execution`` overrides the run's chunk-execution settings, e.g. ``{"replan_steps": 5}``
-    (:func:`execution_settings`; None: the run's config)."""
+    (:func:`execution_settings`; None: the run's config). ``params``: which of the checkpoint's parameters
+    (:data:`mee_jax.training.run.PARAMETER_CHOICES`; the report records it)."""
     from envs import evaluate
     from envs.core import EVALUATION_SEED
 
-    run = load_run(run_dir, step)
+    run = load_run(run_dir, step, params=params)
     report = {}
     for name in suites:
         env, policy = _suite_env_and_policy(run, name, image_noise, execution=execution)
@@ -113,7 +115,7 @@ def evaluate_run(
         initial_seed = EVALUATION_SEED if seed is None else seed
         report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
-    return add_intervals({"suites": report, "average": average, "checkpoint_step": run.step})
+    return add_intervals({"suites": report, "average": average, "checkpoint_step": run.step, "params": params})
 
 
 def record_run_videos(

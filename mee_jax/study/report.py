@@ -16,7 +16,7 @@ import pathlib
 import numpy as np
 
 from mee_jax.evaluation.report import wilson_interval
-from mee_jax.study.spec import Arm, Regime, RunSpec, StudySpec
+from mee_jax.study.spec import RAW_PARAMS, Arm, Regime, RunSpec, StudySpec
 from mee_jax.study.statistics import paired_difference, t_interval
 
 # At most this many held-out error vectors per objective go into the error-distribution figure (seeds pooled).
@@ -130,6 +130,11 @@ def summarise(spec: StudySpec, out_dir: pathlib.Path) -> dict:
                     shared = set(summary["per_seed"]) & set(reference["per_seed"]) if reference else set()
                     if shared:
                         summary["vs_mse"] = paired_difference(summary["per_seed"], reference["per_seed"])
+        for entry in arms.values():
+            success = entry["success"]
+            if RAW_PARAMS in success:  # the average against the same runs' last parameters, seed by seed
+                entry["average_vs_last"] = paired_difference(success["clean"]["per_seed"],
+                                                             success[RAW_PARAMS]["per_seed"])
         regimes[regime.name] = arms
     return {
         "spec": spec.to_dict(),
@@ -186,7 +191,9 @@ def _markdown(study: dict, spec: StudySpec, trials: int, eval_seed: int | None, 
             continue
         conditions = list(next(iter(arms.values()))["success"])
         for condition in conditions:
-            title = "clean evaluation" if condition == "clean" else f"evaluated under test-time `{condition}` noise"
+            title = {"clean": "clean evaluation",
+                     RAW_PARAMS: "the last step's parameters instead of their average (clean evaluation)"}.get(
+                condition, f"evaluated under test-time `{condition}` noise")
             lines += [f"### Success, {title}", "",
                       ("| objective | seeds | over seeds | 95% CI | pooled | Wilson 95% | Δ vs MSE | Δ 95% CI | "
                        "verdict | held-out MSE | held-out H₂ (σ=0.5) |"),
@@ -198,8 +205,11 @@ def _markdown(study: dict, spec: StudySpec, trials: int, eval_seed: int | None, 
                 held = entry["held_out"]
                 delta = (f"{100 * difference['mean']:+.1f} | {_interval(difference['ci95'])} | {_verdict(difference)}"
                          if difference else "– | – | –")
-                mse = f"{held['val_mse']['mean']:.4f}" if "val_mse" in held else "–"
-                entropy = f"{held['val_entropy']['mean']:.2f}" if "val_entropy" in held else "–"
+                # The held-out figures are the run's validation, of the parameters it deploys: not those of the
+                # last-step parameters evaluated under RAW_PARAMS.
+                shown = held if condition != RAW_PARAMS else {}
+                mse = f"{shown['val_mse']['mean']:.4f}" if "val_mse" in shown else "–"
+                entropy = f"{shown['val_entropy']['mean']:.2f}" if "val_entropy" in shown else "–"
                 lines.append(
                     f"| {name} | {len(entry['seeds'])} | {_percent(summary['over_seeds']['mean'])} | "
                     f"{_interval(summary['over_seeds']['ci95'])} | {pooled['successes']}/{pooled['episodes']} = "
@@ -230,11 +240,33 @@ def _markdown(study: dict, spec: StudySpec, trials: int, eval_seed: int | None, 
                 cells = " | ".join(_percent(entry["success"][condition]["per_task"][task]) for entry in arms.values())
                 lines.append(f"| {task} | {cells} | {instruction} |")
             lines.append("")
+    lines += _average_vs_last_lines(study)
     if figures:
         lines += ["## Figures", ""]
         for caption, name in figures.items():
             lines += [f"**{caption}**", "", f"![{caption}]({name})", ""]
     return "\n".join(lines) + "\n"
+
+
+def _average_vs_last_lines(study: dict) -> list[str]:
+    """The table of runs trained with ``--ema-decay``: success with the parameter average against the same
+    checkpoints' last parameters, paired by seed (none when no run keeps an average)."""
+    rows = [(regime, name, entry) for regime, arms in study["regimes"].items() for name, entry in arms.items()
+            if "average_vs_last" in entry]
+    if not rows:
+        return []
+    lines = ["## Parameter average against the last step's parameters", "",
+             ("Both evaluated on the same checkpoints and initial states; Δ = average − last, per seed, with its t "
+              "95% interval."), "",
+             "| regime | objective | seeds | average | last | Δ | Δ 95% CI | verdict |", "|---|---|---:|---:|---:|---:|---:|---|"]
+    for regime, name, entry in rows:
+        difference = entry["average_vs_last"]
+        verdict = _verdict(difference).replace("MEE better", "average better").replace("MEE worse", "average worse")
+        lines.append(f"| {regime} | {name} | {len(entry['seeds'])} | "
+                     f"{_percent(entry['success']['clean']['over_seeds']['mean'])} | "
+                     f"{_percent(entry['success'][RAW_PARAMS]['over_seeds']['mean'])} | "
+                     f"{100 * difference['mean']:+.1f} | {_interval(difference['ci95'])} | {verdict} |")
+    return lines + [""]
 
 
 def _figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) -> dict[str, str]:

@@ -17,7 +17,7 @@ import os
 import pathlib
 import time
 
-from mee_jax.study.spec import RunSpec, StudySpec, StudySpecError
+from mee_jax.study.spec import RAW_PARAMS, RunSpec, StudySpec, StudySpecError
 
 RUNS_DIR = "runs"
 
@@ -30,10 +30,13 @@ def _write_json(path: pathlib.Path, value) -> None:
 
 
 def eval_files(cell: RunSpec) -> dict[str, str]:
-    """{condition: file name}: ``clean`` always, and the regime's image noise applied at test time too."""
+    """{condition: file name}: ``clean`` always, the regime's image noise applied at test time too, and
+    :data:`RAW_PARAMS` for runs that keep a parameter average."""
     files = {"clean": "eval.json"}
     if cell.regime.image_noise is not None:
         files[cell.regime.image_noise] = f"eval_{cell.regime.image_noise}.json"
+    if cell.config.ema_decay > 0:
+        files[RAW_PARAMS] = "eval_raw_params.json"
     return files
 
 
@@ -61,9 +64,9 @@ def run_cell(cell: RunSpec, run_dir: pathlib.Path, *, trials: int, eval_seed: in
         train(cell.config, run_dir, resume=(run_dir / CONFIG_FILE).exists())
     for condition, name in eval_files(cell).items():
         if not (run_dir / name).exists():
-            noise = None if condition == "clean" else condition
+            noise = None if condition in ("clean", RAW_PARAMS) else condition
             report = evaluate_run(run_dir, suites=[cell.config.suite], trials=trials, seed=eval_seed,
-                                  image_noise=noise)
+                                  image_noise=noise, params="raw" if condition == RAW_PARAMS else "deployed")
             _write_json(run_dir / name, {"trials": trials, "eval_seed": eval_seed, **report})
 
 

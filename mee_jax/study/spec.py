@@ -27,6 +27,10 @@ from mee_jax.losses import MEE_LOSSES
 from mee_jax.training.config import NESTED_FLAGS, PRESETS, TrainConfig, parse_flag
 
 LOSSES = ("mse", *MEE_LOSSES)
+# The evaluation condition of a run trained with a parameter average (``ema_decay`` > 0) run with its last step's
+# parameters instead, on the same checkpoint and initial states: the average's effect, paired run by run.
+RAW_PARAMS = "raw_params"
+
 # Objective fields an arm may set: every field of mee_jax.Objective but the loss (the token's head). Their values
 # are parsed as train.py parses the flags of the same names (mee_jax.training.config.parse_flag).
 _OBJECTIVE_FIELDS = tuple(name for name, (group, _) in NESTED_FLAGS.items() if group == "objective" and name != "loss")

@@ -25,7 +25,10 @@ def manager(run_dir: str | pathlib.Path, keep: int = 3) -> ocp.CheckpointManager
 
 
 def save(checkpoints: ocp.CheckpointManager, step: int, state: Any, meta: dict) -> None:
-    """Saves ``state`` (a host or single-device pytree) and ``meta`` as checkpoint ``step``."""
+    """Saves ``state`` (a host or single-device pytree; a train state as its ``checkpoint_tree()``) and
+    ``meta`` as checkpoint ``step``."""
+    if hasattr(state, "checkpoint_tree"):
+        state = state.checkpoint_tree()
     host_state = jax.tree.map(np.asarray, jax.device_get(state))
     checkpoints.save(
         step, args=ocp.args.Composite(state=ocp.args.StandardSave(host_state), meta=ocp.args.JsonSave(meta))
@@ -39,33 +42,50 @@ def restore(checkpoints: ocp.CheckpointManager, like_state: Any, step: int | Non
     step = checkpoints.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {checkpoints.directory}")
-    abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_state)
+    like_tree = like_state.checkpoint_tree() if hasattr(like_state, "checkpoint_tree") else like_state
+    abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_tree)
     restored = checkpoints.restore(
         step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
     )
-    return restored["state"], restored["meta"]
+    state = restored["state"]
+    if hasattr(like_state, "from_checkpoint_tree"):
+        state = like_state.from_checkpoint_tree(state)
+    return state, restored["meta"]
 
 
-def restore_params(run_dir: str | pathlib.Path, like_params: Any, step: int) -> Any:
+def _saved_state_tree(run_dir: str | pathlib.Path, step: int) -> dict:
+    """The metadata tree of checkpoint ``step``'s train state (array shapes and dtypes, no values)."""
+    saved = _reader(run_dir).item_metadata(step)["state"]
+    return getattr(saved, "tree", saved)
+
+
+def _reader(run_dir: str | pathlib.Path) -> ocp.CheckpointManager:
+    """A manager that reads single items of a run's checkpoints (metadata, a partial state)."""
+    return ocp.CheckpointManager(
+        pathlib.Path(run_dir).absolute() / CHECKPOINT_DIR,
+        item_handlers={"state": ocp.PyTreeCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()},
+    )
+
+
+def restore_params(run_dir: str | pathlib.Path, like_params: Any, step: int, key: str = "params") -> Any:
     """Only the parameters of checkpoint ``step`` of a run, as host arrays structured like ``like_params``
-    (arrays or ``jax.ShapeDtypeStruct``s): the optimizer state is neither read nor needed.
+    (arrays or ``jax.ShapeDtypeStruct``s): the optimizer state is neither read nor needed. ``key`` picks the
+    trained parameters (``params``) or their moving average (``ema_params``, runs with ``--ema-decay``).
 
     The checkpoint's parameter tree and shapes must be those of ``like_params``: orbax restores a saved array
     of another shape without a word (an embedding of 13 rows into a policy built for 7), so a policy rebuilt
     from a config that no longer matches its checkpoint would otherwise run with the wrong parameters.
     """
-    directory = pathlib.Path(run_dir).absolute() / CHECKPOINT_DIR
-    checkpoints = ocp.CheckpointManager(
-        directory, item_handlers={"state": ocp.PyTreeCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()}
-    )
-    saved = checkpoints.item_metadata(step)["state"]
-    saved_params = getattr(saved, "tree", saved)["params"]
-    check_parameter_shapes(_shapes(saved_params), _shapes(like_params), f"{run_dir} checkpoint {step}")
+    saved = _saved_state_tree(run_dir, step)
+    if key not in saved:
+        raise ValueError(f"{run_dir} checkpoint {step} holds no {key!r} (it has {', '.join(sorted(saved))}); "
+                         "a parameter average exists only in runs trained with --ema-decay")
+    check_parameter_shapes(_shapes(saved[key]), _shapes(like_params), f"{run_dir} checkpoint {step}")
     abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_params)
-    restored = checkpoints.restore(
-        step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore({"params": abstract}, partial_restore=True))
+    restored = _reader(run_dir).restore(
+        step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore({key: abstract}, partial_restore=True))
     )
-    return restored["state"]["params"]
+    return restored["state"][key]
 
 
 def _shapes(params: Any) -> dict[str, tuple[int, ...]]:

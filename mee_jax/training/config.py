@@ -109,7 +109,9 @@ class TrainConfig:
 
     Optimisation: AdamW (``learning_rate``, ``b1``, ``b2``, ``weight_decay``), ``batch_size`` windows per step
     (global, split over all local devices), ``epochs`` over the dataset (or ``steps`` if set),
-    ``grad_clip`` on the global norm (0 disables it).
+    ``grad_clip`` on the global norm (0 disables it). ``ema_decay`` > 0 also keeps an exponential moving
+    average of the parameters (:func:`mee_jax.training.step.update_ema`), which validation and evaluation
+    then use in place of the last step's parameters (``eval.py --params raw`` runs those).
 
     Recipe options (all off by default):
     ``augment_shift`` pads the camera images by that many pixels and crops them back at a random offset per
@@ -152,6 +154,7 @@ class TrainConfig:
     b2: float = 0.999
     weight_decay: float = 1e-4
     grad_clip: float = 0.0
+    ema_decay: float = 0.0
     # recipe options (augmentation, schedule, chunk execution)
     augment_shift: int = 0
     color_jitter: float = 0.0
@@ -212,6 +215,7 @@ class TrainConfig:
         for name in ("weight_decay", "grad_clip", "color_jitter", "temporal_ensemble"):
             _check_number(name, getattr(self, name), low=0.0)
         _check_number("validation_fraction", self.validation_fraction, low=0.0, high=1.0)
+        _check_number("ema_decay", self.ema_decay, low=0.0, high=1.0)
         if self.temporal_ensemble > 0 and self.replan_steps != 1:
             raise ValueError(
                 f"temporal_ensemble {self.temporal_ensemble} needs replan_steps 1 (it ensembles a prediction "
@@ -328,6 +332,7 @@ _DEMO = TrainConfig(
     learning_rate=1e-3,
     weight_decay=1e-4,
     grad_clip=1.0,
+    ema_decay=0.999,
     binarize_gripper=True,
     replan_steps=2,
     log_every=100,
@@ -352,7 +357,9 @@ PRESETS: dict[str, TrainConfig] = {
     # CPU, minutes: the low-dimensional Spatial dataset (no cameras: object poses + proprioception), a tiny
     # BC-Transformer, T-MEE from one third of training; gripper binarised, chunks replanned every 2 steps.
     # 100 demos per task (90 trained on): with 50, the held-out yaw error over-fits after ~5k steps; replanning
-    # every 2 steps beats closed-loop execution (28% -> 55% on seed-1 states) and 4 (48%).
+    # every 2 steps beats closed-loop execution (28% -> 55% on seed-1 states) and 4 (48%). Evaluating the
+    # parameters' moving average (ema_decay 0.999) instead of the last step's: 26.4% -> 42.4% with MSE over 5
+    # seeds at 6,000 steps, paired by seed, +16.0 points (0.7 to 31.3); docs/results.md.
     "demo": _DEMO,
     # CPU, under an hour: the same recipe from pixels (both 32-px cameras + proprioception, no object state),
     # 50 demos per task, random-shift augmentation. Measured (bench/results/learning_cpu.md): success on the fixed

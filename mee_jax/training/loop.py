@@ -32,7 +32,7 @@ from mee_jax.training import checkpoint, sharding
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.metrics import MetricsWriter, plot_curves
 from mee_jax.training.run import policy_for
-from mee_jax.training.step import init_state, make_sharded_train_step, optimizer_and_schedule
+from mee_jax.training.step import deployed_params, init_state, make_sharded_train_step, optimizer_and_schedule
 from mee_jax.training.validation import Validator
 
 CONFIG_FILE = "config.json"
@@ -216,7 +216,8 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     optimizer, learning_rate = optimizer_and_schedule(config, total_steps)
     base_key = jax.random.key(config.seed)
     first_batch = next(data.loader.from_batch(0))
-    state = init_state(policy, optimizer, base_key, {k: v[:1] for k, v in first_batch.items()})
+    state = init_state(policy, optimizer, base_key, {k: v[:1] for k, v in first_batch.items()},
+                       ema=config.ema_decay > 0)
     meta = _checkpoint_meta(config, data, dataset_dir, total_steps)
     checkpoints = checkpoint.manager(run_dir, keep=config.keep_checkpoints)
     start_step = 0
@@ -238,6 +239,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
         augment_shift=config.augment_shift,
         color_jitter=config.color_jitter,
         coupling_tasks=tuple(data.regime_record.get("majority_tasks", ())),
+        ema_decay=config.ema_decay,
         mesh=mesh,
     )
     state = sharding.replicate(state, mesh)  # on the mesh before the first step, which donates it
@@ -262,7 +264,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             held_out = {}
             if validator is not None and (step % config.validate_every == 0 or step == total_steps):
                 vectors = [] if step == total_steps else None
-                held_out = validator(state.params, vectors)
+                held_out = validator(deployed_params(state), vectors)
                 held_out_shown = f"{held_out['val_mse']:.4f}"
                 if vectors:  # the final policy's held-out errors, for the study's error-distribution figure
                     np.save(run_dir / HELD_OUT_ERRORS_FILE, vectors[0].astype(np.float32))

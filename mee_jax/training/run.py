@@ -44,20 +44,28 @@ def policy_for(config: TrainConfig, tokenizer: InstructionTokenizer, stats: Norm
                        object_state_dim=object_state_dim, **config.model_overrides())
 
 
-def load_run(run_dir: str | pathlib.Path, step: int | None = None) -> TrainedRun:
+# Which parameters of a checkpoint load_run returns: what the run deployed (its average when trained with
+# --ema-decay, else the last step's), the last step's, or the average.
+PARAMETER_CHOICES = ("deployed", "raw", "ema")
+
+
+def load_run(run_dir: str | pathlib.Path, step: int | None = None, params: str = "deployed") -> TrainedRun:
     """The policy and parameters of a run directory's checkpoint (the latest by default); the optimizer state
-    is not read. A checkpoint whose parameter tree or shapes differ from the policy its config rebuilds (a
-    tokenizer or preset changed after training) is a ``ValueError`` naming the run, the parameter and both
-    shapes."""
+    is not read. ``params`` is one of :data:`PARAMETER_CHOICES`. A checkpoint whose parameter tree or shapes
+    differ from the policy its config rebuilds (a tokenizer or preset changed after training) is a
+    ``ValueError`` naming the run, the parameter and both shapes."""
+    if params not in PARAMETER_CHOICES:
+        raise ValueError(f"params must be one of {', '.join(PARAMETER_CHOICES)}; got {params!r}")
     step, meta = checkpoint.restore_meta(run_dir, step)
     config = TrainConfig.from_dict(meta["config"], source=f"{run_dir} checkpoint {step}")
+    key = "ema_params" if params == "ema" or (params == "deployed" and config.ema_decay > 0) else "params"
     tokenizer = InstructionTokenizer.from_dict(meta["tokenizer"])
     stats = NormalizationStats.from_dict(meta["stats"])
     policy = policy_for(config, tokenizer, stats)
     like_params = jax.eval_shape(lambda batch: policy.init(jax.random.key(0), batch), example_batch(policy.config))
-    params = checkpoint.restore_params(run_dir, like_params, step)
-    _check_finite_parameters(params, f"{run_dir} checkpoint {step}")
-    return TrainedRun(config, policy, params, stats, tokenizer, step)
+    restored = checkpoint.restore_params(run_dir, like_params, step, key=key)
+    _check_finite_parameters(restored, f"{run_dir} checkpoint {step}")
+    return TrainedRun(config, policy, restored, stats, tokenizer, step)
 
 
 def _check_finite_parameters(params, source: str) -> None:

@@ -35,12 +35,41 @@ Metrics = dict[str, jax.Array]
 
 @flax.struct.dataclass
 class TrainState:
-    """Step counter, parameters and optimizer state (a pytree; replicated over devices under pmap and
-    shard_map)."""
+    """Step counter, parameters, optimizer state and, with ``--ema-decay``, an exponential moving average of
+    the parameters (a pytree; replicated over devices under pmap and shard_map)."""
 
     step: jax.Array
     params: flax.core.FrozenDict | dict
     opt_state: optax.OptState
+    ema_params: flax.core.FrozenDict | dict | None = None
+
+    def checkpoint_tree(self) -> dict:
+        """The state as the dict a checkpoint stores; without an average it is the tree of runs from before
+        averages existed (``step``, ``params``, ``opt_state``), so old checkpoints restore into new states."""
+        tree = {"step": self.step, "params": self.params, "opt_state": self.opt_state}
+        return tree if self.ema_params is None else tree | {"ema_params": self.ema_params}
+
+    def from_checkpoint_tree(self, tree: dict) -> TrainState:
+        """The state a :meth:`checkpoint_tree` describes (``self`` only gives the type)."""
+        return TrainState(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"],
+                          ema_params=tree.get("ema_params"))
+
+
+def ema_decay_at(decay: float, step: jax.Array) -> jax.Array:
+    """The averaging weight of the step that completes step ``step + 1``: ``decay``, ramped up over the
+    first steps as min(decay, (1 + step) / (10 + step)) so that the randomly initialised parameters the
+    average starts from are forgotten within tens of steps instead of ~1 / (1 − decay)."""
+    return jnp.minimum(decay, (1.0 + step) / (10.0 + step))
+
+
+def deployed_params(state: TrainState):
+    """The parameters a run validates and evaluates: the average when it keeps one, else the last step's."""
+    return state.params if state.ema_params is None else state.ema_params
+
+
+def update_ema(ema_params, params, decay: jax.Array):
+    """ema ← decay · ema + (1 − decay) · params, leaf by leaf, in each leaf's dtype."""
+    return jax.tree.map(lambda e, p: (decay * e + (1.0 - decay) * p).astype(e.dtype), ema_params, params)
 
 
 def make_optimizer(
@@ -92,9 +121,13 @@ def optimizer_for(config, total_steps: int | None = None) -> optax.GradientTrans
     return optimizer_and_schedule(config, config.warmup_steps + 1 if total_steps is None else total_steps)[0]
 
 
-def init_state(policy: Policy, optimizer: optax.GradientTransformation, rng: jax.Array, batch: Batch) -> TrainState:
+def init_state(
+    policy: Policy, optimizer: optax.GradientTransformation, rng: jax.Array, batch: Batch, *, ema: bool = False
+) -> TrainState:
+    """Step 0: fresh parameters, their optimizer state and, with ``ema``, an average equal to them."""
     params = policy.init(rng, batch)
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params))
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params),
+                      ema_params=jax.tree.map(jnp.copy, params) if ema else None)
 
 
 def train_step_fn(
@@ -109,6 +142,7 @@ def train_step_fn(
     augment_shift: int = 0,
     color_jitter: float = 0.0,
     coupling_tasks: tuple[int, ...] = (),
+    ema_decay: float = 0.0,
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The per-device step (to be ``pmap``ped or ``shard_map``ped with ``axis_name``; see
     :func:`make_train_step` and :func:`make_sharded_train_step`).
@@ -124,9 +158,14 @@ def train_step_fn(
     step, and the last) and NaN in between. With ``coupling_tasks`` (the majority tasks of an imbalance regime),
     the logged steps also get Proposition 4's ``coupling_ratio`` R_B of the minority tasks' errors (B) to the
     majority's (A) in the global batch, at the objective's σ (NaN when the batch lacks either group).
+    With ``ema_decay`` > 0 the state must hold an average (``init_state(..., ema=True)``), updated after every
+    finite step with the weight :func:`ema_decay_at`; it never feeds back into training.
     """
 
     def step(state: TrainState, batch: Batch, rng: jax.Array) -> tuple[TrainState, Metrics]:
+        if (ema_decay > 0) != (state.ema_params is not None):
+            raise ValueError(f"ema_decay {ema_decay} needs a state with an average (init_state(..., ema=True)) "
+                             "and a state with an average needs ema_decay > 0")
         device_rng = jax.random.fold_in(rng, jax.lax.axis_index(axis_name))
         if augment_shift or color_jitter:
             augment_rng = jax.random.fold_in(device_rng, AUGMENT_STREAM)
@@ -148,6 +187,10 @@ def train_step_fn(
         params, opt_state = jax.tree.map(
             lambda new, old: jnp.where(finite, new, old), (params, opt_state), (state.params, state.opt_state)
         )
+        ema_params = state.ema_params
+        if ema_params is not None:
+            decay = jnp.where(finite, ema_decay_at(ema_decay, state.step), 1.0)  # a skipped step keeps it too
+            ema_params = update_ema(ema_params, params, decay)
 
         def entropy(_):
             samples, sample_mask = error_samples(errors, mask, granularity=objective.granularity)
@@ -181,7 +224,7 @@ def train_step_fn(
                 is_logged_step, entropy, lambda _: jnp.float32(jnp.nan), None
             ),
         }
-        return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+        return TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema_params), metrics
 
     return step
 
@@ -210,6 +253,7 @@ def make_train_step(
     augment_shift: int = 0,
     color_jitter: float = 0.0,
     coupling_tasks: tuple[int, ...] = (),
+    ema_decay: float = 0.0,
     devices: Sequence[jax.Device] | None = None,
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The step of :func:`train_step_fn` (same arguments) ``pmap``ped over ``devices`` (default: all local
@@ -219,7 +263,8 @@ def make_train_step(
     with ``mee_jax.data.loader.split_for_devices``, and the step key replicated.
     """
     step = train_step_fn(policy, optimizer, objective, total_steps, learning_rate, entropy_every, axis_name,
-                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks)
+                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks,
+                         ema_decay=ema_decay)
     return jax.pmap(step, axis_name=axis_name, devices=devices, donate_argnums=(0,))
 
 
@@ -234,6 +279,7 @@ def make_sharded_train_step(
     augment_shift: int = 0,
     color_jitter: float = 0.0,
     coupling_tasks: tuple[int, ...] = (),
+    ema_decay: float = 0.0,
     mesh: jax.sharding.Mesh,
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The step of :func:`train_step_fn` (same arguments; the axis is the mesh's) as one ``jax.jit`` program
@@ -246,5 +292,6 @@ def make_sharded_train_step(
     """
     (axis_name,) = mesh.axis_names
     step = train_step_fn(policy, optimizer, objective, total_steps, learning_rate, entropy_every, axis_name,
-                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks)
+                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks,
+                         ema_decay=ema_decay)
     return shard_step(step, mesh)
