@@ -14,6 +14,7 @@ from mee_jax.study.figures import (
     pca_fit,
     pca_project,
     plot_error_distributions,
+    plot_paired_seeds,
     plot_radar,
     plot_sensitivity_grid,
     plot_training_curves,
@@ -162,6 +163,13 @@ def test_radar_figure_is_written_with_four_and_with_two_axes(tmp_path):
     assert_png(plot_radar(two, tmp_path / "bars.png", title="few-shot"))
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         plot_radar({"mse": {"a": 1.5, "b": 0.1, "c": 0.2}}, tmp_path / "bad.png")
+
+
+def test_paired_seeds_figure_is_written_and_skips_unpaired_seeds(tmp_path):
+    pairs = {"standard / mse": ({0: 0.38, 1: 0.4, 2: 0.24}, {0: 0.7, 1: 0.52, 3: 0.1}),  # seeds 2, 3 unpaired
+             "few_shot / tmee": ({0: 0.66}, {0: 0.52})}
+    assert_png(plot_paired_seeds(pairs, tmp_path / "paired.png", labels=("last", "average"), title="t"))
+    assert_png(plot_paired_seeds({}, tmp_path / "empty.png"))
 
 
 def test_sensitivity_matrix_puts_sigma_on_rows_and_alpha_on_columns():

@@ -272,10 +272,9 @@ def test_training_stops_at_the_first_non_finite_loss(dataset_dir, tmp_path):
 
 @pytest.mark.slow
 def test_evaluation_refuses_non_finite_parameters(dataset_dir, tmp_path):
-    run_dir = train(tiny_config(dataset_dir, steps=3), tmp_path / "run")
+    run_dir = train(tiny_config(dataset_dir, steps=3, ema_decay=0.999), tmp_path / "run")
     step, meta = checkpoint.restore_meta(run_dir)
-    run = load_run(run_dir)
-    assert run.config.ema_decay > 0  # the demo's recipe: the average is what evaluation loads
+    run = load_run(run_dir)  # with an average, it is what evaluation loads
     like = jax.eval_shape(lambda batch: init_state(run.policy, optimizer_for(run.config), jax.random.key(0), batch,
                                                    ema=True),
                           example_batch(run.policy.config))

@@ -346,6 +346,43 @@ def plot_radar(rates: dict[str, dict[str, float]], out: str | pathlib.Path, *, t
     return _save(figure, out)
 
 
+def plot_paired_seeds(
+    pairs: dict[str, tuple[dict[int, float], dict[int, float]]], out: str | pathlib.Path, *,
+    labels: tuple[str, str] = ("before", "after"), title: str = "",
+) -> pathlib.Path:
+    """One panel per group: each seed's success rate under two conditions, joined by a line, so that a paired
+    difference reads as the slope of the lines (mostly up, mostly down, or crossing) rather than as two means.
+
+    Args:
+      pairs: group name → (seed → rate in [0, 1] under ``labels[0]``, seed → rate under ``labels[1]``); seeds
+        present in only one of the two are left out.
+    """
+    plt = _pyplot()
+    if not pairs:
+        return _no_data(out, title)
+    figure, axes = plt.subplots(1, len(pairs), figsize=(1.2 + 2.2 * len(pairs), 3.4), sharey=True,
+                                layout="constrained", squeeze=False)
+    for axis, (group, (first, second)) in zip(axes[0], pairs.items()):
+        seeds = sorted(set(first) & set(second))
+        for seed in seeds:
+            rising = second[seed] >= first[seed]
+            axis.plot([0, 1], [first[seed], second[seed]], marker="o", color="C2" if rising else "C3", alpha=0.8)
+            axis.annotate(f"{seed}", (1, second[seed]), xytext=(4, 0), textcoords="offset points", fontsize=7,
+                          va="center")
+        if seeds:
+            axis.plot([0, 1], [np.mean([first[s] for s in seeds]), np.mean([second[s] for s in seeds])],
+                      color="black", linewidth=3, label="mean")
+        axis.set_xticks([0, 1], labels)
+        axis.set_xlim(-0.3, 1.3)
+        axis.set_title(group, fontsize=9)
+        axis.grid(axis="y", alpha=0.3)
+    axes[0][0].set(ylim=(0, 1), ylabel="success rate (one line per seed)")
+    axes[0][0].legend(fontsize=8, loc="upper left")
+    if title:
+        figure.suptitle(title)
+    return _save(figure, out)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Sensitivity grid
 

@@ -312,6 +312,14 @@ def _figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) -> dict[str, s
         figures.plot_radar({a: r for a, r in rates.items() if r}, out_dir / "success_radar.png",
                            title="success over seeds, per regime")
         made["Success per regime (mean over seeds)"] = "success_radar.png"
+    averaged = {f"{regime} / {name}": (entry["success"][RAW_PARAMS]["per_seed"], entry["success"]["clean"]["per_seed"])
+                for regime, arms in study["regimes"].items() for name, entry in arms.items()
+                if RAW_PARAMS in entry["success"]}
+    if averaged:
+        figures.plot_paired_seeds(averaged, out_dir / "average_vs_last.png", labels=("last step", "average"),
+                                  title="success per seed: last-step parameters against their moving average")
+        made["Success per seed with the last step's parameters and with their moving average (same checkpoints)"] = \
+            "average_vs_last.png"
     made.update(_sensitivity_figures(study, spec, out_dir))
     return made
 
