@@ -39,8 +39,8 @@ def test_each_nested_field_has_one_home_and_one_flat_name():
 def test_a_flat_config_json_of_an_existing_run_loads(tmp_path):
     path = tmp_path / "config.json"
     path.write_text(FLAT_DEMO_CONFIG)
-    # That run kept no parameter average: a field missing from its file takes the class default, not the
-    # preset's (the demo preset has averaged since session 8).
+    # A field missing from its file takes the class default (that run kept no parameter average), whatever
+    # the preset says now.
     assert TrainConfig.load(path) == dataclasses.replace(PRESETS["demo"], ema_decay=0.0)
     # Fields added since that run take their defaults.
     added_since = {"imbalance_majority_demos": 40, "imbalance_majority_tasks": 5, "dataset_layout": "mee_jax",

@@ -332,7 +332,6 @@ _DEMO = TrainConfig(
     learning_rate=1e-3,
     weight_decay=1e-4,
     grad_clip=1.0,
-    ema_decay=0.999,
     binarize_gripper=True,
     replan_steps=2,
     log_every=100,
@@ -357,9 +356,9 @@ PRESETS: dict[str, TrainConfig] = {
     # CPU, minutes: the low-dimensional Spatial dataset (no cameras: object poses + proprioception), a tiny
     # BC-Transformer, T-MEE from one third of training; gripper binarised, chunks replanned every 2 steps.
     # 100 demos per task (90 trained on): with 50, the held-out yaw error over-fits after ~5k steps; replanning
-    # every 2 steps beats closed-loop execution (28% -> 55% on seed-1 states) and 4 (48%). Evaluating the
-    # parameters' moving average (ema_decay 0.999) instead of the last step's: 26.4% -> 42.4% with MSE over 5
-    # seeds at 6,000 steps, paired by seed, +16.0 points (0.7 to 31.3); docs/results.md.
+    # every 2 steps beats closed-loop execution (28% -> 55% on seed-1 states) and 4 (48%). No parameter average:
+    # --ema-decay 0.999 raised success by 13.7 points over 20 runs of 6,000 steps, but not at this preset's
+    # 10,000 (-4.4 points over 5 runs); docs/results.md.
     "demo": _DEMO,
     # CPU, under an hour: the same recipe from pixels (both 32-px cameras + proprioception, no object state),
     # 50 demos per task, random-shift augmentation. Measured (bench/results/learning_cpu.md): success on the fixed
