@@ -65,7 +65,8 @@ def run_dir(tmp_path_factory):
 @pytest.mark.slow
 def test_evaluate_run_report_schema(run_dir):
     report = evaluate_run(run_dir, suites=["spatial"], trials=1)
-    assert set(report) == {"suites", "average", "checkpoint_step"}
+    assert set(report) == {"suites", "average", "checkpoint_step", "params"}
+    assert report["params"] == "deployed"  # which of the checkpoint's parameters ran (--params)
     suite = report["suites"]["spatial"]
     assert len(suite["tasks"]) == 10
     for task in suite["tasks"]:
