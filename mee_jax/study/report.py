@@ -154,11 +154,12 @@ def _interval(interval: list[float]) -> str:
     return "–" if math.isnan(low) else f"{100 * low:.1f} to {100 * high:.1f}"
 
 
-def _verdict(difference: dict) -> str:
+def _verdict(difference: dict, subject: str = "MEE") -> str:
+    """Whether a paired difference's interval excludes 0, and which way: ``subject`` better or worse."""
     if math.isnan(difference["ci95"][0]):
         return "one seed: no interval"
     if difference["excludes_zero"]:
-        return "**outside the noise**: " + ("MEE better" if difference["mean"] > 0 else "MEE worse")
+        return "**outside the noise**: " + subject + (" better" if difference["mean"] > 0 else " worse")
     return "inside the noise"
 
 
@@ -261,7 +262,7 @@ def _average_vs_last_lines(study: dict) -> list[str]:
              "| regime | objective | seeds | average | last | Δ | Δ 95% CI | verdict |", "|---|---|---:|---:|---:|---:|---:|---|"]
     for regime, name, entry in rows:
         difference = entry["average_vs_last"]
-        verdict = _verdict(difference).replace("MEE better", "average better").replace("MEE worse", "average worse")
+        verdict = _verdict(difference, subject="average")
         lines.append(f"| {regime} | {name} | {len(entry['seeds'])} | "
                      f"{_percent(entry['success']['clean']['over_seeds']['mean'])} | "
                      f"{_percent(entry['success'][RAW_PARAMS]['over_seeds']['mean'])} | "

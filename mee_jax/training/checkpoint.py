@@ -53,9 +53,9 @@ def restore(checkpoints: ocp.CheckpointManager, like_state: Any, step: int | Non
     return state, restored["meta"]
 
 
-def _saved_state_tree(run_dir: str | pathlib.Path, step: int) -> dict:
+def _saved_state_tree(reader: ocp.CheckpointManager, step: int) -> dict:
     """The metadata tree of checkpoint ``step``'s train state (array shapes and dtypes, no values)."""
-    saved = _reader(run_dir).item_metadata(step)["state"]
+    saved = reader.item_metadata(step)["state"]
     return getattr(saved, "tree", saved)
 
 
@@ -76,13 +76,14 @@ def restore_params(run_dir: str | pathlib.Path, like_params: Any, step: int, key
     of another shape without a word (an embedding of 13 rows into a policy built for 7), so a policy rebuilt
     from a config that no longer matches its checkpoint would otherwise run with the wrong parameters.
     """
-    saved = _saved_state_tree(run_dir, step)
+    reader = _reader(run_dir)
+    saved = _saved_state_tree(reader, step)
     if key not in saved:
         raise ValueError(f"{run_dir} checkpoint {step} holds no {key!r} (it has {', '.join(sorted(saved))}); "
                          "a parameter average exists only in runs trained with --ema-decay")
     check_parameter_shapes(_shapes(saved[key]), _shapes(like_params), f"{run_dir} checkpoint {step}")
     abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_params)
-    restored = _reader(run_dir).restore(
+    restored = reader.restore(
         step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore({key: abstract}, partial_restore=True))
     )
     return restored["state"][key]

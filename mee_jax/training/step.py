@@ -49,9 +49,10 @@ class TrainState:
         tree = {"step": self.step, "params": self.params, "opt_state": self.opt_state}
         return tree if self.ema_params is None else tree | {"ema_params": self.ema_params}
 
-    def from_checkpoint_tree(self, tree: dict) -> TrainState:
-        """The state a :meth:`checkpoint_tree` describes (``self`` only gives the type)."""
-        return TrainState(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"],
+    @classmethod
+    def from_checkpoint_tree(cls, tree: dict) -> TrainState:
+        """The state a :meth:`checkpoint_tree` describes."""
+        return cls(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"],
                           ema_params=tree.get("ema_params"))
 
 
