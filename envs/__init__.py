@@ -7,6 +7,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+
+# mujoco-mjx prints a line about each optional Warp package it fails to import, when first imported; a user of
+# the environments should see only their own output.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx  # noqa: F401
+
 from envs.core import Env, State
 from envs.suites import SUITES as _SUITE_SPECS
 

@@ -25,13 +25,16 @@ def initial_state_batch(env: Env, trials: int, seed: int = EVALUATION_SEED):
 
 
 def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SEED, rng_seed: int = 0,
-                   policy_carry=None, tasks_per_batch: int | None = None) -> dict:
+                   policy_carry=None, tasks_per_batch: int | None = None,
+                   on_progress: Callable[[str], None] | None = None) -> dict:
     """{"success_rate", "tasks": [{"instruction", "successes", "trials", "success_rate"}]} for one suite.
 
     ``policy_carry``: the policy's initial carry for all num_tasks × trials envs (default ``policy.init``).
     ``tasks_per_batch``: by default all tasks × trials run as one batch (what an accelerator wants); on a CPU,
     smaller batches (a divisor of the number of tasks) finish sooner, since a batch runs until its slowest
     episode is done. Requires ``policy_carry`` to be None.
+    ``on_progress``: called with a line saying how far the suite got, before the first batch and after each one
+    (default: the line goes to stderr); a watchdog takes it as the evaluation's progress.
     """
     tasks_per_batch = tasks_per_batch or env.num_tasks
     if env.num_tasks % tasks_per_batch or (policy_carry is not None and tasks_per_batch != env.num_tasks):
@@ -40,11 +43,14 @@ def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SE
     batch = tasks_per_batch * trials
     parts = [slice(first, first + batch) for first in range(0, env.num_tasks * trials, batch)]
     began, done = time.perf_counter(), []
+    show = on_progress or _print_progress
+    show(f"{env.suite.name}: 0/{env.num_tasks * trials} episodes, starting")
     for part in parts:
         states = spread_over_devices(jax.tree.map(operator.itemgetter(part), everything))
         done.append(np.asarray(rollout(env, policy, states, env.max_steps, jax.random.PRNGKey(rng_seed),
                                        policy_carry=policy_carry).success))
-        _show_progress(env.suite.name, np.concatenate(done), env.num_tasks * trials, time.perf_counter() - began)
+        show(_progress_line(env.suite.name, np.concatenate(done), env.num_tasks * trials,
+                            time.perf_counter() - began))
     success = np.concatenate(done)
     successes = success.reshape(env.num_tasks, trials).sum(axis=1)
     tasks = [{"instruction": instruction, "successes": int(s), "trials": trials, "success_rate": float(s) / trials}
@@ -52,23 +58,28 @@ def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SE
     return {"success_rate": float(successes.sum()) / (trials * env.num_tasks), "tasks": tasks}
 
 
-def _show_progress(suite: str, success: np.ndarray, total: int, seconds: float) -> None:
-    """One line on stderr after each batch of episodes (a batch is one compiled rollout, so nothing finer)."""
-    print(f"{suite}: {success.size}/{total} episodes, {int(success.sum())} succeeded, {seconds:.0f} s",
-          file=sys.stderr, flush=True)
+def _progress_line(suite: str, success: np.ndarray, total: int, seconds: float) -> str:
+    """How far a suite got, after a batch of episodes (a batch is one compiled rollout, so nothing finer)."""
+    return f"{suite}: {success.size}/{total} episodes, {int(success.sum())} succeeded, {seconds:.0f} s"
+
+
+def _print_progress(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 def evaluate_suites(make_policy: Callable[[Env], object], suites: list[str], trials: int = 50,
                     seed: int = EVALUATION_SEED, image_size: int = 64, render: bool = True,
-                    tasks_per_batch: int | None = None) -> dict:
+                    tasks_per_batch: int | None = None, on_progress: Callable[[str], None] | None = None) -> dict:
     """Evaluate ``make_policy(env)`` on each suite: {"suites": {name: evaluate_suite(...)}, "average": x}.
 
-    ``render=False`` skips the cameras (for policies that read privileged state only, such as the expert).
+    ``render=False`` skips the cameras (for policies that read privileged state only, such as the expert);
+    ``on_progress`` as in `evaluate_suite`.
     """
     report = {}
     for name in suites:
         env = envs.make(name, image_size=image_size, render=render)
-        report[name] = evaluate_suite(env, make_policy(env), trials, seed, tasks_per_batch=tasks_per_batch)
+        report[name] = evaluate_suite(env, make_policy(env), trials, seed, tasks_per_batch=tasks_per_batch,
+                                      on_progress=on_progress)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
     return {"suites": report, "average": average}
 

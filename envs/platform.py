@@ -1,11 +1,13 @@
 """Process-wide XLA settings for the entry points; call `configure` first thing in ``main``, before any JAX
-computation (XLA reads its flags when the first backend starts, not when ``jax`` is imported).
+computation (XLA reads its flags and environment when the first backend starts, not when ``jax`` is imported).
 
 * ``--xla_cpu_enable_concurrency_optimized_scheduler=false``: without it XLA can hang forever on some MJX
   programs with large batches on small CPUs.
 * One XLA host device per CPU core: XLA runs one program on one core, so a batch of environments (or a
   data-parallel train step) is split over the cores as devices (`envs.rollout.spread_over_devices`). This only
   concerns the CPU platform; on a machine with a GPU the GPU stays the default device.
+* ``PJRT_NPROC``, the size of XLA:CPU's intra-op thread pool, set to devices + cores (see `intra_op_threads`):
+  with the default (one thread per core) two devices' MJX programs deadlock on a 2-core CPU.
 * The persistent compilation cache, so that a second run of the same program skips its compilation.
 """
 
@@ -16,20 +18,52 @@ import pathlib
 
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
+# XLA:CPU reads the size of its intra-op thread pool from this variable when the CPU client starts (default: the
+# number of cores the process may run on).
+POOL_SIZE_VARIABLE = "PJRT_NPROC"
 # Cache every program, however quick its compile: a warm start of train.py or eval.py compiles a few hundred
 # small ones besides the big step and rollout. With JAX's 1 s threshold a warm start took 53 s (train.py) and
 # 54 s (eval.py) on 2 busy cores; with 0 it took 35 s and 36 s (bench/results/startup_cpu.md).
 MIN_CACHED_COMPILE_SECONDS = 0.0
 
 
-def configure(compilation_cache: str | pathlib.Path | None = None) -> None:
-    """Sets the flags above (keeping any the user set) and, if given, the compilation cache directory."""
+def cpu_cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0))
+
+
+def intra_op_threads(host_devices: int, cores: int) -> int:
+    """Threads XLA:CPU's intra-op pool needs so that ``host_devices`` programs running at once cannot deadlock.
+
+    The pool runs the programs' operations, and jaxlib's batched LAPACK kernels (the Cholesky factorisation MJX
+    calls in every physics step, for the mass matrix, the Newton solver and the implicit integrator) split their
+    batch into tasks on that same pool and block the calling thread until the tasks are done. When every pool
+    thread is such a waiting caller, no thread is left to run the tasks, and the process waits forever at 0% CPU
+    (seen with an Object evaluation over 2 host devices on a 2-core CPU, whose default pool has 2 threads;
+    ``bench/cpu_lapack_deadlock.py`` reproduces it in a few lines, docs/architecture.md). One program per device
+    blocks at most one thread at a time (its Cholesky calls depend on each other), so devices + cores threads
+    always leave the cores' worth free to run the tasks. Waiting threads use no CPU, so the larger pool costs
+    nothing while nothing waits.
+    """
+    return host_devices + cores
+
+
+def configure(compilation_cache: str | pathlib.Path | None = None, host_devices: int | None = None) -> None:
+    """Sets the flags above (keeping any the user set) and, if given, the compilation cache directory.
+
+    ``host_devices``: XLA CPU devices (default: one per core; a device count already in ``XLA_FLAGS`` wins).
+    """
     flags = os.environ.get("XLA_FLAGS", "").split()
     if CPU_SCHEDULER_FLAG not in flags:
         flags.append(CPU_SCHEDULER_FLAG)
-    if not any(flag.startswith(DEVICE_COUNT_FLAG) for flag in flags):
-        flags.append(f"{DEVICE_COUNT_FLAG}={len(os.sched_getaffinity(0))}")
+    counts = [flag for flag in flags if flag.startswith(DEVICE_COUNT_FLAG + "=")]
+    if counts:
+        host_devices = int(counts[-1].split("=", 1)[1])
+    else:
+        host_devices = host_devices or cpu_cores()
+        flags.append(f"{DEVICE_COUNT_FLAG}={host_devices}")
     os.environ["XLA_FLAGS"] = " ".join(flags)
+    os.environ.setdefault(POOL_SIZE_VARIABLE, str(intra_op_threads(host_devices, cpu_cores())))
     if compilation_cache is not None:
         import jax
 

@@ -1,8 +1,9 @@
-"""Test-session setup that must happen before JAX is imported anywhere.
+"""Test-session setup that must happen before JAX starts a backend.
 
 * One temporary root for the whole session, removed when the session ends (see `_session_tmp_root`).
-* Four fake host devices, so data-parallel code (pmap / shard_map) is tested on a CPU.
-* The XLA CPU scheduler flag without which some MJX programs hang on small CPUs (see docs/architecture.md).
+* The entry points' XLA settings (`envs.platform.configure`: the scheduler flag and the intra-op pool size
+  without which MJX programs can hang on small CPUs, docs/architecture.md), with four fake host devices, so
+  data-parallel code (pmap / shard_map) is tested on a CPU.
 * A persistent compilation cache in that root, shared by the pytest-xdist workers and the tests' subprocesses.
 """
 
@@ -37,11 +38,10 @@ _TMP_ROOT, _OWNS_TMP_ROOT = _session_tmp_root()
 os.environ["TMPDIR"] = _TMP_ROOT
 tempfile.tempdir = _TMP_ROOT  # `tempfile` may have read TMPDIR already
 
-_FLAGS = (
-    "--xla_force_host_platform_device_count=4",
-    "--xla_cpu_enable_concurrency_optimized_scheduler=false",
-)
-os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *_FLAGS]).strip()
+# The entry points' XLA settings (envs.platform), with 4 host devices whatever the cores.
+from envs import platform
+
+platform.configure(host_devices=4)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 # Identical programs compiled again (each train() run, the killed-and-resumed subprocess, the same MJX suite in

@@ -55,3 +55,12 @@ def test_console_scripts_name_the_entry_points_of_the_scripts():
     # train.py and eval.py run the same functions as the console scripts.
     for script, target in (("train.py", scripts["mee-jax-train"]), ("eval.py", scripts["mee-jax-eval"])):
         assert f"from {target.split(':')[0]} import main" in (REPO / script).read_text()
+
+
+def test_importing_the_environments_prints_nothing():
+    """mujoco-mjx prints a line for each optional Warp package it cannot import; the product silences them."""
+    result = subprocess.run([sys.executable, "-c", "import envs, mee_jax.cli.train, mee_jax.cli.evaluate"],
+                            cwd=REPO, capture_output=True, text=True, check=False, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout == ""
+    assert "warp" not in result.stderr

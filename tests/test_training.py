@@ -384,3 +384,43 @@ def test_train_step_logs_the_coupling_ratio_of_the_minority_to_the_majority_task
 
     expected = 2 * len(group_a) / len(group_b) * mean_kernel(group_a, group_b) / mean_kernel(group_b, group_b)
     np.testing.assert_allclose(float(metrics["coupling_ratio"][0]), expected, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_a_signal_between_a_step_and_its_assignment_saves_the_new_state(dataset_dir, tmp_path, monkeypatch):
+    """SIGTERM arriving right after a step returned (its input state already donated) stops the run at the top of
+    the next iteration with a checkpoint of the new state, and the resumed run logs the uninterrupted losses."""
+    import os
+
+    from mee_jax.training import loop
+
+    config = tiny_config(dataset_dir, steps=8, checkpoint_every=100)
+    train(config, tmp_path / "reference")
+    reference = read_metrics(tmp_path / "reference" / "metrics.jsonl")
+
+    make_step = loop.make_sharded_train_step
+
+    def signalling_step_maker(*args, **kwargs):
+        step_fn, calls = make_step(*args, **kwargs), []
+
+        def step(state, batch, rng):
+            new_state, metrics = step_fn(state, batch, rng)
+            calls.append(1)
+            if len(calls) == 4:
+                os.kill(os.getpid(), signal.SIGTERM)  # delivered before this function returns
+            return new_state, metrics
+        return step
+
+    monkeypatch.setattr(loop, "make_sharded_train_step", signalling_step_maker)
+    run_dir = tmp_path / "signalled"
+    with pytest.raises(SystemExit) as stopped:
+        train(config, run_dir)
+    assert stopped.value.code == 130
+    assert checkpoint.manager(run_dir).latest_step() == 4
+    monkeypatch.setattr(loop, "make_sharded_train_step", make_step)
+    train(config, run_dir, resume=True)
+    resumed = read_metrics(run_dir / "metrics.jsonl")
+    assert [row["step"] for row in resumed] == list(range(8))
+    for before, after in zip(reference[4:], resumed[4:]):
+        for key in ("loss", "mse", "grad_norm"):
+            assert before[key] == after[key], (before["step"], key)

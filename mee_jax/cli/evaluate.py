@@ -22,6 +22,7 @@ import time
 import envs
 from envs import evaluate, experts, platform
 from envs.video import VIDEO_FORMATS, require_writer
+from mee_jax import watchdog
 from mee_jax.data.cache import cache_dir
 from mee_jax.evaluation.report import add_intervals, evaluate_run, format_table, record_run_videos
 from mee_jax.evaluation.tensorboard import log_evaluation
@@ -75,6 +76,7 @@ def main() -> None:
                         help="execute N actions of each chunk open loop (N <= the policy's chunk length)")
     parser.add_argument("--temporal-ensemble", type=_at_least(0, float), metavar="M",
                         help="ACT's temporal ensembling, weights exp(-M·i) (0: off; needs --replan-steps 1)")
+    watchdog.add_timeout_flag(parser)
     args = parser.parse_args()
     binarize = None if args.binarize_gripper is None else args.binarize_gripper == "true"
     execution = {"binarize_gripper": binarize, "replan_steps": args.replan_steps,
@@ -95,11 +97,14 @@ def main() -> None:
     unknown = [name for name in suites if name not in envs.SUITES]
     if unknown:
         parser.error(f"--suites: unknown suite(s) {unknown}; choose from {list(envs.SUITES)}")
+    waiting = watchdog.watch("evaluation", f"{args.checkpoint or args.policy} on {args.suites}",
+                             timeout=args.stall_timeout)
     if args.checkpoint:
         try:
-            report = evaluate_run(args.checkpoint, suites=suites, trials=args.trials, seed=args.seed,
-                                  image_noise=args.image_noise, execution=execution, step=args.step,
-                                  params=args.params)
+            with waiting:
+                report = evaluate_run(args.checkpoint, suites=suites, trials=args.trials, seed=args.seed,
+                                      image_noise=args.image_noise, execution=execution, step=args.step,
+                                      params=args.params)
         except (FileNotFoundError, ValueError) as error:  # no run there; settings the run cannot take
             parser.error(str(error))
         print(format_table({args.checkpoint: report}))
@@ -107,18 +112,22 @@ def main() -> None:
             print(f"tensorboard: {log_evaluation(args.checkpoint, report, args.image_noise)}")
     else:
         # The expert reads privileged state only, so the cameras are skipped.
-        report = add_intervals(evaluate.evaluate_suites(
-            POLICIES[args.policy], suites, args.trials, args.seed, render=args.policy != "expert",
-            tasks_per_batch=args.tasks_per_batch))
+        with waiting:
+            report = add_intervals(evaluate.evaluate_suites(
+                POLICIES[args.policy], suites, args.trials, args.seed, render=args.policy != "expert",
+                tasks_per_batch=args.tasks_per_batch, on_progress=watchdog.show_progress))
         print(evaluate.format_report(report))
     print(f"({time.time() - start:.0f} s)")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(report, f, indent=2)
     if args.checkpoint and args.videos > 0:
-        for path in record_run_videos(args.checkpoint, suites=suites, videos=args.videos, video_dir=args.video_dir,
-                                      seed=args.seed, image_noise=args.image_noise, execution=execution,
-                                      image_size=args.video_size, video_format=args.video_format):
+        with watchdog.watch("video recording", args.checkpoint, timeout=args.stall_timeout):
+            paths = record_run_videos(args.checkpoint, suites=suites, videos=args.videos,
+                                      video_dir=args.video_dir, seed=args.seed, image_noise=args.image_noise,
+                                      execution=execution, image_size=args.video_size,
+                                      video_format=args.video_format)
+        for path in paths:
             print(f"video: {path}")
 
 

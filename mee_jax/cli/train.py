@@ -14,6 +14,7 @@ import sys
 import jax
 
 from envs import platform
+from mee_jax import watchdog
 from mee_jax.data.cache import cache_dir
 from mee_jax.training.config import parse_args
 from mee_jax.training.loop import NonFiniteTrainingError, train
@@ -25,7 +26,8 @@ def main() -> None:
     if args.distributed:
         jax.distributed.initialize()
     try:
-        run_dir = train(config, args.workdir, resume=args.resume)
+        with watchdog.watch("training", f"{config.policy} on {config.suite}", timeout=args.stall_timeout):
+            run_dir = train(config, args.workdir, resume=args.resume)
     except (ValueError, OSError, NonFiniteTrainingError) as error:  # bad input or a diverged run: one line
         if os.environ.get("MEE_JAX_TRACEBACK"):
             raise
@@ -36,7 +38,8 @@ def main() -> None:
         from mee_jax.evaluation.report import evaluate_run, format_table
         from mee_jax.evaluation.tensorboard import log_evaluation
 
-        results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)
+        with watchdog.watch("evaluation", f"{run_dir} on {config.suite}", timeout=args.stall_timeout):
+            results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)
         print(format_table({f"{config.policy} + {config.objective.loss}": results}))
         log_evaluation(run_dir, results)
 

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import tqdm
 
+from mee_jax import watchdog
 from mee_jax.data.cache import cache_dir
 from mee_jax.data.loader import TOKENIZER_FILENAME, save_dataset_statistics
 from mee_jax.data.rlds import VERSION, DatasetError, Episode, read_episodes, write_dataset
@@ -136,6 +137,7 @@ def _task_episodes(
         rollout_seed = _rollout_seed(config.seed, task_id, batch_index)
         result = rollout(env, policy, states, env.max_steps, jax.random.key(rollout_seed), record=True)
         success, length = np.asarray(result.success), np.asarray(result.length)
+        watchdog.beat(f"task {task_id}: rolled out {first + len(indices)}/{num_states} initial states")
         trajectory = {key: np.asarray(value) for key, value in result.trajectory.items()}
         for row, index in enumerate(indices):
             if not success[row]:
@@ -327,6 +329,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--low-dim", action="store_true", help="no cameras: object state only (much cheaper)")
     parser.add_argument("--validation-fraction", type=float, default=0.1,
                         help="fraction of each task's demos held out from training (episode_metadata/split)")
+    watchdog.add_timeout_flag(parser)
     args = parser.parse_args(argv)
     from envs import SUITES, platform
 
@@ -352,7 +355,8 @@ def main(argv: list[str] | None = None) -> None:
     platform.configure(compilation_cache=cache_dir() / "xla")
     began = time.perf_counter()
     try:
-        dataset_dir, counts = build_dataset(config, args.out)
+        with watchdog.watch("dataset building", f"suite {config.suite}", timeout=args.stall_timeout):
+            dataset_dir, counts = build_dataset(config, args.out)
     except (DatasetError, FileExistsError) as error:  # bad data, a damaged or existing dataset: one line
         parser.exit(1, f"{parser.prog}: error: {error}\n")
     print(

@@ -14,6 +14,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from mee_jax import watchdog
 from mee_jax.evaluation.policy import CheckpointPolicy
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.run import TrainedRun, load_run
@@ -113,7 +114,8 @@ def evaluate_run(
         env, policy = _suite_env_and_policy(run, name, image_noise, execution=execution)
         carry = policy.initial_carry(jax.device_put(run.params), env.num_tasks * trials)
         initial_seed = EVALUATION_SEED if seed is None else seed
-        report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry)
+        report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry,
+                                               on_progress=watchdog.show_progress)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
     return add_intervals({"suites": report, "average": average, "checkpoint_step": run.step, "params": params})
 

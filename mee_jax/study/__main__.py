@@ -17,6 +17,7 @@ import argparse
 import os
 import sys
 
+from mee_jax import watchdog
 from mee_jax.study.spec import (
     StudySpec,
     StudySpecError,
@@ -47,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--eval-seed", type=int, default=None, help="initial-state seed (default: the fixed set)")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once, each in its own process (default 1)")
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished runs")
+    watchdog.add_timeout_flag(parser)
     return parser
 
 
@@ -68,12 +70,15 @@ def main(argv: list[str] | None = None) -> None:
             study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed)
         else:
             study = run_study(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, jobs=args.jobs,
-                              compilation_cache=compilation_cache)
+                              compilation_cache=compilation_cache, stall_timeout=args.stall_timeout)
     except (StudySpecError, ValueError, OSError) as error:
         if os.environ.get("MEE_JAX_TRACEBACK"):
             raise
         sys.exit(f"mee_jax.study: error: {error}")
     print(f"{study['progress']}; report: {os.path.join(args.out, 'study.md')}")
+    if study["failed"]:
+        sys.exit(f"mee_jax.study: {len(study['failed'])} run(s) failed (listed in the report); the same command "
+                 "retries them")
 
 
 if __name__ == "__main__":

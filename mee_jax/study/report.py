@@ -16,6 +16,7 @@ import pathlib
 import numpy as np
 
 from mee_jax.evaluation.report import wilson_interval
+from mee_jax.study.files import RUNS_DIR, read_failure, write_json
 from mee_jax.study.spec import RAW_PARAMS, Arm, Regime, RunSpec, StudySpec
 from mee_jax.study.statistics import paired_difference, t_interval
 
@@ -103,8 +104,6 @@ def _held_out(records: dict[int, dict]) -> dict:
 
 def summarise(spec: StudySpec, out_dir: pathlib.Path) -> dict:
     """The content of ``study.json``."""
-    from mee_jax.study.runner import RUNS_DIR
-
     cells = spec.runs()
     records = {cell.key: _cell_record(cell, out_dir / RUNS_DIR / cell.key) for cell in cells}
     done = sum(record is not None for record in records.values())
@@ -136,11 +135,14 @@ def summarise(spec: StudySpec, out_dir: pathlib.Path) -> dict:
                 entry["average_vs_last"] = paired_difference(success["clean"]["per_seed"],
                                                              success[RAW_PARAMS]["per_seed"])
         regimes[regime.name] = arms
+    failed = {cell.key: failure for cell in cells if records[cell.key] is None
+              and (failure := read_failure(out_dir / RUNS_DIR / cell.key)) is not None}
     return {
         "spec": spec.to_dict(),
-        "progress": f"{done}/{len(cells)} runs finished",
+        "progress": f"{done}/{len(cells)} runs finished" + (f", {len(failed)} failed" if failed else ""),
         "finished_runs": done,
         "total_runs": len(cells),
+        "failed": failed,
         "regimes": regimes,
     }
 
@@ -185,6 +187,11 @@ def _markdown(study: dict, spec: StudySpec, trials: int, eval_seed: int | None, 
          "MSE arm, its mean and t 95% interval; *inside the noise* when that interval contains 0."),
         "",
     ]
+    if study["failed"]:
+        lines += ["## Failed runs", "", "Running the study again retries them.", "",
+                  "| run | why |", "|---|---|"]
+        lines += [f"| `{key}` | {failure['message']} |" for key, failure in study["failed"].items()]
+        lines.append("")
     for regime_name, arms in study["regimes"].items():
         lines += [f"## Regime `{regime_name}`", ""]
         if not arms:
@@ -273,7 +280,6 @@ def _average_vs_last_lines(study: dict) -> list[str]:
 def _figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) -> dict[str, str]:
     """Draws the figures the finished cells allow; returns {caption: file name}."""
     from mee_jax.study import figures
-    from mee_jax.study.runner import RUNS_DIR
     from mee_jax.training.loop import HELD_OUT_ERRORS_FILE
     from mee_jax.training.metrics import read_metrics
     from mee_jax.training.validation import ACTION_NAMES, ENTROPY_SIGMA
@@ -350,12 +356,10 @@ def _sensitivity_figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) ->
 
 def write_report(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int, eval_seed: int | None) -> dict:
     """Writes ``study.json``, the figures and ``study.md`` into ``out_dir``; returns the ``study.json`` content."""
-    from mee_jax.study.runner import _write_json
-
     out_dir = pathlib.Path(out_dir)
     study = summarise(spec, out_dir)
     study["trials"], study["eval_seed"] = trials, eval_seed
-    _write_json(out_dir / "study.json", study)
+    write_json(out_dir / "study.json", study)
     made = _figures(study, spec, out_dir) if study["finished_runs"] else {}
     (out_dir / "study.md").write_text(_markdown(study, spec, trials, eval_seed, made))
     return study

@@ -5,28 +5,24 @@ Each cell lives in ``OUT/runs/<regime>/<arm>/seed<N>/``, an ordinary ``train.py`
 with the test-time corruption). A cell whose files exist is not run again, and a run killed mid-training continues
 from its last checkpoint (bitwise, see :mod:`mee_jax.training.loop`), so a killed study started again with the
 same command finishes with the same ``study.json`` as one that was never interrupted.
+
+Every cell runs in a process of its own under a watchdog (`mee_jax.watchdog`): a cell that fails or stalls
+leaves ``failed.json`` (the message) in its directory, is listed as failed in the report, and the study goes on
+with the others; running it again retries the failed cells.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
-import gc
 import json
 import multiprocessing
+import multiprocessing.connection
 import os
 import pathlib
 import time
 
+from mee_jax import watchdog
+from mee_jax.study.files import FAILED_FILE, RUNS_DIR, read_failure, write_json
 from mee_jax.study.spec import RAW_PARAMS, RunSpec, StudySpec, StudySpecError
-
-RUNS_DIR = "runs"
-
-
-def _write_json(path: pathlib.Path, value) -> None:
-    """Writes ``value`` to ``path`` through a temporary file, so a kill never leaves half a file."""
-    temporary = path.with_suffix(path.suffix + ".tmp")
-    temporary.write_text(json.dumps(value, indent=2) + "\n")
-    os.replace(temporary, path)
 
 
 def eval_files(cell: RunSpec) -> dict[str, str]:
@@ -67,38 +63,65 @@ def run_cell(cell: RunSpec, run_dir: pathlib.Path, *, trials: int, eval_seed: in
             noise = None if condition in ("clean", RAW_PARAMS) else condition
             report = evaluate_run(run_dir, suites=[cell.config.suite], trials=trials, seed=eval_seed,
                                   image_noise=noise, params="raw" if condition == RAW_PARAMS else "deployed")
-            _write_json(run_dir / name, {"trials": trials, "eval_seed": eval_seed, **report})
+            write_json(run_dir / name, {"trials": trials, "eval_seed": eval_seed, **report})
 
 
 def cell_done(cell: RunSpec, run_dir: pathlib.Path) -> bool:
     return (run_dir / "summary.json").exists() and all((run_dir / n).exists() for n in eval_files(cell).values())
 
 
-def _cell_in_worker(cell: RunSpec, run_dir: pathlib.Path, trials: int, eval_seed: int | None,
-                    compilation_cache: str | None) -> tuple[str, float]:
-    """``run_cell`` in a fresh process (``jobs > 1``): XLA's settings first, before JAX starts; returns the
-    cell's key and its wall time."""
+def _record_failure(run_dir: pathlib.Path, message: str, exit_code: int | None = None) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(run_dir / FAILED_FILE, {"message": message, "exit_code": exit_code})
+
+
+def _cell_process(cell: RunSpec, run_dir: pathlib.Path, trials: int, eval_seed: int | None,
+                  compilation_cache: str | None, stall_timeout: float) -> None:
+    """``run_cell`` in this (fresh) process under a watchdog: XLA's settings first, before JAX starts. A failure
+    or a stall is written to the cell's ``failed.json`` before the process ends."""
     from envs import platform
 
-    began = time.perf_counter()
     platform.configure(compilation_cache=compilation_cache)
-    run_cell(cell, run_dir, trials=trials, eval_seed=eval_seed)
-    return cell.key, time.perf_counter() - began
+    try:
+        with watchdog.watch("study cell", cell.key, timeout=stall_timeout,
+                            on_stall=lambda message: _record_failure(run_dir, message, watchdog.STALLED_EXIT_CODE)):
+            run_cell(cell, run_dir, trials=trials, eval_seed=eval_seed)
+    except BaseException as error:
+        _record_failure(run_dir, f"{type(error).__name__}: {error}", 1)
+        raise
 
 
-def _release_compiled_programs() -> None:
-    """Frees the programs of a finished cell (XLA keeps memory maps per cached program; thousands of them over a
-    long study would reach the kernel's per-process limit)."""
-    import jax
-
-    jax.clear_caches()
-    gc.collect()
+def _run_in_processes(todo: list[RunSpec], run_dir: dict[str, pathlib.Path], jobs: int, finished, *,
+                      trials: int, eval_seed: int | None, compilation_cache: str | None, stall_timeout: float):
+    """Runs ``todo`` in fresh processes, ``jobs`` at a time; ``finished(cell, seconds, failure)`` after each."""
+    context = multiprocessing.get_context("spawn")
+    waiting, running = list(todo), {}
+    while waiting or running:
+        while waiting and len(running) < jobs:
+            cell = waiting.pop(0)
+            (run_dir[cell.key] / FAILED_FILE).unlink(missing_ok=True)  # this attempt decides anew
+            process = context.Process(target=_cell_process, name=cell.key, args=(
+                cell, run_dir[cell.key], trials, eval_seed, compilation_cache, stall_timeout))
+            process.start()
+            running[process.sentinel] = (cell, process, time.perf_counter())
+        for sentinel in multiprocessing.connection.wait(list(running)):
+            cell, process, began = running.pop(sentinel)
+            process.join()
+            failure = None
+            if process.exitcode != 0:
+                failure = read_failure(run_dir[cell.key])
+                if failure is None:  # ended before it could say why (killed, out of memory)
+                    failure = {"message": f"its process ended with exit code {process.exitcode}",
+                               "exit_code": process.exitcode}
+                    _record_failure(run_dir[cell.key], failure["message"], process.exitcode)
+            finished(cell, time.perf_counter() - began, failure)
 
 
 def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, eval_seed: int | None = None,
-              jobs: int = 1, compilation_cache: str | pathlib.Path | None = None) -> dict:
-    """Runs every cell of ``spec`` not yet done under ``out_dir`` (``jobs`` at a time, each in its own process
-    when ``jobs > 1``), writing the report after each; returns the final ``study.json`` content."""
+              jobs: int = 1, compilation_cache: str | pathlib.Path | None = None,
+              stall_timeout: float = watchdog.DEFAULT_TIMEOUT_S) -> dict:
+    """Runs every cell of ``spec`` not yet done under ``out_dir`` (``jobs`` at a time, each in its own process),
+    writing the report after each; returns the final ``study.json`` content (failed cells under ``failed``)."""
     from mee_jax.study.report import write_report
 
     if trials < 1:
@@ -111,37 +134,29 @@ def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, 
     run_dir = {cell.key: out_dir / RUNS_DIR / cell.key for cell in cells}
     for cell in cells:  # before any training: a changed flag is refused now, not after hours
         check_cell_config(cell, run_dir[cell.key])
-    _write_json(out_dir / "spec.json", {**spec.to_dict(), "trials": trials, "eval_seed": eval_seed})
+    write_json(out_dir / "spec.json", {**spec.to_dict(), "trials": trials, "eval_seed": eval_seed})
     todo = [cell for cell in cells if not cell_done(cell, run_dir[cell.key])]
     print(f"study in {out_dir}: {len(cells)} runs ({len(spec.arms)} objectives × {len(spec.regimes)} regimes × "
           f"{len(spec.seeds)} seeds), {len(cells) - len(todo)} done, {len(todo)} to run", flush=True)
     timings_path = out_dir / "timings.json"
     timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
+    count = iter(range(1, len(todo) + 1))
 
-    def finished(key: str, seconds: float, index: int) -> None:
-        timings[key] = round(seconds, 1)
-        _write_json(timings_path, timings)
+    def finished(cell: RunSpec, seconds: float, failure: dict | None) -> None:
+        index = next(count)
+        if failure is None:
+            timings[cell.key] = round(seconds, 1)
+            write_json(timings_path, timings)
         report = write_report(spec, out_dir, trials=trials, eval_seed=eval_seed)
-        print(f"[{index}/{len(todo)}] {key} done in {seconds:.0f} s; {report['progress']}", flush=True)
+        outcome = "done" if failure is None else f"FAILED ({failure['message']})"
+        print(f"[{index}/{len(todo)}] {cell.key} {outcome} in {seconds:.0f} s; {report['progress']}", flush=True)
 
-    if jobs == 1:
-        for index, cell in enumerate(todo, 1):
-            began = time.perf_counter()
-            print(f"[{index}/{len(todo)}] {cell.key}", flush=True)
-            run_cell(cell, run_dir[cell.key], trials=trials, eval_seed=eval_seed)
-            _release_compiled_programs()
-            finished(cell.key, time.perf_counter() - began, index)
-    elif todo:
-        # Processes sharing one accelerator: none preallocates (the default takes 75% of the card at the first
-        # operation, and this process computes the report's entropies too), and each is capped at a slice of
-        # its memory. Both are ignored on a CPU, and must be set before this process's first JAX operation.
-        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-        os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / (jobs + 1):.2f}")
-        context = multiprocessing.get_context("spawn")
-        cache = None if compilation_cache is None else str(compilation_cache)
-        with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context, max_tasks_per_child=1) as pool:
-            futures = [pool.submit(_cell_in_worker, cell, run_dir[cell.key], trials, eval_seed, cache)
-                       for cell in todo]
-            for index, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                finished(*future.result(), index)  # a failed cell raises here, after the report of those done
+    # Processes sharing one accelerator: none preallocates (the default takes 75% of the card at the first
+    # operation, and this process computes the report's entropies too), and each is capped at a slice of its
+    # memory. Both are ignored on a CPU, and must be set before this process's first JAX operation.
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / (jobs + 1):.2f}")
+    _run_in_processes(todo, run_dir, jobs, finished, trials=trials, eval_seed=eval_seed,
+                      compilation_cache=None if compilation_cache is None else str(compilation_cache),
+                      stall_timeout=stall_timeout)
     return write_report(spec, out_dir, trials=trials, eval_seed=eval_seed)

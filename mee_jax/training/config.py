@@ -26,6 +26,7 @@ import typing
 from typing import Any
 
 from envs import SUITES
+from mee_jax import watchdog
 from mee_jax.batch import OBSERVATION_MODES
 from mee_jax.data.disk_store import DATA_SOURCES
 from mee_jax.data.layout import check_layout_name
@@ -441,6 +442,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Nam
     parser.add_argument("--workdir", default=None, help="run directory (default: under the cache directory)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --workdir from its last checkpoint")
     parser.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize()")
+    watchdog.add_timeout_flag(parser)
     choices = _flag_choices()
     names = []
     for name, group, field in _flags():

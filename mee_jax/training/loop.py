@@ -23,6 +23,7 @@ import jax
 import numpy as np
 import tqdm
 
+from mee_jax import watchdog
 from mee_jax.data import cache
 from mee_jax.data.checks import check_dataset_matches, describe_dataset
 from mee_jax.data.layout import resolve_layout
@@ -110,12 +111,16 @@ def _make_run_dir(run_dir: pathlib.Path) -> bool:
     return created
 
 
-class _StopRequested(Exception):
-    pass
+class _StopFlag:
+    """The SIGINT/SIGTERM handler of the loop: it only records the signal, and the loop stops at the top of its
+    next iteration. Raising from the handler would stop at an arbitrary bytecode: between a step's return and
+    the assignment of its new state, the old state's buffers are already donated, and saving it would fail."""
 
+    def __init__(self):
+        self.signal_name: str | None = None
 
-def _raise_stop(signum, frame):
-    raise _StopRequested(signal.Signals(signum).name)
+    def __call__(self, signum, frame) -> None:
+        self.signal_name = signal.Signals(signum).name
 
 
 def _check_training_resolution(store, config: TrainConfig, dataset_dir: pathlib.Path) -> None:
@@ -245,13 +250,18 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     state = sharding.replicate(state, mesh)  # on the mesh before the first step, which donates it
     writer = MetricsWriter(run_dir, resume_step=start_step)
     stream = data.loader.from_batch(start_step)
-    previous_handlers = {sig: signal.signal(sig, _raise_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = _StopFlag()
+    previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     progress = tqdm.tqdm(total=total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
     step, logged, held_out_shown = start_step, {}, "-"
     window_start, window_steps = time.perf_counter(), 0
     unchecked = None  # (step, metrics) of the last step, checked for non-finite numbers one step late
     try:
         while step < total_steps:
+            if stop.signal_name is not None:
+                progress.write(f"{stop.signal_name}: saving a checkpoint at step {step} before exiting")
+                checkpoint.save(checkpoints, step, state, meta)
+                raise SystemExit(130)
             batch = sharding.shard_batch(next(stream), mesh)
             step_key = sharding.replicate(jax.random.fold_in(base_key, step), mesh)
             state, metrics = train_step(state, batch, step_key)
@@ -261,6 +271,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             step += 1
             window_steps += 1
             progress.update(1)
+            watchdog.beat(f"step {step}/{total_steps}")
             held_out = {}
             if validator is not None and (step % config.validate_every == 0 or step == total_steps):
                 vectors = [] if step == total_steps else None
@@ -284,10 +295,6 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             if step % config.checkpoint_every == 0 or step == total_steps:
                 _stop_if_not_finite(*unchecked, checkpoints)
                 checkpoint.save(checkpoints, step, state, meta)
-    except _StopRequested as stop:
-        progress.write(f"{stop}: saving a checkpoint at step {step} before exiting")
-        checkpoint.save(checkpoints, step, state, meta)
-        raise SystemExit(130) from None
     finally:
         progress.close()
         writer.close()
