@@ -85,3 +85,42 @@ def test_the_check_sees_every_form_of_an_upward_import(tmp_path, source):
     fake.parent.mkdir(parents=True)
     fake.write_text(source + "\n")
     assert violations([fake], UPPER, root=tmp_path / "mee_jax") != []
+
+
+def import_cycles(package: pathlib.Path, root: pathlib.Path = PACKAGE) -> list[list[str]]:
+    """The import cycles among the modules of ``package`` (imports at any depth count: a function-level import
+    hides a cycle from Python's import machinery, not from the design), each as the modules along it."""
+    modules = {module_name(path, root): path for path in package.rglob("*.py")}
+    graph = {name: sorted({imported for imported in imported_modules(path, root) if imported in modules} - {name})
+             for name, path in modules.items()}
+    cycles, done = [], set()
+
+    def visit(name: str, path: list[str]) -> None:
+        if name in path:
+            cycles.append(path[path.index(name):] + [name])
+            return
+        if name in done:
+            return
+        for imported in graph[name]:
+            visit(imported, [*path, name])
+        done.add(name)
+
+    for name in sorted(graph):
+        visit(name, [])
+    return cycles
+
+
+def test_the_data_modules_import_each_other_without_a_cycle():
+    assert len(list((PACKAGE / "data").glob("*.py"))) > 5
+    assert import_cycles(PACKAGE / "data") == []
+
+
+def test_the_cycle_check_sees_a_cycle_through_a_function_level_import(tmp_path):
+    package = tmp_path / "mee_jax" / "data"
+    package.mkdir(parents=True)
+    (package / "__init__.py").write_text("")
+    (package / "loader.py").write_text("from mee_jax.data import store\n")
+    (package / "store.py").write_text("def f():\n    from mee_jax.data.loader import window\n")
+    (package / "windows.py").write_text("import numpy\n")
+    assert import_cycles(package, root=tmp_path / "mee_jax") == [
+        ["mee_jax.data.loader", "mee_jax.data.store", "mee_jax.data.loader"]]

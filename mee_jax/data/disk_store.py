@@ -1,20 +1,19 @@
-"""Training episodes read from the dataset's ``array_record`` files by record index: datasets larger than memory.
+"""Training windows gathered from a step-major copy of the dataset's ``array_record`` files: datasets larger than
+memory.
 
-``EpisodeStore`` (``loader.py``) holds every step of every episode in RAM. ``DiskEpisodeStore`` holds only an
-index of the episodes (their record number, length, task, instruction tokens) and decodes, when a batch needs
-it, the one serialised record of each episode the batch touches, normalised and with the regime's noise, into a
-small LRU cache (``max_cached_episodes``). Memory is bounded by that cache, not by the dataset.
+``EpisodeStore`` (``loader.py``) holds every step of every episode in RAM. ``DiskEpisodeStore`` holds an index
+of its episodes (first step, length, task, instruction tokens) and gathers each batch's frames, states and
+actions from the dataset's step-major copy (``step_index``: raw per-step files, memory-mapped), normalising
+what it gathered: only the frames a batch needs are read, none decoded, so it runs near the in-memory store's
+speed while the operating system's page cache, not the process, holds the data (``bench/results/data.md``).
 
 It yields the same batches as the in-memory store for the same seed (``BatchLoader`` draws the order; both
-stores compute their windows with ``loader.window_times``), with every data regime: few-shot and imbalance
+stores compute their windows with ``windows.window_times``), with every data regime: few-shot and imbalance
 select from the index (``regimes.select_regime`` reads only task ids), and the image and once-drawn action
 noise is drawn per episode from a stream seeded by its position (``regimes.corrupt_episode``), so corrupting
-an episode when it is read gives the arrays corrupting all of them up front gives.
-
-Opening the store reads every record once (one at a time) to validate it as ``rlds.read_episodes`` does and to
-compute the statistics a dataset without ``normalization.json`` needs; only states and actions are kept for
-that. Random shuffling over all steps means a batch of B windows touches up to B episodes, each decoded whole
-(its images included): throughput is bounded by decoding, see ``bench/data.py``.
+an episode when a batch first needs it gives the arrays corrupting all of them up front gives. A corrupted
+episode's changed fields are kept in a small LRU cache (``max_cached_episodes``); under image noise every
+episode is corrupted whole when read, so such a regime costs that corruption per cache miss.
 """
 
 from __future__ import annotations
@@ -29,103 +28,61 @@ import numpy as np
 from mee_jax.batch import TOKEN_LENGTH
 from mee_jax.data.layout import OURS, DatasetLayout
 from mee_jax.data.regimes import DataRegime, corrupt_episode, select_regime
-from mee_jax.data.rlds import DatasetError, DatasetFileError, Episode, episode_from_record, open_shards
+from mee_jax.data.rlds import DatasetError, Episode
+from mee_jax.data.statistics_files import saved_statistics
 from mee_jax.data.stats import NormalizationStats, normalize_actions, normalize_object_state, normalize_state
+from mee_jax.data.step_index import StepIndex, open_step_index
 from mee_jax.data.tokenizer import InstructionTokenizer
+from mee_jax.data.windows import window_times
 
 # Where a run's batches come from: ``memory`` (``loader.EpisodeStore``) or ``array_record`` (this module).
 DATA_SOURCES = ("memory", "array_record")
 DEFAULT_MAX_CACHED_EPISODES = 32
 
-# The per-step keys of a store, with the name of their Episode field.
-_STEP_KEYS = {"image": "image", "wrist_image": "wrist_image", "object_state": "object_state", "state": "state",
-              "actions": "action"}
-
-
-class _Shards:
-    """Random access to the records of one split, numbered across its shards in episode order."""
-
-    def __init__(self, dataset_dir: pathlib.Path, split: str = "train"):
-        self.builder, self._readers = open_shards(dataset_dir, split)
-        counts = [reader.num_records() for reader in self._readers]
-        self._first = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)  # (shards + 1,)
-        self._paths = [str(path) for path in self.builder.info.splits[split].filepaths]
-
-    def __len__(self) -> int:
-        return int(self._first[-1])
-
-    def read(self, record: int) -> bytes:
-        shard = int(np.searchsorted(self._first, record, side="right")) - 1
-        try:
-            return self._readers[shard].read([record - int(self._first[shard])])[0]
-        except RuntimeError as error:
-            raise DatasetFileError(f"{self._paths[shard]}: cannot read record {record - int(self._first[shard])}, "
-                                   f"truncated or corrupt (rebuild the dataset): {' '.join(str(error).split())}"
-                                   ) from None
-
-    def close(self) -> None:
-        for reader in self._readers:
-            reader.close()
-        self._readers = []
-
-
-@dataclasses.dataclass(frozen=True)
-class _IndexEntry:
-    """One episode as the index keeps it: no images, states and actions only until the statistics exist."""
-
-    record: int  # the record number in the split
-    episode: Episode  # cameras dropped
-    shapes: dict[str, tuple[int, ...] | None]  # per-step shape of each of _STEP_KEYS' fields, None: absent
-
-
-def _check_same_keys(entries: Sequence[_IndexEntry], dataset: str) -> None:
-    """Every episode of a store must have the keys and per-step shapes of the first (as ``build_store``)."""
-    first = entries[0].shapes
-    for index, entry in enumerate(entries):
-        for field, shape in entry.shapes.items():
-            key = "action" if field == "action" else f"observation/{field}"
-            if (shape is None) != (first[field] is None):
-                raise DatasetError(f"dataset {dataset!r}, episode {index} ({entry.episode.episode_id!r}): key "
-                                   f"{key!r} is {'missing' if shape is None else 'present'}, unlike in episode 0")
-            if shape is not None and shape != first[field]:
-                raise DatasetError(f"dataset {dataset!r}, episode {index} ({entry.episode.episode_id!r}): key "
-                                   f"{key!r} has per-step shape {shape}, episode 0 has {first[field]}")
+# The batch keys of a store, with the Episode field (and step-copy field) each is gathered from.
+_BATCH_FIELDS = {"image": "image", "wrist_image": "wrist_image", "object_state": "object_state", "state": "state",
+                 "actions": "action"}
 
 
 class DiskEpisodeStore:
-    """The episodes of ``entries`` read on demand from ``shards``, normalised by ``stats``, corrupted by
-    ``regime`` (episode i at training-split position ``positions[i]``; None: clean, the held-out store).
+    """The episodes at positions ``members`` of ``steps``, normalised by ``stats``, corrupted by ``regime``
+    (member i at training-split position ``positions[i]``; None: clean, the held-out store).
 
-    Satisfies ``loader.WindowStore``. ``cached_episodes`` is how many decoded episodes are held now, never more
-    than ``max_cached_episodes``; ``decoded_episodes`` counts decodes (cache misses) since opening.
+    Satisfies ``loader.WindowStore``. ``cached_episodes`` is how many corrupted episodes are held now, never
+    more than ``max_cached_episodes``; ``corrupted_episodes`` counts corruptions (cache misses) since opening.
     """
 
-    def __init__(self, shards: _Shards, entries: Sequence[_IndexEntry], *, stats: NormalizationStats,
-                 tokenizer: InstructionTokenizer, dataset: str, layout: DatasetLayout, image_size: int | None,
-                 regime: DataRegime | None = None, positions: Sequence[int] | None = None,
+    def __init__(self, steps: StepIndex, members: Sequence[int], *, stats: NormalizationStats,
+                 tokenizer: InstructionTokenizer, dataset: str, regime: DataRegime | None = None,
+                 positions: Sequence[int] | None = None,
                  max_cached_episodes: int = DEFAULT_MAX_CACHED_EPISODES):
         if max_cached_episodes < 1:
             raise ValueError(f"max_cached_episodes must be >= 1, got {max_cached_episodes}")
-        if not entries:
+        if not members:
             raise DatasetError(f"dataset {dataset!r}: no episodes to load")
-        _check_same_keys(entries, dataset)
-        self._shards, self._stats, self._dataset = shards, stats, dataset
-        self._layout, self._image_size, self._regime = layout, image_size, regime
-        self._records = np.array([entry.record for entry in entries], np.int64)  # (E,)
+        self._steps, self._stats, self._dataset, self._regime = steps, stats, dataset, regime
+        self._members = np.asarray(members, np.int64)  # (E,)
         self._positions = None if positions is None else np.asarray(positions, np.int64)  # (E,)
-        self.episode_length = np.array([entry.episode.num_steps for entry in entries], np.int64)  # (E,)
+        entries = [steps.episodes[member] for member in members]
+        self._first_step = np.array([entry.first_step for entry in entries], np.int64)  # (E,), rows of the copy
+        self.episode_length = np.array([entry.num_steps for entry in entries], np.int64)  # (E,)
         self.episode_start = np.concatenate([[0], np.cumsum(self.episode_length)[:-1]]).astype(np.int64)  # (E,)
-        self.instruction_tokens = tokenizer.encode([entry.episode.instruction for entry in entries],
+        self.instruction_tokens = tokenizer.encode([entry.instruction for entry in entries],
                                                    TOKEN_LENGTH)  # int32 (E, L)
-        self.task_id = np.array([entry.episode.task_id for entry in entries], np.int32)  # (E,)
-        shapes = dict(entries[0].shapes)
-        if shapes["object_state"] is not None and stats.object_state_mean is None:
-            shapes["object_state"] = None  # statistics without object state: the key is not offered (as in memory)
-        self._shapes = {key: shapes[field] for key, field in _STEP_KEYS.items()}
-        self._dtypes = {key: np.uint8 if key in ("image", "wrist_image") else np.float32 for key in _STEP_KEYS}
+        self.task_id = np.array([entry.task_id for entry in entries], np.int32)  # (E,)
+        fields = dict(_BATCH_FIELDS)
+        if stats.object_state_mean is None:
+            del fields["object_state"]  # statistics without object state: the key is not offered (as in memory)
+        self._fields = {key: field for key, field in fields.items() if field in steps.arrays}
+        changed = set()
+        if regime is not None and regime.image_noise is not None:
+            changed |= {"image", "wrist_image"}
+        if regime is not None and regime.action_noise is not None and regime.action_noise_draw == "once":
+            changed.add("action")
+        self._corrupted_fields = changed & set(self._fields.values())
         self.max_cached_episodes = max_cached_episodes
         self._cache: collections.OrderedDict[int, dict[str, np.ndarray]] = collections.OrderedDict()
-        self.decoded_episodes = 0
+        self.corrupted_episodes = 0
 
     @property
     def num_steps(self) -> int:
@@ -133,7 +90,7 @@ class DiskEpisodeStore:
 
     @property
     def num_episodes(self) -> int:
-        return len(self._records)
+        return len(self._members)
 
     @property
     def cached_episodes(self) -> int:
@@ -141,28 +98,20 @@ class DiskEpisodeStore:
 
     def frame_shape(self, key: str) -> tuple[int, ...] | None:
         """The per-step shape of ``key`` (``"image"``, ``"state"``...), None where the store has none."""
-        return self._shapes[key]
+        field = self._fields.get(key)
+        return None if field is None else self._steps.arrays[field].shape[1:]
 
-    def episode(self, index: int) -> dict[str, np.ndarray]:
-        """Episode ``index``'s per-step arrays by store key (``"image"`` uint8 (N, H, W, 3), ``"state"`` float32
-        (N, S) normalised, ...), from the cache or decoded from its record (then the most recently used)."""
+    def _corrupted(self, index: int) -> dict[str, np.ndarray]:
+        """The regime's corrupted fields of episode ``index`` (raw: not normalised), by step-copy field, from
+        the cache or computed (then the most recently used)."""
         if index in self._cache:
             self._cache.move_to_end(index)
             return self._cache[index]
-        record = int(self._records[index])
-        episode = episode_from_record(self._shards.read(record), self._shards.builder.info.features,
-                                      dataset=self._dataset, index=record, layout=self._layout,
-                                      image_size=self._image_size)
-        if self._regime is not None:
-            episode = corrupt_episode(episode, int(self._positions[index]), self._regime, dataset=self._dataset)
-        arrays = {"state": normalize_state(episode.state, self._stats),
-                  "actions": normalize_actions(episode.action, self._stats)}
-        for key in ("image", "wrist_image"):
-            if self._shapes[key] is not None:
-                arrays[key] = getattr(episode, key)
-        if self._shapes["object_state"] is not None:
-            arrays["object_state"] = normalize_object_state(episode.object_state, self._stats)
-        self.decoded_episodes += 1
+        cameras = bool(self._corrupted_fields & {"image", "wrist_image"})
+        episode = self._steps.episode(int(self._members[index]), cameras=cameras)
+        episode = corrupt_episode(episode, int(self._positions[index]), self._regime, dataset=self._dataset)
+        arrays = {field: getattr(episode, field) for field in self._corrupted_fields}
+        self.corrupted_episodes += 1
         self._cache[index] = arrays
         while len(self._cache) > self.max_cached_episodes:
             self._cache.popitem(last=False)
@@ -170,47 +119,39 @@ class DiskEpisodeStore:
 
     def windows(self, steps: np.ndarray, history: int, chunk: int) -> dict[str, np.ndarray]:
         """The windows ending at the flat step indices ``steps`` (B,), as ``loader.gather_windows`` gives them
-        from an in-memory store; each episode the batch touches is fetched once, in index order."""
-        from mee_jax.data.loader import window_times  # the loader imports this module
-
+        from an in-memory store: one gather per key from the step copy, normalised after gathering
+        (elementwise, so the values are those of normalising first); a corrupted field is gathered episode by
+        episode from the cache."""
         steps = np.asarray(steps, np.int64)
         episode = np.searchsorted(self.episode_start, steps, side="right") - 1  # (B,)
         obs_time, obs_mask, action_time, action_mask = window_times(
             steps - self.episode_start[episode], self.episode_length[episode], history, chunk)
-        size = len(steps)
-        out = {key: np.empty((size, history, *([chunk] if key == "actions" else []), *shape), self._dtypes[key])
-               for key, shape in self._shapes.items() if shape is not None}
-        for index in np.unique(episode):
-            rows = np.flatnonzero(episode == index)
-            arrays = self.episode(int(index))
-            for key, values in arrays.items():
-                out[key][rows] = values[(action_time if key == "actions" else obs_time)[rows]]
+        first = self._first_step[episode]  # (B,)
+        out = {}
+        for key, field in self._fields.items():
+            time = action_time if key == "actions" else obs_time  # (B, T) or (B, T, K), episode time
+            if field in self._corrupted_fields:
+                values = np.empty((*time.shape, *self._steps.arrays[field].shape[1:]),
+                                  self._steps.arrays[field].dtype)
+                for index in np.unique(episode):
+                    rows = np.flatnonzero(episode == index)
+                    values[rows] = self._corrupted(int(index))[field][time[rows]]
+            else:
+                rows = first.reshape(-1, *[1] * (time.ndim - 1)) + time
+                values = np.take(self._steps.arrays[field], rows, axis=0)
+            out[key] = values
+        out["state"] = normalize_state(out["state"], self._stats)
+        out["actions"] = normalize_actions(out["actions"], self._stats)
+        if "object_state" in out:
+            out["object_state"] = normalize_object_state(out["object_state"], self._stats)
         return {**out, "obs_mask": obs_mask, "instruction_tokens": self.instruction_tokens[episode],
                 "task_id": self.task_id[episode], "action_mask": action_mask}
 
     def close(self) -> None:
-        """Closes the shard readers (shared by a training and a held-out store: closing one closes both)."""
+        """Drops the cache and the step copy's mappings (shared by a training and a held-out store: closing
+        one closes both)."""
         self._cache.clear()
-        self._shards.close()
-
-
-def _index(shards: _Shards, dataset: str, layout: DatasetLayout, image_size: int | None) -> list[_IndexEntry]:
-    """Every record of ``shards`` decoded and validated once, one at a time, kept without its cameras; task ids
-    numbered by sorted instruction where the metadata has none (as ``read_episodes``)."""
-    entries = []
-    for record in range(len(shards)):
-        episode = episode_from_record(shards.read(record), shards.builder.info.features, dataset=dataset,
-                                      index=record, layout=layout, image_size=image_size)
-        shapes = {field: None if getattr(episode, field) is None else getattr(episode, field).shape[1:]
-                  for field in _STEP_KEYS.values()}
-        entries.append(_IndexEntry(record, dataclasses.replace(episode, image=None, wrist_image=None), shapes))
-    if not entries:
-        raise DatasetError(f"dataset {dataset!r}: split 'train' has no episodes")
-    if any(entry.episode.task_id < 0 for entry in entries):
-        task_of = {text: i for i, text in enumerate(sorted({entry.episode.instruction for entry in entries}))}
-        entries = [dataclasses.replace(entry, episode=dataclasses.replace(
-            entry.episode, task_id=task_of[entry.episode.instruction])) for entry in entries]
-    return entries
+        self._steps.arrays.clear()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,34 +166,41 @@ class DiskStores:
     regime_record: dict
 
 
+def _numbered_tasks(episodes: list[Episode]) -> list[Episode]:
+    """``episodes`` with tasks numbered by sorted instruction where the metadata has none (as
+    ``rlds.read_episodes``)."""
+    if all(episode.task_id >= 0 for episode in episodes):
+        return episodes
+    task_of = {text: i for i, text in enumerate(sorted({episode.instruction for episode in episodes}))}
+    return [dataclasses.replace(episode, task_id=task_of[episode.instruction]) for episode in episodes]
+
+
 def open_disk_stores(dataset_dir: str | pathlib.Path, *, regime: DataRegime | None = None,
                      layout: DatasetLayout = OURS, image_size: int | None = None,
                      max_cached_episodes: int = DEFAULT_MAX_CACHED_EPISODES) -> DiskStores:
     """The on-disk stores of an ``array_record`` dataset's training and held-out (``split == "validation"``)
-    episodes, with the statistics and tokenizer ``loader.saved_statistics`` gives. A tfrecord dataset is a
-    ``DatasetError`` (it cannot be read by record index)."""
-    from mee_jax.data.loader import saved_statistics  # the loader imports this module
-
+    episodes, with the statistics and tokenizer ``statistics_files.saved_statistics`` gives, over the
+    dataset's step copy (``step_index.open_step_index``: built on the first opening, read from its index
+    after). A tfrecord dataset is a ``DatasetError`` (it cannot be read by record index)."""
     dataset_dir = pathlib.Path(dataset_dir)
-    shards = _Shards(dataset_dir)
-    name = shards.builder.info.full_name
-    entries = _index(shards, name, layout, image_size)
-    training = [entry for entry in entries if entry.episode.split != "validation"]
-    held_out = [entry for entry in entries if entry.episode.split == "validation"]
+    steps = open_step_index(dataset_dir, layout=layout, image_size=image_size)
+    episodes = _numbered_tasks([steps.episode(position) for position in range(len(steps.episodes))])
+    steps.episodes[:] = [dataclasses.replace(entry, task_id=episode.task_id)
+                         for entry, episode in zip(steps.episodes, episodes)]
+    training = [position for position, episode in enumerate(episodes) if episode.split != "validation"]
+    held_out = [position for position, episode in enumerate(episodes) if episode.split == "validation"]
     if not training:
         raise DatasetError(f"dataset {str(dataset_dir)!r}: every episode is in the validation split")
-    stats, tokenizer = saved_statistics(dataset_dir, [entry.episode for entry in training])
+    stats, tokenizer = saved_statistics(dataset_dir, [episodes[position] for position in training])
     regime = regime or DataRegime()
-    kept, record = select_regime([entry.episode for entry in training], regime, dataset=str(dataset_dir))
-    if regime.image_noise is not None:
-        for position in kept:
-            if training[position].shapes["image"] is None or training[position].shapes["wrist_image"] is None:
-                raise DatasetError(f"dataset {str(dataset_dir)!r}: image_noise {regime.image_noise!r} needs both "
-                                   f"cameras, episode {training[position].episode.episode_id!r} lacks one "
-                                   "(a low-dim dataset?)")
-    common = {"stats": stats, "tokenizer": tokenizer, "dataset": str(dataset_dir), "layout": layout,
-              "image_size": image_size, "max_cached_episodes": max_cached_episodes}
-    store = DiskEpisodeStore(shards, [training[position] for position in kept], regime=regime, positions=kept,
+    kept, record = select_regime([episodes[position] for position in training], regime, dataset=str(dataset_dir))
+    if regime.image_noise is not None and not {"image", "wrist_image"} <= set(steps.arrays):
+        raise DatasetError(f"dataset {str(dataset_dir)!r}: image_noise {regime.image_noise!r} needs both "
+                           f"cameras, episode {episodes[training[kept[0]]].episode_id!r} lacks one "
+                           "(a low-dim dataset?)")
+    common = {"stats": stats, "tokenizer": tokenizer, "dataset": str(dataset_dir),
+              "max_cached_episodes": max_cached_episodes}
+    store = DiskEpisodeStore(steps, [training[position] for position in kept], regime=regime, positions=kept,
                              **common)
-    validation = DiskEpisodeStore(shards, held_out, **common) if held_out else None
+    validation = DiskEpisodeStore(steps, held_out, **common) if held_out else None
     return DiskStores(store, validation, stats, tokenizer, record)

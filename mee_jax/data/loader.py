@@ -30,20 +30,18 @@ from mee_jax.data import disk_store, noise
 from mee_jax.data.layout import OURS, DatasetLayout
 from mee_jax.data.regimes import DataRegime, apply_regime
 from mee_jax.data.rlds import DatasetError, Episode, read_episodes
-from mee_jax.data.stats import (
-    STATS_FILENAME,
-    NormalizationStats,
-    compute_stats,
-    normalize_actions,
-    normalize_object_state,
-    normalize_state,
+from mee_jax.data.statistics_files import (  # noqa: F401  (the first two re-exported: the loader's API)
+    TOKENIZER_FILENAME,
+    save_dataset_statistics,
+    saved_statistics,
 )
+from mee_jax.data.stats import NormalizationStats, normalize_actions, normalize_object_state, normalize_state
 from mee_jax.data.tokenizer import InstructionTokenizer
+from mee_jax.data.windows import window_times
 
 # The stream of default_rng([seed, epoch, batch, stream]) that draws per-batch action noise.
 _PER_BATCH_ACTION_NOISE = 1
 
-TOKENIZER_FILENAME = "tokenizer.json"
 Batch = dict[str, np.ndarray]
 
 
@@ -127,20 +125,6 @@ def build_store(
         instruction_tokens=tokenizer.encode([episode.instruction for episode in episodes], TOKEN_LENGTH),
         task_id=np.array([episode.task_id for episode in episodes], np.int32),
     )
-
-
-def window_times(time: np.ndarray, length: np.ndarray, history: int, chunk: int) -> tuple[np.ndarray, ...]:
-    """Episode-time indices of the windows ending at episode time ``time`` (B,) of episodes of ``length`` (B,):
-    ``(obs_time (B, T), obs_mask (B, T), action_time (B, T, K), action_mask (B, T, K))``, padding clamped to the
-    first observation and the last action (``mee_jax.batch``'s contract). Shared by the in-memory and the
-    on-disk store, so that both give the same windows."""
-    length = length[:, None, None]  # (B, 1, 1)
-    history_time = time[:, None] + np.arange(1 - history, 1)  # (B, T), episode time, < 0 is padding
-    obs_mask = history_time >= 0
-    obs_time = np.maximum(history_time, 0)
-    chunk_time = obs_time[:, :, None] + np.arange(chunk)  # (B, T, K)
-    action_mask = obs_mask[:, :, None] & (chunk_time < length)
-    return obs_time, obs_mask, np.minimum(chunk_time, length - 1), action_mask
 
 
 def gather_windows(store: EpisodeStore, steps: np.ndarray, history: int, chunk: int) -> Batch:
@@ -288,47 +272,6 @@ def prefetch_to_device(
             yield item
     finally:
         stop.set()
-
-
-def dataset_statistics(episodes: Sequence[Episode]) -> tuple[NormalizationStats, InstructionTokenizer]:
-    """Normalisation statistics and tokenizer of a (full, clean) training dataset (the object state's only if
-    every episode has one)."""
-    has_objects = all(episode.object_state is not None for episode in episodes)
-    stats = compute_stats([episode.state for episode in episodes], [episode.action for episode in episodes],
-                          [episode.object_state for episode in episodes] if has_objects else None)
-    return stats, InstructionTokenizer.from_texts(episode.instruction for episode in episodes)
-
-
-def save_dataset_statistics(dataset_dir: str | pathlib.Path, episodes: Sequence[Episode]) -> None:
-    """Writes ``normalization.json`` and then ``tokenizer.json`` next to the dataset, each atomically (a reader
-    that finds ``tokenizer.json`` finds both, complete)."""
-    stats, tokenizer = dataset_statistics(episodes)
-    stats.save(pathlib.Path(dataset_dir) / STATS_FILENAME)
-    tokenizer.save(pathlib.Path(dataset_dir) / TOKENIZER_FILENAME)
-
-
-def saved_statistics(
-    dataset_dir: str | pathlib.Path, training: Sequence[Episode]
-) -> tuple[NormalizationStats, InstructionTokenizer]:
-    """The ``normalization.json`` and ``tokenizer.json`` saved next to the dataset, each computed from the
-    ``training`` episodes instead when it is missing (an external RLDS dataset has neither). Saved statistics are
-    validated (finite, divisors > 0) and must fit the episodes' state, action and object-state sizes; errors name
-    the file and the key."""
-    dataset_dir = pathlib.Path(dataset_dir)
-    stats_path, tokenizer_path = dataset_dir / STATS_FILENAME, dataset_dir / TOKENIZER_FILENAME
-    computed = None if stats_path.exists() and tokenizer_path.exists() else dataset_statistics(training)
-    if stats_path.exists():
-        stats = NormalizationStats.load(stats_path)
-        first = training[0]
-        stats.check_sizes(
-            state_dim=first.state.shape[1], action_dim=first.action.shape[1],
-            object_state_dim=None if first.object_state is None else first.object_state.shape[1],
-            source=str(stats_path), dataset=f"dataset {str(dataset_dir)!r}",
-        )
-    else:
-        stats = computed[0]
-    tokenizer = InstructionTokenizer.load(tokenizer_path) if tokenizer_path.exists() else computed[1]
-    return stats, tokenizer
 
 
 @dataclasses.dataclass(frozen=True)
