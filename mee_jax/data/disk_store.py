@@ -28,7 +28,7 @@ import numpy as np
 from mee_jax.batch import TOKEN_LENGTH
 from mee_jax.data.layout import OURS, DatasetLayout
 from mee_jax.data.regimes import DataRegime, corrupt_episode, select_regime
-from mee_jax.data.rlds import DatasetError, Episode
+from mee_jax.data.rlds import DatasetError
 from mee_jax.data.statistics_files import saved_statistics
 from mee_jax.data.stats import NormalizationStats, normalize_actions, normalize_object_state, normalize_state
 from mee_jax.data.step_index import StepIndex, open_step_index
@@ -166,15 +166,6 @@ class DiskStores:
     regime_record: dict
 
 
-def _numbered_tasks(episodes: list[Episode]) -> list[Episode]:
-    """``episodes`` with tasks numbered by sorted instruction where the metadata has none (as
-    ``rlds.read_episodes``)."""
-    if all(episode.task_id >= 0 for episode in episodes):
-        return episodes
-    task_of = {text: i for i, text in enumerate(sorted({episode.instruction for episode in episodes}))}
-    return [dataclasses.replace(episode, task_id=task_of[episode.instruction]) for episode in episodes]
-
-
 def open_disk_stores(dataset_dir: str | pathlib.Path, *, regime: DataRegime | None = None,
                      layout: DatasetLayout = OURS, image_size: int | None = None,
                      max_cached_episodes: int = DEFAULT_MAX_CACHED_EPISODES) -> DiskStores:
@@ -184,9 +175,7 @@ def open_disk_stores(dataset_dir: str | pathlib.Path, *, regime: DataRegime | No
     after). A tfrecord dataset is a ``DatasetError`` (it cannot be read by record index)."""
     dataset_dir = pathlib.Path(dataset_dir)
     steps = open_step_index(dataset_dir, layout=layout, image_size=image_size)
-    episodes = _numbered_tasks([steps.episode(position) for position in range(len(steps.episodes))])
-    steps.episodes[:] = [dataclasses.replace(entry, task_id=episode.task_id)
-                         for entry, episode in zip(steps.episodes, episodes)]
+    episodes = [steps.episode(position) for position in range(len(steps.episodes))]
     training = [position for position, episode in enumerate(episodes) if episode.split != "validation"]
     held_out = [position for position, episode in enumerate(episodes) if episode.split == "validation"]
     if not training:

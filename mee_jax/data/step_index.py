@@ -49,7 +49,7 @@ class IndexedEpisode:
     record: int  # its record number in the split
     first_step: int  # the row of its first step in the copy's arrays
     num_steps: int
-    task_id: int  # the stored one; -1 where the metadata has none
+    task_id: int  # in the file: the stored one, -1 where the metadata has none; opened: see open_step_index
     instruction: str
     metadata: dict[str, str]  # the _KEPT_METADATA fields the dataset stores
 
@@ -176,7 +176,8 @@ def open_step_index(dataset_dir: str | pathlib.Path, *, layout: DatasetLayout, i
                     ) -> StepIndex:
     """The step-major copy of the ``array_record`` dataset ``dataset_dir`` (its train split, which holds the
     held-out episodes too) read with ``layout`` at ``image_size``, built first when missing or stale. A
-    tfrecord dataset, an unreadable shard or a malformed episode is a ``DatasetError`` naming it."""
+    tfrecord dataset, an unreadable shard or a malformed episode is a ``DatasetError`` naming it. Where the
+    metadata has no task ids (an external dataset), tasks are numbered by their sorted distinct instructions."""
     dataset_dir = pathlib.Path(dataset_dir)
     builder, readers = open_shards(dataset_dir)  # the format and the shards checked even for a fresh copy
     for reader in readers:
@@ -187,7 +188,11 @@ def open_step_index(dataset_dir: str | pathlib.Path, *, layout: DatasetLayout, i
     if index is None or index["source"] != json.loads(json.dumps(_source(dataset_dir, paths, layout, image_size))):
         _build(dataset_dir, directory, layout, image_size)
         index = _read_index(directory)
+    episodes = [IndexedEpisode(**entry) for entry in index["episodes"]]
+    if any(entry.task_id < 0 for entry in episodes):  # no task ids stored: numbered as rlds.read_episodes does
+        task_of = {text: i for i, text in enumerate(sorted({entry.instruction for entry in episodes}))}
+        episodes = [dataclasses.replace(entry, task_id=task_of[entry.instruction]) for entry in episodes]
     arrays = {field: np.memmap(directory / f"{field}.bin", dtype=spec["dtype"], mode="r",
                                shape=tuple(spec["shape"])).view(np.ndarray)
               for field, spec in index["arrays"].items()}
-    return StepIndex(directory, [IndexedEpisode(**entry) for entry in index["episodes"]], arrays)
+    return StepIndex(directory, episodes, arrays)
