@@ -142,16 +142,6 @@ def device_memory_bytes() -> float:
     return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")) * 0.5
 
 
-def median_time(run, repeats: int) -> float:
-    run()  # compile / warm up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def interleaved_medians(runs: dict, repeats: int) -> dict:
     """Median seconds of each warmed-up ``run`` over ``repeats`` rounds, one call of each per round, so that every
     form sees the same machine load (this CPU is shared)."""
@@ -184,11 +174,13 @@ def compile_jax(loss, errors: np.ndarray, memory_limit: float, predicted: float)
     return run, footprint
 
 
-def bench_torch(errors: np.ndarray, repeats: int, memory_limit: float, loss=None, predicted=None):
-    """(median seconds of value+gradient in PyTorch, peak bytes); a string instead of seconds when it cannot run.
+def torch_run(errors: np.ndarray, memory_limit: float, loss=None, predicted=None):
+    """(a warmed-up call of value+gradient in PyTorch, its peak bytes), timed by the caller with the JAX forms;
+    a string instead of the call when it cannot run, None when it would not fit.
 
     ``loss`` defaults to the authors' naive form; ``predicted`` is its footprint in bytes (default: ~3 live N×N×D
-    float32 tensors, the naive form's differences, their square and the gradients)."""
+    float32 tensors, the naive form's differences, their square and the gradients). The warm-up call compiles
+    KeOps' kernels, so a peer that fails to build fails here and is reported in its cell."""
     try:
         import torch
     except ImportError:
@@ -210,13 +202,13 @@ def bench_torch(errors: np.ndarray, repeats: int, memory_limit: float, loss=None
     try:
         if device == "cuda":
             torch.cuda.reset_peak_memory_stats()
-        seconds = median_time(run, repeats)
+        run()
     except torch.cuda.OutOfMemoryError:
         return None, predicted
     except Exception as error:  # noqa: BLE001 - a peer that fails to build or run is reported, not hidden
         return f"failed: {type(error).__name__}: {str(error).splitlines()[0][:80] if str(error) else ''}", None
     peak = torch.cuda.max_memory_allocated() if device == "cuda" else predicted  # CPU: the predicted footprint
-    return seconds, peak
+    return run, peak
 
 
 def torch_description() -> str:
@@ -267,14 +259,15 @@ def main() -> None:
     baseline_columns += "".join(f" | ours, 2^{p.bit_length() - 1}-pair blocks ms" for p in block_pairs)
     keops_missing = importlib.util.find_spec("pykeops") is None
     header = (
-        f"T-MEE value+gradient, D = {dim}, float32, median of {args.repeats} rounds (the JAX forms of a row "
-        f"interleaved) — {describe_device()}; {torch_description()}. Floor: N² pairs of one "
+        f"T-MEE value+gradient, D = {dim}, float32, median of {args.repeats} rounds (the JAX forms and the "
+        f"PyTorch peers of a row interleaved) — {describe_device()}; {torch_description()}. Floor: N² pairs of one "
         "exp and three flops each, timed with the JAX forms.\n\n"
         "| N | naive JAX ms | naive JAX MiB | naive PyTorch ms | naive PyTorch MiB | PyTorch cdist+lse ms "
         "| KeOps ms | ours (auto) ms | ours MiB | ours (gram) ms | ours (dense) ms | dense Gram+lse ms "
-        f"| dense Gram+lse / auto{baseline_columns} | naive PyTorch / auto | floor ms | floor / auto |\n"
+        f"| dense Gram+lse / auto{baseline_columns} | naive PyTorch / auto | cdist+lse / auto | KeOps / auto "
+        "| floor ms | floor / auto |\n"
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
-        + ("---:|---:|" if baseline else "") + "---:|" * len(block_pairs) + "---:|---:|---:|"
+        + ("---:|---:|" if baseline else "") + "---:|" * len(block_pairs) + "---:|---:|---:|---:|---:|"
     )
     rows = [header]
     print(header, flush=True)
@@ -313,23 +306,34 @@ def main() -> None:
                 runs[name] = run
         if not skip_ours:
             runs["floor"] = exp_floor_run(n)
+        peers = {  # name: (loss, predicted bytes)
+            "naive PyTorch": (naive_tmee_torch, None),
+            "PyTorch cdist+lse": (cdist_lse_tmee_torch, 4 * n * n * 4),
+            "KeOps": (keops_tmee_torch, 4 * n * dim * 4),
+        }
+        for name, (loss, predicted) in peers.items():
+            if name == "KeOps" and keops_missing:
+                seconds[name], footprints[name] = "not installed", None
+                continue
+            run, footprints[name] = torch_run(errors, memory_limit, loss, predicted)
+            if callable(run):
+                runs[name] = run
+            else:
+                seconds[name] = run
         seconds |= interleaved_medians(runs, args.repeats)
         floor = seconds.get("floor", "skipped")
-        naive_torch = bench_torch(errors, args.repeats, memory_limit)
-        cdist_torch = bench_torch(errors, args.repeats, memory_limit, cdist_lse_tmee_torch, 4 * n * n * 4)
-        keops = ("not installed", None) if keops_missing else bench_torch(
-            errors, args.repeats, memory_limit, keops_tmee_torch, 4 * n * dim * 4)
         row = (
             f"| {n:,} | {fmt_time(seconds['naive JAX'])} | {fmt_bytes(footprints['naive JAX'])} "
-            f"| {fmt_time(naive_torch[0])} | {fmt_bytes(naive_torch[1])} | {fmt_time(cdist_torch[0])} "
-            f"| {fmt_time(keops[0])} | {fmt_time(seconds['auto'])} "
+            f"| {fmt_time(seconds['naive PyTorch'])} | {fmt_bytes(footprints['naive PyTorch'])} "
+            f"| {fmt_time(seconds['PyTorch cdist+lse'])} | {fmt_time(seconds['KeOps'])} | {fmt_time(seconds['auto'])} "
             f"| {fmt_bytes(footprints['auto'])} | {fmt_time(seconds['gram'])} | {fmt_time(seconds['dense'])} "
             f"| {fmt_time(seconds['dense Gram+lse'])} | {ratio(seconds['dense Gram+lse'], seconds['auto'])} "
         )
         if baseline:
             row += f"| {fmt_time(seconds['baseline'])} | {ratio(seconds['baseline'], seconds['auto'])} "
         row += "".join(f"| {fmt_time(seconds[f'blocks {pairs}'])} " for pairs in block_pairs)
-        row += f"| {ratio(naive_torch[0], seconds['auto'])} | {fmt_time(floor)} | {ratio(floor, seconds['auto'])} |"
+        row += "".join(f"| {ratio(seconds[peer], seconds['auto'])} " for peer in peers)
+        row += f"| {fmt_time(floor)} | {ratio(floor, seconds['auto'])} |"
         rows.append(row)
         print(row, flush=True)
     if args.out:

@@ -8,8 +8,8 @@ history steps).
 
 By default the episodes are held in memory, concatenated step by step, already normalised, so a batch is a
 handful of NumPy gathers (``EpisodeStore``). A LIBERO-sized suite at 128x128 is ~7 GB of images: beyond RAM,
-``data_source="array_record"`` reads the episodes a batch needs from the dataset's files instead
-(``mee_jax.data.disk_store``), with the same batches.
+``data_source="array_record"`` gathers the frames a batch needs from a memory-mapped step copy of the
+dataset's files instead (``mee_jax.data.disk_store``, ``mee_jax.data.step_index``), with the same batches.
 """
 
 from __future__ import annotations
@@ -151,7 +151,7 @@ def gather_windows(store: EpisodeStore, steps: np.ndarray, history: int, chunk: 
 
 class WindowStore(Protocol):
     """What ``BatchLoader`` and ``validation_batches`` sample from: ``EpisodeStore`` (in memory) or
-    ``mee_jax.data.disk_store.DiskEpisodeStore`` (read by record index from the ``array_record`` files)."""
+    ``mee_jax.data.disk_store.DiskEpisodeStore`` (gathered from the step copy of the ``array_record`` files)."""
 
     @property
     def num_steps(self) -> int: ...
@@ -309,9 +309,10 @@ def load_training_data(
     (``rlds.read_episodes``).
 
     ``data_source`` (one of ``disk_store.DATA_SOURCES``): ``"memory"`` holds every episode in RAM
-    (``EpisodeStore``); ``"array_record"`` reads them by record index from the dataset's files into a cache of
-    ``max_cached_episodes`` (default ``disk_store.DEFAULT_MAX_CACHED_EPISODES``) decoded episodes
-    (``disk_store.DiskEpisodeStore``), for datasets larger than memory. Both give the same batches.
+    (``EpisodeStore``); ``"array_record"`` gathers each batch from the dataset's memory-mapped step copy (built
+    from its records on the first opening), keeping at most ``max_cached_episodes`` (default
+    ``disk_store.DEFAULT_MAX_CACHED_EPISODES``) episodes corrupted by the regime's image or once-drawn action
+    noise (``disk_store.DiskEpisodeStore``), for datasets larger than memory. Both give the same batches.
     """
     dataset_dir = pathlib.Path(dataset_dir)
     if data_source not in disk_store.DATA_SOURCES:

@@ -89,9 +89,10 @@ class TrainConfig:
     ``validation_fraction`` of each task's demos are held out when the dataset is built; every
     ``validate_every`` steps (0: never) the policy's action chunks on up to ``validation_windows`` held-out
     windows are compared with the expert's (``val_mse``, per dimension). ``data_source`` (``memory``,
-    ``array_record``) is where batches come from: every episode held in RAM, or read by record index from the
-    dataset's ``array_record`` files into a small cache (``mee_jax.data.disk_store``), for a dataset larger than
-    memory, holding at most ``data_cache_episodes`` decoded episodes; both give the same batches.
+    ``array_record``) is where batches come from: every episode held in RAM, or gathered frame by frame from a
+    memory-mapped step copy of the dataset's ``array_record`` files (``mee_jax.data.disk_store``), for a
+    dataset larger than memory, holding at most ``data_cache_episodes`` episodes corrupted by the regime's
+    image or once-drawn action noise; both give the same batches.
 
     Policy: ``policy`` at ``model_preset``'s sizes. ``action_chunk`` replaces a regression policy's chunk length K
     (1: the single-step BC-RNN / BC-Transformer of LIBERO's baselines, executed with ``replan_steps`` 1);
@@ -426,11 +427,12 @@ def parse_flag(name: str, text: str) -> Any:
 
 # Help lines of ``train.py --help`` (the other flags are described in ``TrainConfig``'s docstring).
 FLAG_HELP = {
-    "data_source": "memory: hold every episode in RAM (default); array_record: read the episodes each batch needs "
-                   "from the dataset's array_record files (datasets larger than memory; same batches). "
-                   "One of: memory, array_record",
-    "data_cache_episodes": "with --data-source array_record: how many decoded, normalised episodes to keep in "
-                           "memory (default 32); a batch touching more decodes them again",
+    "data_source": "memory: hold every episode in RAM (default); array_record: gather the frames each batch "
+                   "needs from a step copy of the dataset's array_record files, built on first use (datasets "
+                   "larger than memory; same batches). One of: memory, array_record",
+    "data_cache_episodes": "with --data-source array_record and image or once-drawn action noise: how many "
+                           "corrupted episodes to keep in memory (default 32); a batch touching more corrupts "
+                           "them again",
 }
 
 
