@@ -36,6 +36,10 @@ import time
 import types
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# PyTorch's (and KeOps') OpenMP threads spin while they wait; on a CPU shared with other jobs a spinning thread
+# holds the core that its partner's work needs, and a 512-error naive call took 590 ms instead of 67 ms (2 threads,
+# load ~20). Passive waiting gives the peers the times they have on a busy machine; set the variable to override.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import jax
 import jax.numpy as jnp
@@ -216,7 +220,8 @@ def torch_description() -> str:
         import torch
     except ImportError:
         return "PyTorch not installed"
-    where = f"CUDA {torch.cuda.get_device_name()}" if torch.cuda.is_available() else "CPU"
+    where = (f"CUDA {torch.cuda.get_device_name()}" if torch.cuda.is_available()
+             else f"CPU, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
     return f"PyTorch {torch.__version__} on {where}"
 
 
