@@ -8,7 +8,8 @@ stores: ``--episodes`` x ``--steps`` at each of ``--image-sizes``, and a low-dim
 store's NumPy window gather alone; "+ prefetch" adds the background thread and ``jax.device_put`` to the
 default device. "array_record" is the on-disk store (``--data-source array_record``), gathering from the
 dataset's step copy (``mee_jax.data.step_index``); its first opening builds that copy from the records
-("build s"), a later one reads its index ("reopen s"). The two stores are timed in alternating rounds of
+("build s"), a later one reads its index ("reopen s"); "records MB" and "step copy MB" are their sizes on disk
+(synthetic frames are noise, which zlib cannot compress: real frames make the records smaller, not the copy). The two stores are timed in alternating rounds of
 ``--batches`` batches (the median round of ``--rounds`` each), so that the ratio compares them under the same
 load of a shared machine.
 """
@@ -66,9 +67,12 @@ def _row(label: str, image_size: int, episodes: int, args: argparse.Namespace) -
             rounds["disk"].append(_rate(iter(disk), args.batches))
             rounds["prefetch"].append(_rate(prefetch_to_device(iter(memory), size=2), args.batches))
         disk.store.close()
+        records = sum(path.stat().st_size for path in dataset_dir.glob("*.array_record-*")) / 1e6
+        copy = sum(path.stat().st_size for path in (dataset_dir / "step_index").rglob("*") if path.is_file()) / 1e6
     rate = {key: statistics.median(values) for key, values in rounds.items()}
     return (f"| {label} | {episodes:,} | {megabytes:.1f} | {rate['memory']:.1f} | {rate['prefetch']:.1f} | "
-            f"{rate['disk']:.1f} | {rate['memory'] / rate['disk']:.2f}x | {build:.1f} | {reopen:.2f} |\n")
+            f"{rate['disk']:.1f} | {rate['memory'] / rate['disk']:.2f}x | {build:.1f} | {reopen:.2f} | {records:,.1f} | "
+            f"{copy:,.1f} |\n")
 
 
 def main() -> None:
@@ -96,8 +100,8 @@ def main() -> None:
         f"({jax.devices()[0].platform}), commit {commit}; median of {args.rounds} alternating rounds of "
         f"{args.batches} batches\n\n"
         "| dataset | episodes | MB / batch | memory batches/s | + prefetch batches/s | array_record batches/s "
-        "| memory / array_record | build s | reopen s |\n"
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "| memory / array_record | build s | reopen s | records MB | step copy MB |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     rows = []
     datasets = [(f"{size}x{size} px", size, args.episodes) for size in args.image_sizes]
