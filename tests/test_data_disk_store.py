@@ -58,11 +58,11 @@ def test_the_disk_store_yields_the_in_memory_batches_within_its_cache(toy_datase
     _assert_same_batches(iter(memory.loader), iter(disk.loader), 2 * per_epoch + 1)  # over epoch boundaries
     _assert_same_batches(memory.loader.from_batch(per_epoch + 1), disk.loader.from_batch(per_epoch + 1), 2)
     store = disk.loader.store
-    if regime is not None and (regime.image_noise or regime.action_noise_draw == "once" and regime.action_noise):
+    if regime is not None and regime.image_noise:
         assert 0 < store.cached_episodes <= store.max_cached_episodes == 2
         assert store.corrupted_episodes > store.num_episodes  # evicted and corrupted again: the bound held
     else:
-        assert store.cached_episodes == store.corrupted_episodes == 0  # all gathered from the step copy
+        assert store.cached_episodes == store.corrupted_episodes == 0  # frames gathered from the step copy
     _assert_same_batches(loader.validation_batches(memory.validation, 3, 4, 4, 10),
                          loader.validation_batches(disk.validation, 3, 4, 4, 10), 10)
     assert disk.loader.store.frame_shape("image") == memory.loader.store.frame_shape("image") == (8, 8, 3)

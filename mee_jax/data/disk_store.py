@@ -1,19 +1,20 @@
 """Training windows gathered from a step-major copy of the dataset's ``array_record`` files: datasets larger than
 memory.
 
-``EpisodeStore`` (``loader.py``) holds every step of every episode in RAM. ``DiskEpisodeStore`` holds an index
-of its episodes (first step, length, task, instruction tokens) and gathers each batch's frames, states and
-actions from the dataset's step-major copy (``step_index``: raw per-step files, memory-mapped), normalising
-what it gathered: only the frames a batch needs are read, none decoded, so it runs near the in-memory store's
-speed while the operating system's page cache, not the process, holds the data (``bench/results/data.md``).
+``EpisodeStore`` (``loader.py``) holds every step of every episode in RAM. ``DiskEpisodeStore`` reads the
+dataset's step copy (``step_index``: a small index of the episodes and raw per-step files, memory-mapped) and
+holds in memory only its episodes' index and their low-dim steps (state, object state and actions, normalised:
+~110 bytes a step, where the two cameras of a 128-px step are 98 KB). A batch's frames are gathered from the
+mapped files: only the frames it needs are read, none decoded, and the operating system's page cache, not the
+process, holds them, so it runs near the in-memory store's speed (``bench/results/data.md``).
 
 It yields the same batches as the in-memory store for the same seed (``BatchLoader`` draws the order; both
 stores compute their windows with ``windows.window_times``), with every data regime: few-shot and imbalance
 select from the index (``regimes.select_regime`` reads only task ids), and the image and once-drawn action
 noise is drawn per episode from a stream seeded by its position (``regimes.corrupt_episode``), so corrupting
-an episode when a batch first needs it gives the arrays corrupting all of them up front gives. A corrupted
-episode's changed fields are kept in a small LRU cache (``max_cached_episodes``); under image noise every
-episode is corrupted whole when read, so such a regime costs that corruption per cache miss.
+one episode at a time gives the arrays corrupting all of them up front gives. Once-drawn action noise is applied
+when the store opens; image noise when a batch first needs an episode, whose corrupted frames are then kept in a
+small LRU cache (``max_cached_episodes``), so that regime costs a corruption of a whole episode per cache miss.
 """
 
 from __future__ import annotations
@@ -38,18 +39,16 @@ from mee_jax.data.windows import window_times
 # Where a run's batches come from: ``memory`` (``loader.EpisodeStore``) or ``array_record`` (this module).
 DATA_SOURCES = ("memory", "array_record")
 DEFAULT_MAX_CACHED_EPISODES = 32
-
-# The batch keys of a store, with the Episode field (and step-copy field) each is gathered from.
-_BATCH_FIELDS = {"image": "image", "wrist_image": "wrist_image", "object_state": "object_state", "state": "state",
-                 "actions": "action"}
+CAMERAS = ("image", "wrist_image")
 
 
 class DiskEpisodeStore:
     """The episodes at positions ``members`` of ``steps``, normalised by ``stats``, corrupted by ``regime``
     (member i at training-split position ``positions[i]``; None: clean, the held-out store).
 
-    Satisfies ``loader.WindowStore``. ``cached_episodes`` is how many corrupted episodes are held now, never
-    more than ``max_cached_episodes``; ``corrupted_episodes`` counts corruptions (cache misses) since opening.
+    Satisfies ``loader.WindowStore``. ``cached_episodes`` is how many episodes' frames corrupted by image noise
+    are held now, never more than ``max_cached_episodes``; ``corrupted_episodes`` counts those corruptions
+    (cache misses) since opening.
     """
 
     def __init__(self, steps: StepIndex, members: Sequence[int], *, stats: NormalizationStats,
@@ -60,26 +59,28 @@ class DiskEpisodeStore:
             raise ValueError(f"max_cached_episodes must be >= 1, got {max_cached_episodes}")
         if not members:
             raise DatasetError(f"dataset {dataset!r}: no episodes to load")
-        self._steps, self._stats, self._dataset, self._regime = steps, stats, dataset, regime
+        self._steps, self._dataset, self._regime = steps, dataset, regime
         self._members = np.asarray(members, np.int64)  # (E,)
         self._positions = None if positions is None else np.asarray(positions, np.int64)  # (E,)
-        entries = [steps.episodes[member] for member in members]
-        self._first_step = np.array([entry.first_step for entry in entries], np.int64)  # (E,), rows of the copy
-        self.episode_length = np.array([entry.num_steps for entry in entries], np.int64)  # (E,)
-        self.episode_start = np.concatenate([[0], np.cumsum(self.episode_length)[:-1]]).astype(np.int64)  # (E,)
-        self.instruction_tokens = tokenizer.encode([entry.instruction for entry in entries],
-                                                   TOKEN_LENGTH)  # int32 (E, L)
-        self.task_id = np.array([entry.task_id for entry in entries], np.int32)  # (E,)
-        fields = dict(_BATCH_FIELDS)
-        if stats.object_state_mean is None:
-            del fields["object_state"]  # statistics without object state: the key is not offered (as in memory)
-        self._fields = {key: field for key, field in fields.items() if field in steps.arrays}
-        changed = set()
-        if regime is not None and regime.image_noise is not None:
-            changed |= {"image", "wrist_image"}
+        episodes = [steps.episode(int(member)) for member in members]
         if regime is not None and regime.action_noise is not None and regime.action_noise_draw == "once":
-            changed.add("action")
-        self._corrupted_fields = changed & set(self._fields.values())
+            actions_only = dataclasses.replace(regime, image_noise=None)  # the frames are corrupted when read
+            episodes = [corrupt_episode(episode, int(position), actions_only, dataset=dataset)
+                        for episode, position in zip(episodes, positions)]
+        first = np.array([steps.episodes[member].first_step for member in members], np.int64)
+        self._first_step = first  # (E,): each episode's first row in the step copy
+        self.episode_length = np.array([episode.num_steps for episode in episodes], np.int64)  # (E,)
+        self.episode_start = np.concatenate([[0], np.cumsum(self.episode_length)[:-1]]).astype(np.int64)  # (E,)
+        self.instruction_tokens = tokenizer.encode([episode.instruction for episode in episodes],
+                                                   TOKEN_LENGTH)  # int32 (E, L)
+        self.task_id = np.array([episode.task_id for episode in episodes], np.int32)  # (E,)
+        joined = lambda field: np.concatenate([getattr(episode, field) for episode in episodes])  # (N, ...)
+        self._low_dim = {"state": normalize_state(joined("state"), stats),  # float32 (N, S)
+                         "actions": normalize_actions(joined("action"), stats)}  # float32 (N, D)
+        if "object_state" in steps.arrays and stats.object_state_mean is not None:  # else not offered (as in memory)
+            self._low_dim["object_state"] = normalize_object_state(joined("object_state"), stats)  # (N, O)
+        self._cameras = [key for key in CAMERAS if key in steps.arrays]
+        self._image_noise = regime is not None and regime.image_noise is not None
         self.max_cached_episodes = max_cached_episodes
         self._cache: collections.OrderedDict[int, dict[str, np.ndarray]] = collections.OrderedDict()
         self.corrupted_episodes = 0
@@ -98,52 +99,46 @@ class DiskEpisodeStore:
 
     def frame_shape(self, key: str) -> tuple[int, ...] | None:
         """The per-step shape of ``key`` (``"image"``, ``"state"``...), None where the store has none."""
-        field = self._fields.get(key)
-        return None if field is None else self._steps.arrays[field].shape[1:]
+        if key in self._low_dim:
+            return self._low_dim[key].shape[1:]
+        return self._steps.arrays[key].shape[1:] if key in self._cameras else None
 
-    def _corrupted(self, index: int) -> dict[str, np.ndarray]:
-        """The regime's corrupted fields of episode ``index`` (raw: not normalised), by step-copy field, from
-        the cache or computed (then the most recently used)."""
+    def _corrupted_frames(self, index: int) -> dict[str, np.ndarray]:
+        """Episode ``index``'s frames under the regime's image noise, uint8 (n, H, W, 3) by camera, from the
+        cache or corrupted now (then the most recently used)."""
         if index in self._cache:
             self._cache.move_to_end(index)
             return self._cache[index]
-        cameras = bool(self._corrupted_fields & {"image", "wrist_image"})
-        episode = self._steps.episode(int(self._members[index]), cameras=cameras)
+        episode = self._steps.episode(int(self._members[index]), cameras=True)
         episode = corrupt_episode(episode, int(self._positions[index]), self._regime, dataset=self._dataset)
-        arrays = {field: getattr(episode, field) for field in self._corrupted_fields}
+        frames = {key: getattr(episode, key) for key in self._cameras}
         self.corrupted_episodes += 1
-        self._cache[index] = arrays
+        self._cache[index] = frames
         while len(self._cache) > self.max_cached_episodes:
             self._cache.popitem(last=False)
-        return arrays
+        return frames
 
     def windows(self, steps: np.ndarray, history: int, chunk: int) -> dict[str, np.ndarray]:
         """The windows ending at the flat step indices ``steps`` (B,), as ``loader.gather_windows`` gives them
-        from an in-memory store: one gather per key from the step copy, normalised after gathering
-        (elementwise, so the values are those of normalising first); a corrupted field is gathered episode by
-        episode from the cache."""
+        from an in-memory store: the low-dim steps gathered from memory, each camera's frames in one gather from
+        the step copy (under image noise, episode by episode from the cache)."""
         steps = np.asarray(steps, np.int64)
         episode = np.searchsorted(self.episode_start, steps, side="right") - 1  # (B,)
         obs_time, obs_mask, action_time, action_mask = window_times(
             steps - self.episode_start[episode], self.episode_length[episode], history, chunk)
-        first = self._first_step[episode]  # (B,)
-        out = {}
-        for key, field in self._fields.items():
-            time = action_time if key == "actions" else obs_time  # (B, T) or (B, T, K), episode time
-            if field in self._corrupted_fields:
-                values = np.empty((*time.shape, *self._steps.arrays[field].shape[1:]),
-                                  self._steps.arrays[field].dtype)
+        start = self.episode_start[episode]  # (B,)
+        out = {key: np.take(values, (start[:, None, None] + action_time) if key == "actions"
+                            else (start[:, None] + obs_time), axis=0)
+               for key, values in self._low_dim.items()}
+        for key in self._cameras:
+            if self._image_noise:
+                frames = np.empty((*obs_time.shape, *self._steps.arrays[key].shape[1:]), np.uint8)
                 for index in np.unique(episode):
                     rows = np.flatnonzero(episode == index)
-                    values[rows] = self._corrupted(int(index))[field][time[rows]]
+                    frames[rows] = self._corrupted_frames(int(index))[key][obs_time[rows]]
             else:
-                rows = first.reshape(-1, *[1] * (time.ndim - 1)) + time
-                values = np.take(self._steps.arrays[field], rows, axis=0)
-            out[key] = values
-        out["state"] = normalize_state(out["state"], self._stats)
-        out["actions"] = normalize_actions(out["actions"], self._stats)
-        if "object_state" in out:
-            out["object_state"] = normalize_object_state(out["object_state"], self._stats)
+                frames = np.take(self._steps.arrays[key], self._first_step[episode][:, None] + obs_time, axis=0)
+            out[key] = frames
         return {**out, "obs_mask": obs_mask, "instruction_tokens": self.instruction_tokens[episode],
                 "task_id": self.task_id[episode], "action_mask": action_mask}
 

@@ -310,9 +310,9 @@ def load_training_data(
 
     ``data_source`` (one of ``disk_store.DATA_SOURCES``): ``"memory"`` holds every episode in RAM
     (``EpisodeStore``); ``"array_record"`` gathers each batch from the dataset's memory-mapped step copy (built
-    from its records on the first opening), keeping at most ``max_cached_episodes`` (default
-    ``disk_store.DEFAULT_MAX_CACHED_EPISODES``) episodes corrupted by the regime's image or once-drawn action
-    noise (``disk_store.DiskEpisodeStore``), for datasets larger than memory. Both give the same batches.
+    from its records on the first opening), holding the low-dim steps and at most ``max_cached_episodes``
+    (default ``disk_store.DEFAULT_MAX_CACHED_EPISODES``) episodes' frames corrupted by the regime's image noise
+    (``disk_store.DiskEpisodeStore``), for datasets larger than memory. Both give the same batches.
     """
     dataset_dir = pathlib.Path(dataset_dir)
     if data_source not in disk_store.DATA_SOURCES:

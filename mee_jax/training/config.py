@@ -91,8 +91,8 @@ class TrainConfig:
     windows are compared with the expert's (``val_mse``, per dimension). ``data_source`` (``memory``,
     ``array_record``) is where batches come from: every episode held in RAM, or gathered frame by frame from a
     memory-mapped step copy of the dataset's ``array_record`` files (``mee_jax.data.disk_store``), for a
-    dataset larger than memory, holding at most ``data_cache_episodes`` episodes corrupted by the regime's
-    image or once-drawn action noise; both give the same batches.
+    dataset larger than memory, holding the low-dim steps and at most ``data_cache_episodes`` episodes' frames
+    corrupted by the regime's image noise; both give the same batches.
 
     Policy: ``policy`` at ``model_preset``'s sizes. ``action_chunk`` replaces a regression policy's chunk length K
     (1: the single-step BC-RNN / BC-Transformer of LIBERO's baselines, executed with ``replan_steps`` 1);
@@ -430,9 +430,8 @@ FLAG_HELP = {
     "data_source": "memory: hold every episode in RAM (default); array_record: gather the frames each batch "
                    "needs from a step copy of the dataset's array_record files, built on first use (datasets "
                    "larger than memory; same batches). One of: memory, array_record",
-    "data_cache_episodes": "with --data-source array_record and image or once-drawn action noise: how many "
-                           "corrupted episodes to keep in memory (default 32); a batch touching more corrupts "
-                           "them again",
+    "data_cache_episodes": "with --data-source array_record and image noise: how many episodes' corrupted "
+                           "frames to keep in memory (default 32); a batch touching more corrupts them again",
 }
 
 
