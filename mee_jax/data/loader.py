@@ -8,8 +8,8 @@ history steps).
 
 By default the episodes are held in memory, concatenated step by step, already normalised, so a batch is a
 handful of NumPy gathers (``EpisodeStore``). A LIBERO-sized suite at 128x128 is ~7 GB of images: beyond RAM,
-``data_source="array_record"`` reads the episodes a batch needs from the dataset's files instead
-(``mee_jax.data.disk_store``), with the same batches.
+``data_source="array_record"`` gathers the frames a batch needs from a memory-mapped step copy of the
+dataset's files instead (``mee_jax.data.disk_store``, ``mee_jax.data.step_index``), with the same batches.
 """
 
 from __future__ import annotations
@@ -30,20 +30,18 @@ from mee_jax.data import disk_store, noise
 from mee_jax.data.layout import OURS, DatasetLayout
 from mee_jax.data.regimes import DataRegime, apply_regime
 from mee_jax.data.rlds import DatasetError, Episode, read_episodes
-from mee_jax.data.stats import (
-    STATS_FILENAME,
-    NormalizationStats,
-    compute_stats,
-    normalize_actions,
-    normalize_object_state,
-    normalize_state,
+from mee_jax.data.statistics_files import (  # noqa: F401  (the first two re-exported: the loader's API)
+    TOKENIZER_FILENAME,
+    save_dataset_statistics,
+    saved_statistics,
 )
+from mee_jax.data.stats import NormalizationStats, normalize_actions, normalize_object_state, normalize_state
 from mee_jax.data.tokenizer import InstructionTokenizer
+from mee_jax.data.windows import window_times
 
 # The stream of default_rng([seed, epoch, batch, stream]) that draws per-batch action noise.
 _PER_BATCH_ACTION_NOISE = 1
 
-TOKENIZER_FILENAME = "tokenizer.json"
 Batch = dict[str, np.ndarray]
 
 
@@ -129,20 +127,6 @@ def build_store(
     )
 
 
-def window_times(time: np.ndarray, length: np.ndarray, history: int, chunk: int) -> tuple[np.ndarray, ...]:
-    """Episode-time indices of the windows ending at episode time ``time`` (B,) of episodes of ``length`` (B,):
-    ``(obs_time (B, T), obs_mask (B, T), action_time (B, T, K), action_mask (B, T, K))``, padding clamped to the
-    first observation and the last action (``mee_jax.batch``'s contract). Shared by the in-memory and the
-    on-disk store, so that both give the same windows."""
-    length = length[:, None, None]  # (B, 1, 1)
-    history_time = time[:, None] + np.arange(1 - history, 1)  # (B, T), episode time, < 0 is padding
-    obs_mask = history_time >= 0
-    obs_time = np.maximum(history_time, 0)
-    chunk_time = obs_time[:, :, None] + np.arange(chunk)  # (B, T, K)
-    action_mask = obs_mask[:, :, None] & (chunk_time < length)
-    return obs_time, obs_mask, np.minimum(chunk_time, length - 1), action_mask
-
-
 def gather_windows(store: EpisodeStore, steps: np.ndarray, history: int, chunk: int) -> Batch:
     """The batch of windows ending at the flat step indices ``steps`` (B,), per the ``mee_jax.batch``
     contract."""
@@ -167,7 +151,7 @@ def gather_windows(store: EpisodeStore, steps: np.ndarray, history: int, chunk: 
 
 class WindowStore(Protocol):
     """What ``BatchLoader`` and ``validation_batches`` sample from: ``EpisodeStore`` (in memory) or
-    ``mee_jax.data.disk_store.DiskEpisodeStore`` (read by record index from the ``array_record`` files)."""
+    ``mee_jax.data.disk_store.DiskEpisodeStore`` (gathered from the step copy of the ``array_record`` files)."""
 
     @property
     def num_steps(self) -> int: ...
@@ -290,47 +274,6 @@ def prefetch_to_device(
         stop.set()
 
 
-def dataset_statistics(episodes: Sequence[Episode]) -> tuple[NormalizationStats, InstructionTokenizer]:
-    """Normalisation statistics and tokenizer of a (full, clean) training dataset (the object state's only if
-    every episode has one)."""
-    has_objects = all(episode.object_state is not None for episode in episodes)
-    stats = compute_stats([episode.state for episode in episodes], [episode.action for episode in episodes],
-                          [episode.object_state for episode in episodes] if has_objects else None)
-    return stats, InstructionTokenizer.from_texts(episode.instruction for episode in episodes)
-
-
-def save_dataset_statistics(dataset_dir: str | pathlib.Path, episodes: Sequence[Episode]) -> None:
-    """Writes ``normalization.json`` and then ``tokenizer.json`` next to the dataset, each atomically (a reader
-    that finds ``tokenizer.json`` finds both, complete)."""
-    stats, tokenizer = dataset_statistics(episodes)
-    stats.save(pathlib.Path(dataset_dir) / STATS_FILENAME)
-    tokenizer.save(pathlib.Path(dataset_dir) / TOKENIZER_FILENAME)
-
-
-def saved_statistics(
-    dataset_dir: str | pathlib.Path, training: Sequence[Episode]
-) -> tuple[NormalizationStats, InstructionTokenizer]:
-    """The ``normalization.json`` and ``tokenizer.json`` saved next to the dataset, each computed from the
-    ``training`` episodes instead when it is missing (an external RLDS dataset has neither). Saved statistics are
-    validated (finite, divisors > 0) and must fit the episodes' state, action and object-state sizes; errors name
-    the file and the key."""
-    dataset_dir = pathlib.Path(dataset_dir)
-    stats_path, tokenizer_path = dataset_dir / STATS_FILENAME, dataset_dir / TOKENIZER_FILENAME
-    computed = None if stats_path.exists() and tokenizer_path.exists() else dataset_statistics(training)
-    if stats_path.exists():
-        stats = NormalizationStats.load(stats_path)
-        first = training[0]
-        stats.check_sizes(
-            state_dim=first.state.shape[1], action_dim=first.action.shape[1],
-            object_state_dim=None if first.object_state is None else first.object_state.shape[1],
-            source=str(stats_path), dataset=f"dataset {str(dataset_dir)!r}",
-        )
-    else:
-        stats = computed[0]
-    tokenizer = InstructionTokenizer.load(tokenizer_path) if tokenizer_path.exists() else computed[1]
-    return stats, tokenizer
-
-
 @dataclasses.dataclass(frozen=True)
 class TrainingData:
     """What a training run needs from its dataset (stats, tokenizer and regime go into config/checkpoints)."""
@@ -366,8 +309,9 @@ def load_training_data(
     (``rlds.read_episodes``).
 
     ``data_source`` (one of ``disk_store.DATA_SOURCES``): ``"memory"`` holds every episode in RAM
-    (``EpisodeStore``); ``"array_record"`` reads them by record index from the dataset's files into a cache of
-    ``max_cached_episodes`` (default ``disk_store.DEFAULT_MAX_CACHED_EPISODES``) decoded episodes
+    (``EpisodeStore``); ``"array_record"`` gathers each batch from the dataset's memory-mapped step copy (built
+    from its records on the first opening), holding the low-dim steps and at most ``max_cached_episodes``
+    (default ``disk_store.DEFAULT_MAX_CACHED_EPISODES``) episodes' frames corrupted by the regime's image noise
     (``disk_store.DiskEpisodeStore``), for datasets larger than memory. Both give the same batches.
     """
     dataset_dir = pathlib.Path(dataset_dir)
