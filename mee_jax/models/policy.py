@@ -27,27 +27,17 @@ Batch = dict[str, jax.Array]
 
 
 @dataclasses.dataclass(frozen=True)
-class PolicyConfig:
-    """Fields every policy shares: the window shape and the observation encoder (see ``encoders.py``).
+class WindowConfig:
+    """Fields every policy shares: the window shape and what the policy observes.
 
     Attributes:
         history: T, history steps per window (the temporal models' maximum sequence length).
         chunk: K, action steps predicted at every history step.
         action_dim: D.
-        image_size: the camera resolution the preset is meant for. The encoder accepts any size (its spatial
-            softmax makes the parameter count independent of it); tests, benchmarks and the data pipeline
-            use it.
+        image_size: the camera resolution the preset is meant for; tests, benchmarks and the data pipeline use
+            it.
         vocab_size: size of the word-id vocabulary of ``instruction_tokens`` (id 0 is padding). Ids outside
             ``[0, vocab_size)`` give NaN embeddings, so set it to the dataset tokenizer's vocabulary size.
-        language_features: width of the instruction embedding.
-        stem_width: channels of the ResNet stem.
-        stage_widths: channels of the ResNet stages kept (ResNet-18 keeps (64, 128) after removing its last
-            four layers); every stage after the first halves the resolution.
-        blocks_per_stage: basic blocks per stage (2 in ResNet-18).
-        norm_groups: GroupNorm groups in the image encoder.
-        keypoints: spatial-softmax keypoints per camera.
-        image_features: output width per camera.
-        state_features: output width of the proprioception encoder.
         observation: what the policy sees besides proprioception and the instruction (``mee_jax.batch.
             OBSERVATION_MODES``): ``"rgb"`` the two cameras, ``"low_dim"`` the object state, ``"rgb_low_dim"`` both.
         object_state_dim: size of the object state (the suite's; 0 when ``observation`` has no ``low_dim``).
@@ -58,14 +48,6 @@ class PolicyConfig:
     action_dim: int
     image_size: int
     vocab_size: int
-    language_features: int
-    stem_width: int
-    stage_widths: tuple[int, ...]
-    blocks_per_stage: int
-    norm_groups: int
-    keypoints: int
-    image_features: int
-    state_features: int
     observation: str
     object_state_dim: int
 
@@ -79,6 +61,34 @@ class PolicyConfig:
     @property
     def uses_cameras(self) -> bool:
         return "rgb" in self.observation
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig(WindowConfig):
+    """The window (``WindowConfig``) and the observation encoder of ``encoders.py`` (the paper's small models).
+
+    The encoder accepts any image size (its spatial softmax makes the parameter count independent of it).
+
+    Attributes:
+        language_features: width of the instruction embedding.
+        stem_width: channels of the ResNet stem.
+        stage_widths: channels of the ResNet stages kept (ResNet-18 keeps (64, 128) after removing its last
+            four layers); every stage after the first halves the resolution.
+        blocks_per_stage: basic blocks per stage (2 in ResNet-18).
+        norm_groups: GroupNorm groups in the image encoder.
+        keypoints: spatial-softmax keypoints per camera.
+        image_features: output width per camera.
+        state_features: output width of the proprioception encoder.
+    """
+
+    language_features: int
+    stem_width: int
+    stage_widths: tuple[int, ...]
+    blocks_per_stage: int
+    norm_groups: int
+    keypoints: int
+    image_features: int
+    state_features: int
 
 
 ERROR_KINDS = ("target", "action")
@@ -210,7 +220,7 @@ def head_targets(batch: Batch, config: GenerativeConfig) -> tuple[jax.Array, jax
     return batch["actions"][:, -p:], jnp.broadcast_to(mask, (config.repeats, *mask.shape))
 
 
-def example_batch(config: PolicyConfig, batch_size: int = 1) -> Batch:
+def example_batch(config: WindowConfig, batch_size: int = 1) -> Batch:
     """An abstract (``jax.ShapeDtypeStruct``) batch of the config's shapes, for ``jax.eval_shape`` and
     counting."""
     b, t, k, s = batch_size, config.history, config.chunk, config.image_size
@@ -245,7 +255,7 @@ class Policy:
     """
 
     name: str
-    config: PolicyConfig
+    config: WindowConfig
     module: nn.Module
 
     @property
@@ -257,6 +267,12 @@ class Policy:
     def history(self) -> int:
         """T, the number of history steps the policy reads."""
         return self.config.history
+
+    @property
+    def base_loss(self) -> str:
+        """The base loss MEE is added to: ``"mse"`` (the Objective's), or ``"l1"`` for a policy trained on the
+        mean absolute error (the OFT family)."""
+        return "mse"
 
     def init(self, rng: jax.Array, batch: Batch) -> Params:
         """Flax variables for a batch (or an observation) of this config's shapes."""

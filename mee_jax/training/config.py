@@ -32,7 +32,7 @@ from mee_jax.data.disk_store import DATA_SOURCES
 from mee_jax.data.layout import check_layout_name
 from mee_jax.data.regimes import IMBALANCE_TASKS, DataRegime
 from mee_jax.losses import GRANULARITIES, Objective
-from mee_jax.models import GENERATIVE_POLICIES, POLICY_NAMES, PRESET_NAMES, REGRESSION_POLICIES
+from mee_jax.models import GENERATIVE_POLICIES, POLICY_NAMES, PRESET_NAMES, REGRESSION_POLICIES, presets_of
 
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -192,6 +192,9 @@ class TrainConfig:
         _check_choice("suite", self.suite, SUITES)
         _check_choice("policy", self.policy, POLICY_NAMES)
         _check_choice("model_preset", self.model_preset, PRESET_NAMES)
+        if self.model_preset not in presets_of(self.policy):
+            raise ValueError(f"model_preset {self.model_preset!r} is not a preset of policy {self.policy!r}; its "
+                             f"presets are {', '.join(presets_of(self.policy))}")
         _check_choice("observation", self.observation, OBSERVATION_MODES)
         _check_choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
         for name in ("demos_per_task", "batch_size", "epochs", "log_every", "checkpoint_every", "keep_checkpoints",
@@ -350,6 +353,12 @@ PAPER_SMALL_ALPHA_BY_POLICY: dict[str, dict[str, float]] = {
     "bc_diffusion": {"spatial": 0.01, "object": 0.01, "goal": 0.1, "long": 0.1},
 }
 
+# The VLA families on the demo's data with the paper's large-model setting: MEE weight 1e-2 from a third of
+# training (the authors' VLA-TMEE), chunk 8 (the families' presets), the tiny presets; pick the family with
+# --policy (vla_gr00t, vla_pi0, vla_oft, vla_dual). OFT's LIBERO setting executes the chunk open loop:
+# --replan-steps 8.
+_VLA_DEMO = dataclasses.replace(_DEMO, policy="vla_gr00t", alpha=0.01)
+
 PRESETS: dict[str, TrainConfig] = {
     # The appendix's small-model protocol (BC-Transformer). Its α depends on the suite: parse_args takes it
     # from PAPER_SMALL_ALPHA_BY_POLICY unless --alpha is given; the preset itself holds Spatial's.
@@ -375,6 +384,7 @@ PRESETS: dict[str, TrainConfig] = {
         checkpoint_every=2500,
         keep_checkpoints=8,
     ),
+    "vla-demo": _VLA_DEMO,
 }
 
 

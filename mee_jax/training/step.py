@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mee_jax import diagnostics
+from mee_jax import _collectives, diagnostics
 from mee_jax.losses import Objective, error_samples
 from mee_jax.models import Policy
 from mee_jax.training.augment import augment_observation
@@ -175,6 +175,8 @@ def train_step_fn(
         def loss_fn(params):
             errors, mask = policy.errors(params, batch, device_rng)
             total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name)
+            if policy.base_loss == "l1":
+                total, terms = with_l1_base(terms, errors, mask, axis_name)
             return total, (terms, errors, mask)
 
         (total, (terms, errors, mask)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -228,6 +230,21 @@ def train_step_fn(
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema_params), metrics
 
     return step
+
+
+def with_l1_base(terms: Metrics, errors: jax.Array, mask: jax.Array, axis_name: str | None
+                 ) -> tuple[jax.Array, Metrics]:
+    """The objective's total with its MSE replaced by the mean absolute error of the kept errors (errors (..., K,
+    D), mask (..., K)) over the global batch: L1 + α·MEE, the OFT family's loss. ``terms`` keeps ``mse`` as a
+    diagnostic and gains ``l1``."""
+    kept = jnp.where(mask[..., None], jnp.abs(errors), 0.0)
+    total_abs, count = jnp.sum(kept), jnp.sum(mask, dtype=kept.dtype) * errors.shape[-1]
+    if axis_name is not None:
+        # The gradient of the global sum w.r.t. this device's addend is the cotangent (as the MSE's is).
+        total_abs, count = _collectives.sum_replicated(total_abs, axis_name), jax.lax.psum(count, axis_name)
+    l1 = total_abs / jnp.maximum(count, 1)
+    total = l1 + terms["mee_weight"] * terms["mee"]
+    return total, {**terms, "loss": total, "l1": l1}
 
 
 def _broadcast_windows(per_window: jax.Array, sample_shape: tuple[int, ...]) -> jax.Array:
