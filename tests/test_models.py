@@ -17,10 +17,12 @@ import optax
 import pytest
 
 from mee_jax.batch import OBSERVATION_KEYS, synthetic_batch
-from mee_jax.models import POLICY_NAMES, example_batch, make_policy, parameter_count
+from mee_jax.models import POLICY_NAMES, VLA_POLICIES, example_batch, make_policy, parameter_count
 from mee_jax.models.count import PAPER_SIZES, count
 
 GENERATIVE = ("bc_diffusion", "flow_matching")
+# The paper's small models (the VLA families have their own tests, tests/test_vla.py).
+SMALL_MODELS = tuple(name for name in POLICY_NAMES if name not in VLA_POLICIES)
 KEY = jax.random.key(0)
 
 
@@ -47,7 +49,7 @@ def batch():
     return {key: jnp.asarray(value) for key, value in synthetic_batch(0).items()}
 
 
-@pytest.fixture(scope="module", params=POLICY_NAMES)
+@pytest.fixture(scope="module", params=SMALL_MODELS)
 def tiny(request, batch):
     policy = make_policy(request.param, "tiny")
     # Eager: jitting init compiles one random kernel per parameter, which is slower than running them.
@@ -67,7 +69,7 @@ def expected_layout(policy, batch_size):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", POLICY_NAMES)
+@pytest.mark.parametrize("name", SMALL_MODELS)
 def test_paper_preset_shapes_and_size(name):
     policy = make_policy(name, "paper")
     c = policy.config
@@ -86,7 +88,7 @@ def test_paper_preset_shapes_and_size(name):
         assert c.repeats == 8
 
 
-@pytest.mark.parametrize("name", POLICY_NAMES)
+@pytest.mark.parametrize("name", SMALL_MODELS)
 def test_tiny_preset_is_small(name):
     assert count(name, "tiny") < 1_000_000
 

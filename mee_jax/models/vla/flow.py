@@ -118,9 +118,12 @@ class FlowPolicy(Policy):
 
     def velocity_errors(self, params: Params, batch: Batch, noise: jax.Array, time: jax.Array) -> jax.Array:
         """prediction - target (R, B, K, D) for given noise (R, B, K, Dm) and times (R, B), over the real
-        dimensions (padded action dimensions are zero in the actions and dropped from the errors)."""
+        dimensions (padded action dimensions are zero in the actions and dropped from the errors); the errors
+        of masked chunk steps are meaningless and masked by ``errors``."""
         c = self.config
-        actions = batch["actions"][:, -1]  # (B, K, D)
+        # Chunk steps past the episode end enter the head as pure noise: their actions cannot reach the kept
+        # errors through attention.
+        actions = jnp.where(step_mask(batch)[:, -1, :, None], batch["actions"][:, -1], 0.0)  # (B, K, D)
         actions = jnp.pad(actions, ((0, 0), (0, 0), (0, c.model_action_dim - c.action_dim)))
         actions = jnp.broadcast_to(actions, noise.shape)
         velocity = self.module.apply(params, observation_of(batch), self.convention.path(actions, noise, time), time)
