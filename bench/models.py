@@ -2,8 +2,8 @@
 
 For each policy and preset it times, on a synthetic batch of the preset's shapes, (1) one jitted gradient of
 the masked MSE of the policy's errors (the train step's forward and backward pass, without the optimiser
-update), and (2) one jitted ``act`` (the action chunk at the last step: the whole denoising / Euler loop for
-the generative heads). It reports medians over ``--steps`` runs after a compile-and-warm-up run. Runs on CPU
+update) and the working memory XLA allots to it, and (2) one jitted ``act`` (the action chunk at the last
+step: the whole denoising / Euler loop for the generative heads). It reports medians over ``--steps`` runs after a compile-and-warm-up run. Runs on CPU
 and GPU alike; a configuration that fails (e.g. out of memory) gets its error in the table instead of ending
 the run.
 """
@@ -18,14 +18,24 @@ import jax
 import jax.numpy as jnp
 
 from mee_jax.batch import OBSERVATION_KEYS, synthetic_batch
-from mee_jax.models import POLICY_NAMES, PRESET_NAMES, make_policy, parameter_count
+from mee_jax.models import POLICY_NAMES, PRESET_NAMES, make_policy, parameter_count, presets_of
 
-DEFAULT_BATCH_SIZE = {"paper": 128, "tiny": 16}  # the paper's batch size; a CPU-friendly one for tiny
+# The paper's batch size; the VLA families' GPU presets at the demo's batch size; a CPU-friendly one for tiny.
+DEFAULT_BATCH_SIZE = {"paper": 128, "small": 64, "tiny": 16}
 
 
 def masked_mse(errors: jax.Array, mask: jax.Array) -> jax.Array:
     """Mean of the squared kept errors (the MSE part of the train step's loss)."""
     return jnp.sum(jnp.where(mask[..., None], jnp.square(errors), 0.0)) / (jnp.sum(mask) * errors.shape[-1])
+
+
+def temporaries_mib(compiled) -> str:
+    """The working memory XLA allots to a compiled program beyond its arguments and outputs (its activations and
+    gradients in flight), or ``n/a`` where the backend does not report it."""
+    analysis = compiled.memory_analysis()
+    if analysis is None:
+        return "n/a"
+    return f"{analysis.temp_size_in_bytes / 2**20:.1f}"
 
 
 def median_seconds(fn, steps: int) -> float:
@@ -53,13 +63,15 @@ def bench(name: str, preset: str, batch_size: int, steps: int) -> dict[str, str]
     grad = jax.jit(jax.grad(lambda params: masked_mse(*policy.errors(params, batch, rng))))
     act = jax.jit(policy.act)
     start = time.perf_counter()
-    jax.block_until_ready(grad(params))
+    compiled = grad.lower(params).compile()
+    jax.block_until_ready(compiled(params))
     compile_seconds = time.perf_counter() - start
     jax.block_until_ready(act(params, observation, rng))
     return {
         "parameters": f"{parameter_count(params) / 1e6:.2f}M",
         "first call (s)": f"{compile_seconds:.1f}",
-        "forward+backward (ms)": f"{1e3 * median_seconds(lambda: grad(params), steps):.1f}",
+        "forward+backward (ms)": f"{1e3 * median_seconds(lambda: compiled(params), steps):.1f}",
+        "temporaries (MiB)": temporaries_mib(compiled),
         "act (ms)": f"{1e3 * median_seconds(lambda: act(params, observation, rng), steps):.1f}",
     }
 
@@ -76,7 +88,8 @@ def main() -> None:
     args = parser.parse_args()
 
     device = jax.devices()[0]
-    columns = ["policy", "preset", "B", "parameters", "first call (s)", "forward+backward (ms)", "act (ms)"]
+    columns = ["policy", "preset", "B", "parameters", "first call (s)", "forward+backward (ms)", "temporaries (MiB)",
+               "act (ms)"]
     lines = [
         (f"Policies: forward+backward (jitted gradient of the masked MSE of `errors`) and `act`, median of "
          f"{args.steps} runs. Device: {device.platform} / {device.device_kind} "
@@ -90,6 +103,8 @@ def main() -> None:
     for preset in args.presets.split(","):
         batch_size = args.batch_size or DEFAULT_BATCH_SIZE[preset]
         for name in args.policies.split(","):
+            if preset not in presets_of(name):
+                continue
             row = {"policy": name, "preset": preset, "B": str(batch_size)}
             try:
                 row |= bench(name, preset, batch_size, args.steps)
