@@ -26,21 +26,30 @@ with x: (N, D), y: (M, D), and log-weights a: (N,), b: (M,) (−inf drops a poin
   points the condition becomes a select that evaluates both forms.
 
 Both streamed forms first centre the points: the sum depends only on differences, so x and y are both shifted by
-the mean c of the kept points of x and y together (dropped points, whatever they hold, count neither in c nor
-anywhere else: they are set to 0). This makes the Gram form's ‖x̃‖² the spread of the data, not its offset, and
-removes the cancellation of r_i x_i − (P y)_i in the gradient of data far from the origin; c is a constant of the
-gradient (L is invariant to a common shift, so its derivative through c is exactly 0).
+a centre c (dropped points, whatever they hold, count neither in c nor anywhere else: they are set to 0). c is the
+kept point of x and y nearest the origin, which no outlier can move: ‖c‖ ≤ ‖x_i‖ for every kept point, so
+‖x_i − c‖ ≤ 2‖x_i‖ (the float32 mean, the centre before, moved by 10⁸/N for one kept error of 10⁸ and took every
+other point's precision with it: T-MEE 1.9542 for the float64 1.951714 of 64×7 errors). Centring makes the Gram
+form's ‖x̃‖² the spread of the data, not its offset, and removes the cancellation of r_i x_i − (P y)_i in the
+gradient of data far from the origin; c is a constant of the gradient (L is invariant to a common shift, so its
+derivative through c is exactly 0).
 
 The gradient used by the custom VJPs, with P_ij = exp(a_i + b_j − d_ij/2σ² − L) (the pair weights, Σ P = 1),
 r = P·1 and c = Pᵀ·1:
 
-    ∂L/∂x_i = −(r_i x_i − (P y)_i) / σ²      ∂L/∂y_j = −(c_j y_j − (Pᵀ x)_j) / σ²
+    ∂L/∂x_i = −Σ_j P_ij (x_i − y_j) / σ²     ∂L/∂y_j = Σ_i P_ij (x_i − y_j) / σ²
     ∂L/∂a_i = r_i                             ∂L/∂b_j = c_j          ∂L/∂σ = Σ_ij P_ij d_ij / σ³
 
-r and c come with the matrix products, as P·[y, 1] and Pᵀ·[x, 1]; the Gram form takes Σ P d from them too:
-Σ_i r_i‖x_i‖² + Σ_j c_j‖y_j‖² − 2 Σ_i x_iᵀ(P y)_i, which is off by ~ε·Σ_i r_i‖x_i‖² (a large relative error of
-∂L/∂σ where Σ P d is itself tiny, as when every pair but the self-pairs underflows). In both forms
-r_i x_i − (P y)_i leaves cancellation noise of order ε·r_i‖x_i‖ where the true gradient is ~0.
+The Gram form, and the difference form while every kept centred point lies within ``_PRODUCT_RADIUS`` = 64σ of c
+(``products_are_exact``, a ``lax.cond`` in the backward pass), take the pulls as r_i x_i − (P y)_i and
+c_j y_j − (Pᵀ x)_j, with r and c from the same matrix products, P·[y, 1] and Pᵀ·[x, 1]. That leaves cancellation
+noise of order ε·r_i‖x_i‖ where the true gradient is ~0: at most ε·64 of the gradient's natural scale r_i/σ inside
+the radius, but unbounded beyond it (an isolated error of 10³⁰, whose gradient is exactly 0, got 10²⁰: the CPU
+contracts r_i x_i − (P y)_i into a fused multiply-add, which returns r_i x_i's rounding error). Beyond the radius
+the difference form sums P_ij (x_i − y_j) over the pairs instead: exact to rounding, about 2× slower on a CPU. A
+pair beyond float32's range (d = inf, P = 0) adds 0 to Σ P d, not 0 · inf. The Gram form takes Σ P d from the
+products too: Σ_i r_i‖x_i‖² + Σ_j c_j‖y_j‖² − 2 Σ_i x_iᵀ(P y)_i, which is off by ~ε·Σ_i r_i‖x_i‖² (a large
+relative error of ∂L/∂σ where Σ P d is itself tiny, as when every pair but the self-pairs underflows).
 
 Block size: about 2²² pairs per block; on a CPU about 2¹⁸ (a (block, M) float32 matrix of 1 MiB stays in a core's
 cache; 2²² pairs was 1.4–2× slower there), in 32 to 128 rows (N = 512 in one block of 512 rows was ~1.3× slower
@@ -76,6 +85,11 @@ _GRAM_MIN_DIM = 16
 # point within 8σ of the centre (2⁻¹⁸ / 2⁻²³ = 32 = 8²/2).
 _GRAM_TOLERANCE = 2.0**-18
 
+# The difference form's backward pass takes its pulls from matrix products while every kept centred point lies
+# within this many σ of the centre: their cancellation noise is then ≤ ε·64 (2⁻¹⁷) of the gradient's natural
+# scale r_i/σ; beyond it, from the pairs' differences, exact but about 2× slower on a CPU (module docstring).
+_PRODUCT_RADIUS = 64.0
+
 _HIGHEST = jax.lax.Precision.HIGHEST
 
 
@@ -107,9 +121,15 @@ def _block_logits(x_block, y, a_block, b, sigma, y_t=None):
 
 
 def _dense(x, y, a, b, sigma):
-    """The reference: autodiff through the (N, M, D) differences, as written."""
+    """The reference: autodiff through the (N, M, D) differences, as written.
+
+    A pair beyond float32's range (d = inf, weight 0) gets logit −inf through a finite stand-in, so that its
+    share of ∂L/∂σ is 0 rather than 0 · inf = NaN."""
     sq_dist = jnp.sum(jnp.square(x[:, None, :] - y[None, :, :]), axis=-1)
-    return safe_logsumexp(a[:, None] + b[None, :] - sq_dist / (2.0 * jnp.square(sigma)))
+    in_range = jnp.isfinite(sq_dist)
+    finite_sq_dist = jnp.where(in_range, sq_dist, 0.0)
+    kernel_logits = jnp.where(in_range, -finite_sq_dist / (2.0 * jnp.square(sigma)), -jnp.inf)
+    return safe_logsumexp(a[:, None] + b[None, :] + kernel_logits)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -178,36 +198,69 @@ def _streamed_fwd(x, y, a, b, sigma, block_rows, form):
     return value, (x, y, a, b, sigma, value)
 
 
-def _streamed_bwd(block_rows, form, residuals, cotangent):
+def _weighted_differences(x_block, y, y_t, pair_weights):
+    """Σ_j P_ij (x_i − y_j) of one row block, (R, D), and Σ_i P_ij (x_i − y_j), (M, D), from its (R, M) pair
+    weights P: the difference form's gradient without the cancellation of r_i x_i − (P y)_i (module docstring)."""
+    dim = x_block.shape[1]
+    if dim > _UNROLL_MAX_DIM:
+        weighted = pair_weights[:, :, None] * (x_block[:, None, :] - y[None, :, :])
+        return jnp.sum(weighted, axis=1), jnp.sum(weighted, axis=0)
+    row_terms, column_terms = [], []
+    for d in range(dim):
+        weighted = pair_weights * (x_block[:, d : d + 1] - y_t[None, d])
+        row_terms.append(jnp.sum(weighted, axis=1))
+        column_terms.append(jnp.sum(weighted, axis=0))
+    return jnp.stack(row_terms, axis=1), jnp.stack(column_terms, axis=1)
+
+
+def products_are_exact(x: jax.Array, y: jax.Array, sigma: jax.Array) -> jax.Array:
+    """Whether the difference form's backward pass may take its pulls from matrix products: every one of the
+    centred, masked points x, y within ``_PRODUCT_RADIUS``·σ of the centre (a traced bool; module docstring)."""
+    spread = jnp.maximum(jnp.max(jnp.sum(jnp.square(x), axis=1)), jnp.max(jnp.sum(jnp.square(y), axis=1)))
+    return spread <= jnp.square(_PRODUCT_RADIUS * sigma)
+
+
+def _backward(block_rows, form, pulls, residuals):
+    """∂L/∂(x, y, a, b, σ), the pulls Σ_j P_ij (x_i − y_j) and Σ_i P_ij (x_i − y_j) taken from matrix products
+    (``pulls="products"``: r_i x_i − (P y)_i) or summed over the pairs' differences (``"differences"``)."""
     x, y, a, b, sigma, value = residuals
     n, dim = x.shape
     rows, context = _form_operands(form, x, y, a, b, sigma)
     finite_value = jnp.where(jnp.isfinite(value), value, 0.0)
-    y_ones = _with_ones(y)
+    y_ones, y_t = _with_ones(y), y.T
 
     def accumulate(carry, block):
-        pt_x_ones, weighted_sq_dist = carry
+        column_carry, weighted_sq_dist = carry
         x_block, row_block = block
         logits, sq_dist = _form_block_logits(form, row_block, context)
         pair_weights = jnp.exp(logits - finite_value)  # (R, M)
-        pt_x_ones = pt_x_ones + jnp.matmul(pair_weights.T, _with_ones(x_block), precision=_HIGHEST)
-        if sq_dist is not None:
-            weighted_sq_dist = weighted_sq_dist + jnp.sum(pair_weights * sq_dist)
-        return (pt_x_ones, weighted_sq_dist), jnp.matmul(pair_weights, y_ones, precision=_HIGHEST)
+        if sq_dist is not None:  # a pair beyond float32's range has d = inf and P = 0: its P·d is 0, not NaN
+            weighted_sq_dist = weighted_sq_dist + jnp.sum(jnp.where(pair_weights > 0, pair_weights * sq_dist, 0.0))
+        if pulls == "products":  # P·[y, 1] and Pᵀ·[x, 1], one matrix product each
+            column_carry = column_carry + jnp.matmul(pair_weights.T, _with_ones(x_block), precision=_HIGHEST)
+            return (column_carry, weighted_sq_dist), jnp.matmul(pair_weights, y_ones, precision=_HIGHEST)
+        row_pull, column_pull = _weighted_differences(x_block, y, y_t, pair_weights)
+        column_carry = column_carry + jnp.concatenate([column_pull, jnp.sum(pair_weights, axis=0)[:, None]], 1)
+        row_out = jnp.concatenate([row_pull, jnp.sum(pair_weights, axis=1)[:, None]], 1)
+        return (column_carry, weighted_sq_dist), row_out
 
     # Zeros derived from the inputs, so that inside shard_map they vary over the same mesh axes as the
     # accumulated sums (scan demands equal carry types).
     zeros = (jnp.zeros_like(y_ones), jnp.zeros_like(x[0, 0]))
     x_blocks = _split_rows((x,), block_rows)[0]
-    (pt_x_ones, weighted_sq_dist), p_y_ones = jax.lax.scan(
+    (column_carry, weighted_sq_dist), row_out = jax.lax.scan(
         accumulate, zeros, (x_blocks, _split_rows(rows, block_rows))
     )
-    p_y_ones = p_y_ones.reshape(-1, dim + 1)[:n]
-    p_y, row_sum = p_y_ones[:, :dim], p_y_ones[:, dim]
-    pt_x, col_sum = pt_x_ones[:, :dim], pt_x_ones[:, dim]
+    row_out = row_out.reshape(-1, dim + 1)[:n]
+    row_sum, col_sum = row_out[:, dim], column_carry[:, dim]
     inv_var = 1.0 / jnp.square(sigma)
-    grad_x = -(row_sum[:, None] * x - p_y) * inv_var
-    grad_y = -(col_sum[:, None] * y - pt_x) * inv_var
+    if pulls == "products":
+        p_y, pt_x = row_out[:, :dim], column_carry[:, :dim]
+        grad_x = -(row_sum[:, None] * x - p_y) * inv_var
+        grad_y = -(col_sum[:, None] * y - pt_x) * inv_var
+    else:
+        grad_x = -row_out[:, :dim] * inv_var
+        grad_y = column_carry[:, :dim] * inv_var
     if form == "gram":
         # Σ_ij P_ij d_ij = Σ_i r_i‖x_i‖² + Σ_j c_j‖y_j‖² − 2 Σ_i x_iᵀ(P y)_i, clamped at ≥ 0 like d.
         weighted_sq_dist = jnp.maximum(
@@ -216,8 +269,21 @@ def _streamed_bwd(block_rows, form, residuals, cotangent):
             - 2.0 * jnp.sum(x * p_y),
             0.0,
         )
-    grad_sigma = weighted_sq_dist / sigma**3
-    return tuple(cotangent * g for g in (grad_x, grad_y, row_sum, col_sum, grad_sigma))
+    return grad_x, grad_y, row_sum, col_sum, weighted_sq_dist / sigma**3
+
+
+def _streamed_bwd(block_rows, form, residuals, cotangent):
+    if form == "gram":
+        grads = _backward(block_rows, form, "products", residuals)
+    else:
+        x, y, sigma = residuals[0], residuals[1], residuals[4]
+        grads = jax.lax.cond(
+            products_are_exact(x, y, sigma),
+            lambda res: _backward(block_rows, form, "products", res),
+            lambda res: _backward(block_rows, form, "differences", res),
+            residuals,
+        )
+    return tuple(cotangent * g for g in grads)
 
 
 _streamed.defvjp(_streamed_fwd, _streamed_bwd)
@@ -235,21 +301,39 @@ def _gram(x, y, a, b, sigma, block_rows):
 # the entry point
 
 
-def _centred(x, y, log_weight_x, log_weight_y):
-    """x and y shifted by the mean of their kept points (log-weight > −inf) together, dropped points set to 0.
+def _nearest_kept_point(points: jax.Array, keep: jax.Array) -> jax.Array:
+    """(D,) the kept row of (n, D) ``points`` (``keep``: (n,) bool) nearest the origin; 0 where none is kept.
 
-    The shift carries no gradient: the kernel sum is invariant to a common shift of x and y, so its derivative
-    through the shift is exactly 0, and a dropped point's values reach neither the shift nor anything else."""
+    As the centre c of the points this costs one pass over them (a median's sort cost more than the kernel sum
+    itself on a CPU: 24 ms at n = 3,200), and no outlier can move it: ‖c‖ ≤ ‖x_i‖ for every kept x_i, so
+    ‖x_i − c‖ ≤ 2‖x_i‖ and centring costs no point more than one bit of its own precision."""
+    sq_norms = jnp.where(keep, jnp.sum(jnp.square(points), axis=1), jnp.inf)
+    nearest = points[jnp.argmin(sq_norms)]
+    return jnp.where(jnp.any(keep), nearest, jnp.zeros_like(nearest))
+
+
+def _centred(x, y, log_weight_x, log_weight_y):
+    """x and y shifted by the kept point (log-weight > −inf) of x and y together nearest the origin, dropped
+    points set to 0.
+
+    Not the mean: one kept outlier of 10⁸ moves a float32 mean by 10⁸/N, and every other point's offset from
+    such a centre keeps only ~ε·10⁸/N of absolute precision (at 10¹² none of an error of 0.3), while the nearest
+    point stays with the bulk of the points whatever an outlier holds (:func:`_nearest_kept_point`). The shift
+    carries no gradient: the kernel sum is invariant to a common shift of x and y, so its derivative through the
+    shift is exactly 0, and a dropped point's values reach neither the shift nor anything else."""
     keep_x, keep_y = log_weight_x > -jnp.inf, log_weight_y > -jnp.inf
-    kept_x = jnp.where(keep_x[:, None], x, jnp.zeros_like(x))
-    kept_y = jnp.where(keep_y[:, None], y, jnp.zeros_like(y))
-    count = jnp.sum(keep_x, dtype=x.dtype) + jnp.sum(keep_y, dtype=x.dtype)
-    centre = jax.lax.stop_gradient((jnp.sum(kept_x, axis=0) + jnp.sum(kept_y, axis=0)) / jnp.maximum(count, 1))
+    if x is y:  # a self-sum: one pass over the points kept on either side
+        centre = _nearest_kept_point(x, keep_x | keep_y)
+    else:
+        centre = _nearest_kept_point(
+            jnp.concatenate([x, y], axis=0), jnp.concatenate([keep_x, keep_y], axis=0)
+        )
+    centre = jax.lax.stop_gradient(centre)
     # The centre is rounded to one bit less than its dtype holds (any shift will do). Without an op between them,
-    # XLA fuses the centre's last multiply (the division by the count) into each consumer of x − c, and the CPU
-    # backend may contract multiply and subtract into a fused multiply-add in one fusion and not in another: x and
-    # y of a self-sum then differed by a rounding, and a point's distance to itself was ~ε·|x| instead of 0 (not
-    # small against a tiny σ). A rounded centre makes x − c one correctly rounded subtraction wherever it is fused.
+    # XLA may fuse the centre's computation into each consumer of x − c, and the CPU backend may contract an
+    # arithmetic op and the subtraction into a fused multiply-add in one fusion and not in another: x and y of a
+    # self-sum then differed by a rounding, and a point's distance to itself was ~ε·|x| instead of 0 (not small
+    # against a tiny σ). A rounded centre makes x − c one correctly rounded subtraction wherever it is fused.
     finfo = jnp.finfo(x.dtype)
     centre = jax.lax.reduce_precision(centre, exponent_bits=finfo.nexp, mantissa_bits=finfo.nmant - 1)
     x = jnp.where(keep_x[:, None], x - centre, jnp.zeros_like(x))

@@ -10,8 +10,11 @@ inputs, float64 for float64 inputs with x64 enabled) and returns a scalar of tha
 respect to the inputs has the inputs' own dtype.
 
 Arguments are checked eagerly: an error array without samples (a zero-size leading axis) or with D = 0, a
-``block_rows`` ≤ 0 and a bandwidth (``sigma``, ``sigma_w``) given as a Python or NumPy scalar that is not
-finite and > 0 raise ``ValueError``. A bandwidth passed as a ``jax.Array`` (traced or not) is not checked.
+``block_rows`` ≤ 0, a ``where`` that is not a bool array of the errors' leading shape, and a bandwidth
+(``sigma``, ``sigma_w``) that is not a number, or a concrete one (Python, NumPy or a ``jax.Array`` outside
+``jit``) that is not finite and > 0, raise ``ValueError``. A traced bandwidth cannot be checked before it is used:
+one that is not > 0 (or NaN) makes the value NaN, never a plausible number (σ enters only as σ², so −σ would
+otherwise act as σ).
 :func:`cw_tmee` also takes ``sigma_w="adaptive"``: σ_w = √(N/1000), the authors' code (docs/protocol.md).
 
 With ``axis_name`` (inside ``pmap``/``shard_map``) the errors of all devices are gathered and each device
@@ -55,19 +58,41 @@ def _compute_dtype(dtype: jnp.dtype) -> jnp.dtype:
     return jnp.promote_types(dtype, jnp.float32)
 
 
+def _is_real_number(value: object) -> bool:
+    """Whether ``value`` is a real number (bool excluded): a Python, NumPy or 0-d array one."""
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return True
+    dtype = getattr(value, "dtype", None)
+    return dtype is not None and (jnp.issubdtype(dtype, jnp.integer) or jnp.issubdtype(dtype, jnp.floating))
+
+
 def _check_positive(name: str, value: float) -> None:
-    """Refuses a number that is not finite and > 0."""
+    """Refuses anything but a number that is finite and > 0."""
+    if not _is_real_number(value):
+        raise ValueError(f"{name} must be a number, got {value!r} of type {type(value).__name__}")
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be finite and > 0, got {value!r}")
 
 
 def _check_bandwidth(name: str, value: float | jax.Array) -> None:
-    """Refuses a non-scalar bandwidth, and a Python/NumPy one that is not finite and > 0 (a jax.Array may be
-    traced, so its value is not checked)."""
+    """Refuses a bandwidth that is not a real scalar, and a concrete one that is not finite and > 0 (a traced
+    one is checked inside the loss: :func:`_nan_unless_positive`)."""
+    if not _is_real_number(value):
+        raise ValueError(f"{name} must be a number, got {value!r} of type {type(value).__name__}")
     if jnp.ndim(value) != 0:
         raise ValueError(f"{name} must be a scalar, got shape {jnp.shape(value)}")
-    if isinstance(value, (int, float, np.number, np.ndarray)):
-        _check_positive(name, value)
+    if not isinstance(value, jax.core.Tracer):
+        _check_positive(name, value if not isinstance(value, jax.Array) else value.item())
+
+
+def _nan_unless_positive(value: jax.Array, *bandwidths: float | jax.Array | None) -> jax.Array:
+    """``value``, or NaN where a (traced) bandwidth is not > 0: a bad σ gives no plausible loss."""
+    for bandwidth in bandwidths:
+        if bandwidth is not None:
+            value = jnp.where(jnp.asarray(bandwidth) > 0, value, jnp.nan)
+    return value
 
 
 def _checked_bandwidths(
@@ -126,14 +151,23 @@ def _flatten(errors: jax.Array, where: jax.Array | None, name: str = "errors") -
     if where is None:
         mask = jnp.ones(errors.shape[:-1], bool)
     else:
-        where = jnp.asarray(where)
+        where = _checked_mask(where)
         if where.shape != errors.shape[:-1]:
             raise ValueError(
                 f"where must have the leading shape of {name} {errors.shape[:-1]}, got {where.shape}"
             )
-        mask = where.astype(bool)
+        mask = where
     errors = errors.astype(_compute_dtype(errors.dtype))
     return errors.reshape(-1, errors.shape[-1]), mask.reshape(-1)
+
+
+def _checked_mask(where: jax.Array) -> jax.Array:
+    """``where`` as an array, refused unless bool: a float mask cast to bool would keep every nonzero weight
+    (0.1 included) as a whole sample, which is never what a weight meant."""
+    where = jnp.asarray(where)
+    if where.dtype != jnp.bool_:
+        raise ValueError(f"where must be a bool mask of the samples to keep, got dtype {where.dtype}")
+    return where
 
 
 def _kept_samples(
@@ -224,9 +258,9 @@ def tmee(
 
     Args:
       errors: (..., D) action errors; leading axes are samples (at least one), D ≥ 1.
-      sigma: kernel bandwidth σ > 0 (the paper uses 0.5 on normalised actions); checked when a Python/NumPy
-        scalar, unchecked when a ``jax.Array``.
-      where: (...) bool, samples to keep; default all.
+      sigma: kernel bandwidth σ > 0 (the paper uses 0.5 on normalised actions); refused when concrete and not
+        finite and > 0; traced and not > 0, the value is NaN.
+      where: (...) bool, samples to keep; default all (any other dtype is refused).
       axis_name: compute the loss of the global batch over this ``pmap``/``shard_map`` axis.
       method: "dense" (N×N logits, plain autodiff: the reference), "blockwise" (streamed differences, O(N·block)
         memory, custom VJP), "gram" (streamed Gram form: faster for large D, exact only for errors within a few
@@ -240,7 +274,7 @@ def tmee(
     samples, mask, count = _kept_samples(errors, where, axis_name)
     log_keep = _log_keep(mask, samples.dtype)
     log_sum = _pairwise.log_kernel_sum(samples, samples, log_keep, log_keep, sigma, method=method, block_rows=block_rows)
-    return _empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count)
+    return _nan_unless_positive(_empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count), sigma)
 
 
 @_checked_bandwidths(adaptive_sigma_w=True)
@@ -273,7 +307,8 @@ def cw_tmee(
     log_sum = _pairwise.log_kernel_sum(
         samples, samples, log_weights, log_keep, sigma, method=method, block_rows=block_rows
     )
-    return _empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count)
+    value = _empty_to_zero(2.0 * jnp.log(jnp.maximum(count, 1)) - log_sum, count)
+    return _nan_unless_positive(value, sigma, sigma_w)
 
 
 @_checked_bandwidths
@@ -300,7 +335,7 @@ def ew_tmee(
     log_sum = _pairwise.log_kernel_sum(
         samples, samples, log_weights, log_weights, sigma, method=method, block_rows=block_rows
     )
-    return _empty_to_zero(-log_sum, count)
+    return _nan_unless_positive(_empty_to_zero(-log_sum, count), sigma, sigma_w)
 
 
 MEE_LOSSES = {"tmee": tmee, "cw_tmee": cw_tmee, "ew_tmee": ew_tmee}
@@ -332,7 +367,7 @@ def error_samples(
         without a T axis (fewer than 3 dimensions).
     """
     errors = jnp.asarray(errors)
-    mask = jnp.ones(errors.shape[:-1], bool) if where is None else jnp.asarray(where, bool)
+    mask = jnp.ones(errors.shape[:-1], bool) if where is None else _checked_mask(where)
     if mask.shape != errors.shape[:-1]:
         raise ValueError(f"where must have shape {errors.shape[:-1]}, got {mask.shape}")
     if granularity == "step":
@@ -396,6 +431,10 @@ class Objective:
             raise ValueError(f"adaptive_sigma_w must be true or false, got {self.adaptive_sigma_w!r}")
         if self.adaptive_sigma_w and self.loss != "cw_tmee":
             raise ValueError(f"adaptive_sigma_w applies to loss 'cw_tmee' only, got loss {self.loss!r}")
+        for name in ("alpha", "sigma", "sigma_w", "warmup_fraction"):
+            value = getattr(self, name)
+            if not _is_real_number(value):
+                raise ValueError(f"{name} must be a number, got {value!r} of type {type(value).__name__}")
         if not (math.isfinite(self.alpha) and self.alpha >= 0):
             raise ValueError(f"alpha must be finite and >= 0, got {self.alpha!r}")
         if not 0.0 <= self.warmup_fraction <= 1.0:

@@ -269,6 +269,34 @@ def test_concrete_bandwidths_must_be_finite_and_positive(name):
     np.testing.assert_allclose(traced, LOSSES[name](errors, **{b: 0.7 for b in bandwidths}), rtol=1e-6)
 
 
+@pytest.mark.parametrize("name", LOSSES)
+def test_concrete_jax_array_bandwidths_are_checked_and_traced_bad_ones_give_nan(name):
+    """σ enters as σ²: a jax.Array −0.5 acted as +0.5 and 0 or NaN gave inf. Concrete, it is refused like a
+    float; traced (inside the caller's jit), a bandwidth that is not > 0 makes the loss NaN."""
+    errors = random_errors(39, (10, 3))
+    bandwidths = ["sigma"] if name == "tmee" else ["sigma", "sigma_w"]
+    for bandwidth in bandwidths:
+        for bad in (-0.5, 0.0, math.nan):
+            with pytest.raises(ValueError, match=f"{bandwidth} must be finite and > 0, got {bad}"):
+                LOSSES[name](errors, **{bandwidth: jnp.float32(bad)})
+            traced = jax.jit(lambda s, bandwidth=bandwidth: LOSSES[name](errors, **{bandwidth: s}))(jnp.float32(bad))
+            assert np.isnan(traced), (bandwidth, bad, traced)
+        with pytest.raises(ValueError, match=f"{bandwidth} must be a number.*got '0.5'"):
+            LOSSES[name](errors, **{bandwidth: "0.5"})
+    np.testing.assert_allclose(LOSSES[name](errors, sigma=jnp.float32(0.7)), NP_REFERENCES[name](errors, 0.7), rtol=1e-5)
+
+
+@pytest.mark.parametrize("loss", [*LOSSES.values(), lambda e, where: mse(e, 0 * e, where=where)])
+def test_a_non_bool_where_is_refused(loss):
+    """A float mask cast to bool kept every nonzero weight (0.1 included) as a whole sample."""
+    errors = random_errors(40, (6, 3))
+    for mask in (np.full(6, 0.5, np.float32), np.ones(6, np.int32)):
+        with pytest.raises(ValueError, match=f"where must be a bool mask of the samples to keep, got dtype {mask.dtype}"):
+            loss(errors, where=mask)
+    with pytest.raises(ValueError, match="where must be a bool mask"):
+        error_samples(errors[None], np.ones((1, 6), np.float32))
+
+
 # ---------------------------------------------------------------------------------------------------------
 # gradients
 
@@ -315,6 +343,80 @@ def test_extreme_inputs_stay_finite_and_exact(name, scale, sigma):
         )(errors)
         assert np.isfinite(value) and np.all(np.isfinite(grad)), (method, value)
         np.testing.assert_allclose(value, expected, rtol=1e-4, atol=1e-4)
+
+
+def np_weighted_reference(name, errors, sigma=0.5):
+    """The float64 value of weighted loss ``name`` (σ_w = σ) and its analytic gradient.
+
+    With kernels k_ij, log-weights l (l = log w, w = softmax(−‖e‖²/2σ²)) and pair weights
+    P_ij = exp(l_i [+ l_j] + log k_ij − S) of S = log Σ: ∂S/∂e_i = −Σ_j (P_ij + P_ji)(e_i − e_j)/σ² plus
+    Σ_k ∂S/∂l_k · ∂l_k/∂e_i, with ∂S/∂l_k the row sums of P (and the column sums for Ew-TMEE) and
+    ∂l_k/∂e_i = (δ_ki − w_i)(−e_i/σ²)."""
+    errors = np.asarray(errors, np.float64)
+    n = len(errors)
+    log_w = np_log_weights(errors, sigma)
+    log_k = np_log_kernels(errors, sigma)
+    if name == "cw_tmee":
+        logits = log_w[:, None] + log_k - 2 * math.log(n)
+    else:
+        logits = log_w[:, None] + log_w[None, :] + log_k
+    log_sum = np_logsumexp(logits)
+    pairs = np.exp(logits - log_sum)
+    symmetric = pairs + pairs.T
+    pull = -(symmetric.sum(1, keepdims=True) * errors - symmetric @ errors) / sigma**2
+    d_log_w = pairs.sum(1) + (pairs.sum(0) if name == "ew_tmee" else 0.0)
+    weights = np.exp(log_w)
+    through_weights = (d_log_w - weights * d_log_w.sum())[:, None] * (-errors / sigma**2)
+    return -log_sum, -(pull + through_weights)
+
+
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize("method", ["auto", "blockwise", "dense"])
+def test_one_huge_kept_error_leaves_the_others_exact(name, method):
+    """64×7 errors of scale 0.3, one element set to 1e8 … 1e30: robustness to such an impulse is the loss's
+    purpose. The outlier's kernels all underflow (it only adds its self-pair), so value and gradient equal the
+    float64 reference to float32 rounding and the outlier's own gradient is 0; a centre the outlier could move
+    (the float32 mean) lost the other errors' precision to it (T-MEE 1.9542 instead of 1.951714 at 1e8)."""
+    base = random_errors(0, (64, 7), scale=0.3)
+    compute = jax.jit(jax.value_and_grad(lambda e: LOSSES[name](e, method=method)))
+    for outlier in (1e8, 1e12, 1e20, 1e30):
+        errors = base.copy()
+        errors[5, 2] = outlier
+        if name == "tmee":
+            expected, expected_grad = np_tmee(errors), np_tmee_grad(errors)
+        else:
+            expected, expected_grad = np_weighted_reference(name, errors)
+        value, grad = compute(errors)
+        assert np.isfinite(value) and np.all(np.isfinite(grad)), (outlier, value)
+        np.testing.assert_allclose(value, expected, rtol=2e-6, err_msg=f"outlier {outlier:g}")
+        scale = np.abs(expected_grad).max()
+        np.testing.assert_allclose(grad, expected_grad, rtol=1e-4, atol=1e-5 * scale, err_msg=f"{outlier:g}")
+        assert np.all(grad[5] == 0), (outlier, grad[5])
+    # The case the loss was found wrong on, pinned by the float64 reference itself.
+    errors = base.copy()
+    errors[0, 0] = 1e8
+    if name == "tmee":
+        assert abs(np_tmee(errors) - 1.951714) < 1e-6
+
+
+def test_weighted_reference_gradient_matches_finite_differences():
+    """The analytic float64 gradient used above, checked against central differences once."""
+    errors = random_errors(37, (9, 3), scale=0.5)
+    for name in ("cw_tmee", "ew_tmee"):
+        _, grad = np_weighted_reference(name, errors)
+        expected = np_numeric_grad(lambda e, name=name: NP_REFERENCES[name](e, 0.5, 0.5), errors)
+        np.testing.assert_allclose(grad, expected, rtol=1e-5, atol=1e-8)
+
+
+def test_sigma_gradient_stays_finite_beside_a_huge_error():
+    """A pair 1e30 apart has d = inf in float32 and weight 0: its share of ∂L/∂σ is 0, not 0·inf = NaN."""
+    errors = random_errors(38, (20, 4), scale=0.3)
+    errors[3, 1] = 1e30
+    for method in ("dense", "blockwise"):
+        grad = jax.grad(lambda s, method=method: tmee(errors, sigma=s, method=method))(0.7)
+        step = 1e-5
+        expected = (np_tmee(errors, 0.7 + step) - np_tmee(errors, 0.7 - step)) / (2 * step)
+        np.testing.assert_allclose(grad, expected, rtol=1e-3, err_msg=method)
 
 
 def test_large_nearby_errors_keep_their_distances():
@@ -647,6 +749,14 @@ def test_objective_is_mse_plus_alpha_mee(name):
     np.testing.assert_allclose(terms_after["mee"], expected_mee, rtol=1e-5)
     grad_before = jax.grad(lambda e: objective(e, where, step=0, total_steps=9)[0])(errors)
     np.testing.assert_allclose(grad_before[where], 2 * kept / kept.size, rtol=1e-5)
+
+
+def test_objective_names_a_field_that_is_not_a_number():
+    for field in ("alpha", "sigma", "sigma_w", "warmup_fraction"):
+        with pytest.raises(ValueError, match=f"{field} must be a number, got '0.5' of type str"):
+            Objective(**{field: "0.5"})
+    with pytest.raises(ValueError, match="sigma must be a number, got True of type bool"):
+        Objective(sigma=True)
 
 
 def test_objective_rejects_bad_config():

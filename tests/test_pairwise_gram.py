@@ -111,6 +111,49 @@ def test_dropped_points_holding_huge_values_do_not_leak(method, block_rows):
     np.testing.assert_allclose(grads[4], expected_grads[4], rtol=1e-4)
 
 
+def np_pulls_by_differences(x, y, a, b, sigma):
+    """float64 value and ∂/∂x, ∂/∂y of the kernel sum as Σ_j P_ij (x_i − y_j): no cancellation at any offset."""
+    x, y, a, b = (np.asarray(v, np.float64) for v in (x, y, a, b))
+    differences = x[:, None, :] - y[None, :, :]
+    logits = a[:, None] + b[None, :] - (differences**2).sum(-1) / (2 * sigma**2)
+    peak = logits.max()
+    value = peak + np.log(np.exp(logits - peak).sum())
+    weights = np.exp(logits - value)[:, :, None]
+    return value, -(weights * differences).sum(1) / sigma**2, (weights * differences).sum(0) / sigma**2
+
+
+@pytest.mark.parametrize("block_rows", [None, 6])
+def test_huge_kept_points_in_a_cross_sum(block_rows):
+    """x ≠ y with kept outliers of 1e30 on both sides, two of them equal (a bad action held over a chunk): the
+    centre stays with the bulk, the other points keep their precision, and the outliers' gradients are exactly
+    those of the float64 differences (0 for the lone one, and for the pair, whose only partner is each other)."""
+    x, y = points(20, (37, 7), 0.3), points(21, (29, 7), 0.3, offset=0.2)
+    x[4, 1] = 1e30
+    y[[7, 8], 3] = -1e30
+    a, b = log_weights(22, 37), log_weights(23, 29)
+    value, (grad_x, grad_y, *_) = kernel_sum_and_grad(x, y, a, b, np.float32(0.5), "blockwise", block_rows)
+    expected_value, expected_x, expected_y = np_pulls_by_differences(x, y, a, b, 0.5)
+    np.testing.assert_allclose(value, expected_value, rtol=1e-6)
+    for grad, expected in ((grad_x, expected_x), (grad_y, expected_y)):
+        assert np.all(np.isfinite(grad))
+        np.testing.assert_allclose(grad, expected, rtol=1e-4, atol=1e-5 * np.abs(expected).max())
+    assert np.all(np.asarray(grad_x)[4] == 0) and np.all(np.asarray(grad_y)[[7, 8]] == 0)
+
+
+def test_product_pulls_are_taken_within_64_sigma_only():
+    """The backward pass's choice: matrix products while every kept centred point is within 64σ, else the
+    pairs' differences (a kept point at 65σ switches it; a dropped one does not)."""
+    x = points(24, (20, 7), 0.3)
+    a = np.zeros(20, np.float32)
+    for outlier, dropped, expected in ((60 * 0.5, False, True), (65 * 0.5, False, False), (1e30, True, True)):
+        far, weights = x.copy(), a.copy()
+        far[3, 0] = outlier
+        if dropped:
+            weights[3] = -np.inf
+        centred, _ = _pairwise._centred(far, far, weights, weights)
+        assert bool(_pairwise.products_are_exact(centred, centred, jnp.float32(0.5))) == expected, outlier
+
+
 @pytest.mark.parametrize("method", ["blockwise", "auto"])
 def test_a_point_is_at_distance_zero_from_itself(method):
     """Errors ~1e4 apart with σ = 1e-3: only the N self-pairs count, so log Σ = log N exactly. A centre rounded
@@ -196,7 +239,7 @@ def test_losses_at_wide_dimension_match_dense_on_both_sides_of_the_gate(name, sc
         return jax.value_and_grad(lambda e: loss(e, **bandwidths, where=where, method=method, block_rows=5))(e)
 
     expected, expected_grad = value_and_grad(errors, "dense")
-    # Where every kernel but the self-pairs underflows, the true gradient is ~0 and the analytic VJP's
+    # Where every kernel but the self-pairs underflows, the true gradient is ~0 and the Gram form's VJP
     # r_i e_i − (P e)_i leaves float32 cancellation noise of order ε·|e − c|/σ² (c the centre): the gradient is
     # compared to within 1e-5 of that scale.
     kept = errors[where]
