@@ -144,3 +144,29 @@ def test_failure_classes_of_hand_made_episodes():
     assert classify_episode(lifted_then_put_down, target + [0.1, 0, 0], closed, False) == (
         "dropped or released elsewhere")
     assert classify_episode(lifted_then_put_down, None, closed, False) == "dropped or released elsewhere"
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--checkpoint", "RUN", "--replan-steps", "1", "--temporal-ensemble", "inf"],
+     "argument --temporal-ensemble: must be a finite number, got inf"),
+    (["--checkpoint", "RUN", "--replan-steps", "1", "--temporal-ensemble", "nan"],
+     "argument --temporal-ensemble: must be a finite number, got nan"),
+    (["--checkpoint", "RUN", "--videos", "-3"], "argument --videos: must be >= 0, got -3"),
+    (["--policy", "expert", "--tasks-per-batch", "0"], "argument --tasks-per-batch: must be >= 1, got 0"),
+    (["--policy", "expert", "--tasks-per-batch", "-2"], "argument --tasks-per-batch: must be >= 1, got -2"),
+])
+def test_eval_cli_refuses_bad_numbers_before_any_work(flags, message, capsys):
+    from mee_jax.cli.evaluate import build_parser
+
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(flags)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_chunk_execution_refuses_a_non_finite_ensemble():
+    from mee_jax.evaluation.execution import ChunkExecution
+
+    for bad in (float("inf"), float("nan"), -1.0):
+        with pytest.raises(ValueError, match=f"temporal_ensemble must be finite and >= 0, got {bad}"):
+            ChunkExecution(chunk=4, replan_steps=1, temporal_ensemble=bad)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 
 import envs
@@ -31,12 +32,14 @@ POLICIES = {"expert": experts.expert_policy}
 
 
 def _at_least(minimum: float, kind: type):
-    """An argparse type: a ``kind`` number >= ``minimum`` (argparse names the flag in the error)."""
+    """An argparse type: a finite ``kind`` number >= ``minimum`` (argparse names the flag in the error)."""
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number ({kind.__name__}), got {text!r}") from None
+        if not math.isfinite(value):  # nan compares false with every bound, inf passes a lower one
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {value}")
         if value < minimum:
             raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
         return value
@@ -44,8 +47,8 @@ def _at_least(minimum: float, kind: type):
     return parse
 
 
-def main() -> None:
-    platform.configure(compilation_cache=cache_dir() / "xla")
+def build_parser() -> argparse.ArgumentParser:
+    """The command line's parser: every flag's type checks its value when it is parsed, before any work."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--policy", choices=sorted(POLICIES), help="a built-in policy")
@@ -59,14 +62,14 @@ def main() -> None:
     parser.add_argument("--trials", type=_at_least(1, int), default=50, help="initial states per task")
     parser.add_argument("--seed", type=int, default=0, help="initial-state seed (0 = the fixed evaluation set)")
     parser.add_argument("--out", help="JSON report path")
-    parser.add_argument("--videos", type=int, default=0,
+    parser.add_argument("--videos", type=_at_least(0, int), default=0,
                         help="checkpoints: also write videos of trial 0 of the first N tasks of each suite")
     parser.add_argument("--video-format", choices=VIDEO_FORMATS, default="gif",
                         help="file format of the videos (mp4: H.264, through imageio-ffmpeg)")
     parser.add_argument("--video-dir", help="where the videos go (default: RUN_DIR/videos)")
     parser.add_argument("--video-size", type=_at_least(8, int),
                         help="camera pixels of the videos of a low-dim policy (default: the run's image size)")
-    parser.add_argument("--tasks-per-batch", type=int,
+    parser.add_argument("--tasks-per-batch", type=_at_least(1, int),
                         help="expert only; default: all tasks in one batch; 1 or 2 on a CPU")
     # How the checkpoint's predicted chunks are executed (mee_jax.evaluation.execution); default: its config.
     parser.add_argument("--binarize-gripper", choices=("true", "false"),
@@ -75,6 +78,12 @@ def main() -> None:
                         help="execute N actions of each chunk open loop (N <= the policy's chunk length)")
     parser.add_argument("--temporal-ensemble", type=_at_least(0, float), metavar="M",
                         help="ACT's temporal ensembling, weights exp(-M·i) (0: off; needs --replan-steps 1)")
+    return parser
+
+
+def main() -> None:
+    platform.configure(compilation_cache=cache_dir() / "xla")
+    parser = build_parser()
     args = parser.parse_args()
     binarize = None if args.binarize_gripper is None else args.binarize_gripper == "true"
     execution = {"binarize_gripper": binarize, "replan_steps": args.replan_steps,

@@ -22,6 +22,7 @@ the prediction for now of the chunk from a steps ago is its entry a, so every re
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import jax
@@ -70,8 +71,10 @@ class ChunkExecution:
             raise ValueError(
                 f"replan_steps {self.replan_steps} must be in [1, the policy's chunk length K={self.chunk}]"
             )
-        if self.temporal_ensemble < 0:
-            raise ValueError(f"temporal_ensemble must be >= 0, got {self.temporal_ensemble}")
+        # inf made every ensemble weight NaN (so every action, which the environment turns into a no-op), and
+        # NaN compared false everywhere, silently turning ensembling off.
+        if not (math.isfinite(self.temporal_ensemble) and self.temporal_ensemble >= 0):
+            raise ValueError(f"temporal_ensemble must be finite and >= 0, got {self.temporal_ensemble}")
         if self.temporal_ensemble > 0 and self.replan_steps != 1:
             raise ValueError(
                 f"temporal_ensemble {self.temporal_ensemble} needs replan_steps 1, got {self.replan_steps}"
