@@ -108,14 +108,44 @@ def test_a_bad_bool_flag_is_a_parser_error_naming_it(capsys):
 
 
 def test_recipe_flags_and_config_json_round_trip(tmp_path):
-    cfg, _ = parse_args(["--augment-shift", "4", "--color-jitter", "0.2", "--lr-schedule", "cosine",
+    cfg, _ = parse_args(["--observation", "rgb", "--augment-shift", "4", "--color-jitter", "0.2", "--lr-schedule", "cosine",
                          "--warmup-steps", "100", "--binarize-gripper", "true",
                          "--temporal-ensemble", "0.01", "--replan-steps", "1"])
     assert (cfg.augment_shift, cfg.color_jitter, cfg.lr_schedule, cfg.warmup_steps) == (4, 0.2, "cosine", 100)
     assert cfg.binarize_gripper is True and cfg.temporal_ensemble == 0.01
-    cfg = dataclasses.replace(cfg, temporal_ensemble=0.0, replan_steps=5)
+    cfg = dataclasses.replace(cfg, temporal_ensemble=0.0, replan_steps=3)
     cfg.save(tmp_path / "config.json")
     saved = json.loads((tmp_path / "config.json").read_text())
-    assert saved["binarize_gripper"] is True and saved["replan_steps"] == 5
+    assert saved["binarize_gripper"] is True and saved["replan_steps"] == 3
     assert saved["lr_schedule"] == "cosine"
     assert TrainConfig.load(tmp_path / "config.json") == cfg
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--replan-steps", "100"],
+     "replan_steps 100 exceeds the chunk length K=4 of policy 'bc_transformer' at model_preset 'tiny'"),
+    (["--policy", "bc_diffusion", "--model-preset", "small", "--replan-steps", "9"],
+     "replan_steps 9 exceeds the chunk length K=8 of policy 'bc_diffusion' at model_preset 'small'"),
+    (["--observation", "low_dim", "--augment-shift", "4", "--color-jitter", "0.5"],
+     "augment_shift 4, color_jitter 0.5: image option(s), but observation 'low_dim' has no camera images"),
+    (["--observation", "low_dim", "--image-noise", "gaussian"],
+     "image_noise 'gaussian': image option(s), but observation 'low_dim'"),
+    (["--warmup-steps", "1000000", "--steps", "10"], "warmup_steps 1000000 must be < steps 10"),
+    (["--seed", str(2**70)], f"seed must be an integer in [0, 2**32), got {2**70}"),
+    (["--seed", "-1"], "seed must be an integer in [0, 2**32), got -1"),
+])
+def test_settings_that_cannot_work_are_refused_at_parse_time(argv, message, capsys):
+    """Each of these trained (or failed after its run directory was made): the demo preset with one change.
+    The refusal happens while the flags are parsed, before anything is built or written."""
+    with pytest.raises(SystemExit) as exit_info:
+        parse_args(argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_image_options_are_accepted_with_images_and_the_chunk_bounds_replanning():
+    config, _ = parse_args(["--observation", "rgb", "--augment-shift", "4", "--color-jitter", "0.5",
+                            "--replan-steps", "4", "--warmup-steps", "9", "--steps", "10", "--seed", str(2**32 - 1)])
+    assert (config.augment_shift, config.color_jitter, config.replan_steps, config.seed) == (4, 0.5, 4, 2**32 - 1)
+    config, _ = parse_args(["--action-chunk", "100", "--replan-steps", "100"])
+    assert config.replan_steps == 100

@@ -31,7 +31,7 @@ from mee_jax.data.disk_store import DATA_SOURCES
 from mee_jax.data.layout import check_layout_name
 from mee_jax.data.regimes import IMBALANCE_TASKS, DataRegime
 from mee_jax.losses import GRANULARITIES, Objective
-from mee_jax.models import GENERATIVE_POLICIES, POLICY_NAMES, PRESET_NAMES, REGRESSION_POLICIES
+from mee_jax.models import GENERATIVE_POLICIES, POLICY_NAMES, PRESET_NAMES, REGRESSION_POLICIES, make_policy
 
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -221,6 +221,35 @@ class TrainConfig:
                 f"temporal_ensemble {self.temporal_ensemble} needs replan_steps 1 (it ensembles a prediction "
                 f"made at every step), got replan_steps {self.replan_steps}"
             )
+        self._check_execution_fits_the_chunk()
+        self._check_image_options()
+        if self.steps is not None and self.warmup_steps >= self.steps:
+            raise ValueError(f"warmup_steps {self.warmup_steps} must be < steps {self.steps}: the learning rate "
+                             f"would ramp up for the whole run")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < SEED_LIMIT:
+            raise ValueError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
+
+    def _check_execution_fits_the_chunk(self) -> None:
+        """``replan_steps`` ≤ the policy's chunk length K, checked here and not first by the evaluation after
+        training (which refuses a run executed past its chunks)."""
+        chunk = make_policy(self.policy, self.model_preset, **self.model_overrides()).config.chunk
+        if self.replan_steps > chunk:
+            fix = (f"pass --replan-steps {chunk}" if self.policy not in REGRESSION_POLICIES
+                   else f"pass --replan-steps {chunk}, or --action-chunk {self.replan_steps} or more")
+            raise ValueError(f"replan_steps {self.replan_steps} exceeds the chunk length K={chunk} of policy "
+                             f"{self.policy!r} at model_preset {self.model_preset!r} ({fix})")
+
+    def _check_image_options(self) -> None:
+        """Refuses image options on a run without camera images, where they would silently do nothing."""
+        if "rgb" in self.observation:
+            return
+        given = {"augment_shift": self.augment_shift, "color_jitter": self.color_jitter,
+                 "image_noise": self.data.image_noise}
+        given = {name: value for name, value in given.items() if value not in (0, 0.0, None)}
+        if given:
+            options = ", ".join(f"{name} {value!r}" for name, value in given.items())
+            raise ValueError(f"{options}: image option(s), but observation {self.observation!r} has no camera "
+                             "images (use observation rgb or rgb_low_dim, or leave them unset)")
 
     def model_overrides(self) -> dict[str, int]:
         """The policy config fields this run sets over its ``model_preset`` (``make_policy``'s overrides)."""
@@ -294,6 +323,11 @@ def _flags() -> list[tuple[str, str | None, str]]:
         else:
             flags.append((field.name, None, field.name))
     return flags
+
+
+# jax.random.key takes a seed that fits 32 bits without x64 (2**70 was an OverflowError after the run directory
+# was made).
+SEED_LIMIT = 2**32
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
