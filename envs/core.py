@@ -28,6 +28,8 @@ from envs.tables import SuiteTables, build_tables
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
 EVALUATION_SEED = 0
+# An action: end-effector displacement (3), rotation (3) and the gripper command (1).
+ACTION_DIM = 7
 # Divergence bound (m/s for slide and free-joint linear dofs, rad/s for hinge and angular ones), ~5× the fastest
 # ordinary motion seen: in MJX random-action runs a control step's largest |qvel| has median ~8 (the gripper
 # turning), 99.9th percentile 17–35, and brief spikes up to 190 (one step in 28,800, Goal; MuJoCo C on the same
@@ -69,6 +71,9 @@ class Env:
     """
 
     def __init__(self, suite: SuiteSpec, image_size: int = 64, render: bool = True):
+        # 0 gave 0×0 images after a minute of model building, -5 a TypeError at the first reset.
+        if not isinstance(image_size, (int, np.integer)) or isinstance(image_size, bool) or image_size < 1:
+            raise ValueError(f"image_size must be an integer >= 1 (camera pixels), got {image_size!r}")
         """``render=False``: the cameras are never rendered, and observations have no image keys (low-dim
         policies and the privileged expert need none)."""
         self.suite = suite
@@ -174,7 +179,13 @@ class Env:
         return State(data, self._observe(data), jnp.zeros(()), jnp.zeros((), bool), info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One 20 Hz control step with a (7,) action in [-1, 1] (clipped; non-finite -> no-op)."""
+        """One 20 Hz control step with a (7,) action in [-1, 1] (clipped; non-finite -> no-op).
+
+        An action of another shape is a ``ValueError`` (its shape is known even under jit): broadcast, a (5,)
+        action failed deep inside the physics, and a (1,) one would have moved every joint alike."""
+        if jnp.shape(action) != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},) (one environment; vmap for a batch), "
+                             f"got shape {jnp.shape(action)}")
         action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
         data = robot.apply_action(state.data, action, self.tables.hand.body, self.tables.hand.mocap)
         data, max_speed = self._simulate(data)
@@ -191,6 +202,8 @@ class Env:
 
     def initial_states(self, task_id: int, num: int = 50, seed: int = EVALUATION_SEED) -> State:
         """``num`` initial states of task ``task_id``, batched; a pure function of (task_id, num, seed)."""
+        if not isinstance(num, (int, np.integer)) or isinstance(num, bool) or num < 1:
+            raise ValueError(f"num must be an integer >= 1 (initial states), got {num!r}")
         self.check_task_id(task_id)
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), task_id), num)
         return self._initial_states(keys, jnp.full((num,), task_id, jnp.int32))

@@ -349,11 +349,13 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--{field.replace('_', '-')} {rest}")
     if args.suite not in SUITES:
         parser.error(f"--suite must be one of {tuple(SUITES)}, got {args.suite!r}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} is a file: it must be the directory that holds the datasets")
     platform.configure(compilation_cache=cache_dir() / "xla")
     began = time.perf_counter()
     try:
         dataset_dir, counts = build_dataset(config, args.out)
-    except (DatasetError, FileExistsError) as error:  # bad data, a damaged or existing dataset: one line
+    except (DatasetError, OSError) as error:  # bad data, a damaged or existing dataset, a path: one line
         parser.exit(1, f"{parser.prog}: error: {error}\n")
     print(
         f"{dataset_dir}: kept {counts.kept} successful episodes, dropped {counts.failed} failed ones"

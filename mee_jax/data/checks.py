@@ -15,7 +15,7 @@ import tensorflow_datasets as tfds
 
 from envs import SUITES
 from mee_jax.data.layout import OURS, DatasetLayout
-from mee_jax.data.rlds import CAMERA_STEP_KEYS, first_episode_metadata, step_feature
+from mee_jax.data.rlds import CAMERA_STEP_KEYS, first_episode_metadata, open_builder, step_feature
 
 
 def describe_dataset(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
@@ -30,9 +30,7 @@ def describe_dataset(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
       None for an unknown dimension).
     """
     dataset_dir = pathlib.Path(dataset_dir)
-    if not (dataset_dir / "dataset_info.json").exists():
-        raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
-    features = tfds.builder_from_directory(str(dataset_dir)).info.features
+    features = open_builder(dataset_dir).info.features
     metadata = first_episode_metadata(dataset_dir)
     steps = features["steps"].feature if "steps" in features else None
     step_shapes: dict[str, list] = {}

@@ -16,6 +16,7 @@ beside them (see ``stats.py``, ``tokenizer.py``).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import pathlib
 import zlib
@@ -39,6 +40,23 @@ class DatasetError(ValueError):
 
 class DatasetFileError(DatasetError, OSError):
     """A dataset file that cannot be read (truncated or corrupt): a one-line message naming the file."""
+
+
+def open_builder(dataset_dir: str | pathlib.Path) -> tfds.core.DatasetBuilder:
+    """The TFDS builder of a dataset directory; a missing ``dataset_info.json`` is a ``FileNotFoundError`` and an
+    unreadable one a :class:`DatasetFileError`, each naming the file (TFDS itself answered a corrupted one with
+    a 53-line protobuf traceback naming none)."""
+    info_path = pathlib.Path(dataset_dir) / "dataset_info.json"
+    if not info_path.exists():
+        raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
+    from google.protobuf import json_format
+
+    try:
+        json.loads(info_path.read_text())
+        return tfds.builder_from_directory(str(dataset_dir))
+    except (ValueError, KeyError, TypeError, json_format.Error) as error:  # not JSON, not TFDS's schema
+        detail = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise DatasetFileError(f"{info_path}: not a readable dataset_info.json ({detail[:200]})") from error
 
 
 @dataclasses.dataclass(frozen=True)
@@ -504,7 +522,7 @@ def first_episode_metadata(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
     for a large dataset. ``{}`` when the dataset is not stored as ``array_record`` or has no episodes."""
     from tensorflow_datasets.proto import tf_example_pb2
 
-    builder = tfds.builder_from_directory(str(dataset_dir))
+    builder = open_builder(dataset_dir)
     file_format = builder.info.file_format
     if file_format is None or file_format.value != "array_record" or "train" not in builder.info.splits:
         return {}
@@ -574,9 +592,7 @@ def open_shards(dataset_dir: str | pathlib.Path, split: str = "train") -> tuple[
     from array_record.python import array_record_module
 
     dataset_dir = pathlib.Path(dataset_dir)
-    if not (dataset_dir / "dataset_info.json").exists():
-        raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
-    builder = tfds.builder_from_directory(str(dataset_dir))
+    builder = open_builder(dataset_dir)
     file_format = builder.info.file_format
     if file_format is None or file_format.value != "array_record":
         raise DatasetError(f"dataset {str(dataset_dir)!r} is stored as {file_format.value if file_format else '?'}, "
@@ -630,9 +646,7 @@ def read_episodes(dataset_dir: str | pathlib.Path, split: str = "train", *, layo
     metadata has no ``task_id`` (external datasets), tasks are numbered by their sorted distinct instructions.
     """
     dataset_dir = pathlib.Path(dataset_dir)
-    if not (dataset_dir / "dataset_info.json").exists():
-        raise FileNotFoundError(f"{dataset_dir} is not a TFDS dataset directory (no dataset_info.json)")
-    builder = tfds.builder_from_directory(str(dataset_dir))
+    builder = open_builder(dataset_dir)
     name = builder.info.full_name
     check_declared_shapes(builder.info.features, dataset=name, layout=layout)
     episodes = []

@@ -16,6 +16,41 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 CHECKPOINT_DIR = "checkpoints"
+# The files without which orbax cannot restore a checkpoint (it answered their absence with a KeyError or a
+# TypeError naming neither file nor checkpoint).
+REQUIRED_FILES = ("meta/metadata", "state/_METADATA", "state/manifest.ocdbt")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be restored: the message names it, what is wrong, and an intact earlier one."""
+
+
+def _missing_files(step_dir: pathlib.Path) -> list[str]:
+    return [name for name in REQUIRED_FILES if not (step_dir / name).is_file()]
+
+
+def _damaged(directory: pathlib.Path, step: int, problem: str) -> CheckpointError:
+    """The error for checkpoint ``step`` of ``directory``, offering the latest earlier checkpoint with all its
+    files (its data may still be damaged: that shows when it is restored)."""
+    earlier = sorted((int(path.name) for path in directory.iterdir() if path.name.isdigit() and int(path.name) < step),
+                     reverse=True)
+    intact = next((other for other in earlier if not _missing_files(directory / str(other))), None)
+    offer = (f"checkpoint {intact} before it is intact: delete {directory / str(step)} to resume from it, or "
+             f"evaluate it with --step {intact}" if intact is not None else "no earlier checkpoint is intact")
+    return CheckpointError(f"checkpoint {directory / str(step)} cannot be restored ({problem}); {offer}")
+
+
+def _restoring(directory: pathlib.Path, step: int, read: Any) -> Any:
+    """``read()`` of checkpoint ``step``, with a missing file or an orbax failure (a truncated or deleted data
+    file) as one :class:`CheckpointError`."""
+    missing = _missing_files(directory / str(step))
+    if missing:
+        raise _damaged(directory, step, f"missing {', '.join(missing)}")
+    try:
+        return read()
+    except Exception as error:  # orbax's many ways to fail on damaged files; the message keeps its first line
+        first_line = (str(error).strip().splitlines() or [""])[0][:200]
+        raise _damaged(directory, step, f"{type(error).__name__}: {first_line}") from error
 
 
 def manager(run_dir: str | pathlib.Path, keep: int = 3) -> ocp.CheckpointManager:
@@ -44,9 +79,9 @@ def restore(checkpoints: ocp.CheckpointManager, like_state: Any, step: int | Non
         raise FileNotFoundError(f"no checkpoint in {checkpoints.directory}")
     like_tree = like_state.checkpoint_tree() if hasattr(like_state, "checkpoint_tree") else like_state
     abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_tree)
-    restored = checkpoints.restore(
+    restored = _restoring(pathlib.Path(checkpoints.directory), step, lambda: checkpoints.restore(
         step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
-    )
+    ))
     state = restored["state"]
     if hasattr(like_state, "from_checkpoint_tree"):
         state = like_state.from_checkpoint_tree(state)
@@ -77,15 +112,16 @@ def restore_params(run_dir: str | pathlib.Path, like_params: Any, step: int, key
     from a config that no longer matches its checkpoint would otherwise run with the wrong parameters.
     """
     reader = _reader(run_dir)
-    saved = _saved_state_tree(reader, step)
+    directory = pathlib.Path(reader.directory)
+    saved = _restoring(directory, step, lambda: _saved_state_tree(reader, step))
     if key not in saved:
         raise ValueError(f"{run_dir} checkpoint {step} holds no {key!r} (it has {', '.join(sorted(saved))}); "
                          "a parameter average exists only in runs trained with --ema-decay")
     check_parameter_shapes(_shapes(saved[key]), _shapes(like_params), f"{run_dir} checkpoint {step}")
     abstract = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like_params)
-    restored = reader.restore(
+    restored = _restoring(directory, step, lambda: reader.restore(
         step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore({key: abstract}, partial_restore=True))
-    )
+    ))
     return restored["state"][key]
 
 
@@ -121,5 +157,6 @@ def restore_meta(run_dir: str | pathlib.Path, step: int | None = None) -> tuple[
     step = checkpoints.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{run_dir}: no checkpoint under {checkpoints.directory}")
-    restored = checkpoints.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+    restored = _restoring(pathlib.Path(checkpoints.directory), step,
+                          lambda: checkpoints.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())))
     return step, restored["meta"]
