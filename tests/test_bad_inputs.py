@@ -114,3 +114,29 @@ def test_step_refuses_an_action_of_another_shape(shape):
     message = f"action must have shape (7,) (one environment; vmap for a batch), got shape {shape}"
     with pytest.raises(ValueError, match=re.escape(message)):
         Env.step(None, None, jnp.zeros(shape))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# files of a run or a study
+
+
+@pytest.mark.parametrize("text", ["{truncated", "[1, 2]", '{"type": "word"}', '{"type": "bpe", "words": []}'])
+def test_a_bad_tokenizer_file_names_itself(tmp_path, text):
+    from mee_jax.data.tokenizer import InstructionTokenizer
+
+    path = tmp_path / "tokenizer.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=re.escape(f"{path}: not a readable tokenizer file (")):
+        InstructionTokenizer.load(path)
+
+
+def test_study_report_only_on_a_directory_without_a_study_names_it(tmp_path, monkeypatch):
+    from envs import platform
+    from mee_jax.study import __main__ as study_cli
+
+    monkeypatch.setattr(platform, "configure", lambda **_: None)  # the test process keeps its JAX settings
+    with pytest.raises(SystemExit) as exit_info:
+        study_cli.main(["--out", str(tmp_path), "--report-only"])
+    message = str(exit_info.value.code)
+    assert f"--report-only: {tmp_path} holds no study (no {tmp_path / 'runs'}/)" in message, message
+    assert ".tmp" not in message and not any(tmp_path.iterdir())

@@ -77,4 +77,11 @@ class InstructionTokenizer:
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> InstructionTokenizer:
-        return cls.from_dict(json.loads(pathlib.Path(path).read_text()))
+        """The tokenizer saved at ``path``; a file that is not one is a ``ValueError`` naming it."""
+        try:
+            data = json.loads(pathlib.Path(path).read_text())
+            if not isinstance(data, dict) or not isinstance(data.get("words"), list):
+                raise TypeError("expected a JSON object with a list of 'words'")
+            return cls.from_dict(data)
+        except (ValueError, TypeError, UnicodeDecodeError) as error:
+            raise ValueError(f"{path}: not a readable tokenizer file ({str(error)[:200]})") from error

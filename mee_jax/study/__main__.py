@@ -58,13 +58,17 @@ def main(argv: list[str] | None = None) -> None:
     compilation_cache = cache_dir() / "xla"
     platform.configure(compilation_cache=compilation_cache)
     from mee_jax.study.report import write_report
-    from mee_jax.study.runner import run_study
+    from mee_jax.study.runner import RUNS_DIR, run_study
 
     try:
         spec = StudySpec(base=base_config(args.preset, args.assignments), arms=parse_objectives(args.objectives),
                          regimes=parse_regimes(args.regimes), seeds=parse_seeds(args.seeds),
                          vary_data_seed=args.vary_data_seed)
         if args.report_only:
+            runs = os.path.join(args.out, RUNS_DIR)
+            if not os.path.isdir(runs):  # before a report file is written there
+                raise StudySpecError(f"--report-only: {args.out} holds no study (no {runs}/): run the study "
+                                     "there first, or pass the --out of one")
             study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed)
         else:
             study = run_study(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, jobs=args.jobs,
