@@ -140,3 +140,49 @@ def test_study_report_only_on_a_directory_without_a_study_names_it(tmp_path, mon
     message = str(exit_info.value.code)
     assert f"--report-only: {tmp_path} holds no study (no {tmp_path / 'runs'}/)" in message, message
     assert ".tmp" not in message and not any(tmp_path.iterdir())
+
+
+# ---------------------------------------------------------------------------------------------------------
+# sizes that cannot fit in memory
+
+
+def test_memory_floors_are_the_arrays_that_must_exist_at_once():
+    from mee_jax.data import memory
+
+    # One rollout batch of 64 episodes of 300 steps, two 64-px RGB cameras in uint8, plus 10 × 50 × 300 steps of
+    # state (8) and action (7) in float32.
+    assert memory.build_bytes(num_tasks=10, demos_per_task=50, max_steps=300, image_size=64, cameras=True,
+                              rollout_batch=64) == 64 * 300 * 2 * 64 * 64 * 3 + 10 * 50 * 300 * 15 * 4
+    assert memory.build_bytes(num_tasks=10, demos_per_task=50, max_steps=300, image_size=64, cameras=False,
+                              rollout_batch=64) == 10 * 50 * 300 * 15 * 4
+    assert memory.training_bytes(batch_size=8, history=4, image_size=16, images=True) == 8 * 4 * 2 * 16 * 16 * 3 * 4
+    assert memory.training_bytes(batch_size=8, history=4, image_size=16, images=False) == 0
+    memory.check_fits(10, "a small thing", available=10)
+    with pytest.raises(memory.InsufficientMemoryError, match=r"a big thing needs at least 2\.0 GiB, but 1\.0 GiB"):
+        memory.check_fits(2 * 2**30, "a big thing", available=2**30)
+
+
+def test_a_run_at_image_size_10000_is_refused_before_its_run_directory(tmp_path):
+    import dataclasses
+
+    from mee_jax.data.memory import InsufficientMemoryError
+    from mee_jax.training.config import PRESETS
+    from mee_jax.training.loop import train
+
+    config = dataclasses.replace(PRESETS["demo"], observation="rgb", image_size=10_000, steps=10)
+    with pytest.raises(InsufficientMemoryError, match=r"training at image_size 10000 .* needs at least [\d,.]+ GiB"):
+        train(config, tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_build_of_a_billion_demos_is_refused_before_it_starts(tmp_path, capsys, monkeypatch):
+    from envs import platform
+
+    monkeypatch.setattr(platform, "configure", lambda **_: None)  # the test process keeps its JAX settings
+    (tmp_path / "spatial_lowdim" / "incomplete.abc").mkdir(parents=True)  # what a killed build left
+    with pytest.raises(SystemExit) as exit_info:
+        build.main(["--suite", "spatial", "--low-dim", "--demos-per-task", "1000000000", "--out", str(tmp_path)])
+    assert exit_info.value.code == 1
+    assert "building spatial_lowdim (1000000000 demos per task" in capsys.readouterr().err
+    assert not (tmp_path / "spatial_lowdim" / "incomplete.abc").exists()
+    assert not list((tmp_path / "spatial_lowdim").iterdir())

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import tqdm
 
+from mee_jax.data import memory
 from mee_jax.data.cache import cache_dir
 from mee_jax.data.loader import TOKENIZER_FILENAME, save_dataset_statistics
 from mee_jax.data.rlds import VERSION, DatasetError, Episode, read_episodes, write_dataset
@@ -229,6 +230,17 @@ def build_dataset(
     existing = pathlib.Path(out) / config.name / VERSION
     if existing.exists() and not is_complete(existing):
         return complete_dataset(config, existing)
+    _remove_empty_incomplete_directories(pathlib.Path(out) / config.name)
+    from envs.suites import SUITES as SUITE_SPECS  # the suite's sizes, without building its environment
+
+    spec = SUITE_SPECS[config.suite]
+    memory.check_fits(
+        memory.build_bytes(num_tasks=len(spec.instructions), demos_per_task=config.demos_per_task,
+                           max_steps=spec.max_steps, image_size=config.image_size, cameras=config.cameras,
+                           rollout_batch=config.rollout_batch),
+        f"building {config.name} ({config.demos_per_task} demos per task, one rollout batch of "
+        f"{config.rollout_batch} recorded episodes)",
+    )
     if env is None or expert_policy is None or rollout is None:
         import envs
         import envs.experts
@@ -255,6 +267,15 @@ def build_dataset(
     )
     save_dataset_statistics(dataset_dir, stored)
     return dataset_dir, counts
+
+
+def _remove_empty_incomplete_directories(name_dir: pathlib.Path) -> None:
+    """Removes the empty ``incomplete.*`` directories that TFDS makes for a write and a killed build left
+    behind (a non-empty one may be another build's, still writing, and is left alone)."""
+    if name_dir.is_dir():
+        for leftover in name_dir.glob("incomplete.*"):
+            if leftover.is_dir() and not any(leftover.iterdir()):
+                leftover.rmdir()
 
 
 def is_complete(dataset_dir: pathlib.Path) -> bool:
@@ -355,7 +376,7 @@ def main(argv: list[str] | None = None) -> None:
     began = time.perf_counter()
     try:
         dataset_dir, counts = build_dataset(config, args.out)
-    except (DatasetError, OSError) as error:  # bad data, a damaged or existing dataset, a path: one line
+    except (DatasetError, OSError, memory.InsufficientMemoryError) as error:  # one line each
         parser.exit(1, f"{parser.prog}: error: {error}\n")
     print(
         f"{dataset_dir}: kept {counts.kept} successful episodes, dropped {counts.failed} failed ones"

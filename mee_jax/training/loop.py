@@ -23,7 +23,7 @@ import jax
 import numpy as np
 import tqdm
 
-from mee_jax.data import cache
+from mee_jax.data import cache, memory
 from mee_jax.data.checks import check_dataset_matches, describe_dataset
 from mee_jax.data.layout import resolve_layout
 from mee_jax.data.loader import load_training_data, validation_batches
@@ -183,6 +183,15 @@ def _checked_run_dir(config: TrainConfig, workdir: str | pathlib.Path | None, re
     return run_dir
 
 
+def _check_memory(config: TrainConfig) -> None:
+    """Refuses, before anything is built or written, a run whose camera batches alone exceed the free memory."""
+    history = make_policy(config.policy, config.model_preset, **config.model_overrides()).config.history
+    needed = memory.training_bytes(batch_size=config.batch_size, history=history, image_size=config.image_size,
+                                   images="rgb" in config.observation)
+    memory.check_fits(needed, f"training at image_size {config.image_size} (one batch of {config.batch_size} "
+                              f"windows of {history} steps, two cameras, float32)")
+
+
 def _checkpoint_meta(config: TrainConfig, data, dataset_dir: pathlib.Path, total_steps: int) -> dict:
     """What every checkpoint carries besides the train state, so that a run restores without its dataset: the
     config, the normalisation statistics, the tokenizer, the data regime and where the dataset came from."""
@@ -202,6 +211,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     summary.json and curves.png when finished, :data:`REGIME_FILE`, and :data:`HELD_OUT_ERRORS_FILE` when it
     validates)."""
     run_dir = _checked_run_dir(config, workdir, resume)
+    _check_memory(config)
     config_path = run_dir / CONFIG_FILE
     created = _make_run_dir(run_dir)  # before any work, so that a path that cannot be written fails at once
     try:
