@@ -39,7 +39,8 @@ def test_objective_tokens_expand_alternatives_to_their_product():
 
 def test_regime_tokens_set_the_config_fields_of_every_cell():
     regimes = parse_regimes(["standard", "few_shot=0.2+action_noise=cauchy", "imbalance=10", "image_noise=gaussian"])
-    spec = StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "tmee"]), regimes=regimes, seeds=(0, 3))
+    base = dataclasses.replace(PRESETS["demo"], observation="rgb")  # image noise needs camera images
+    spec = StudySpec(base=base, arms=parse_objectives(["mse", "tmee"]), regimes=regimes, seeds=(0, 3))
     cells = {cell.key: cell for cell in spec.runs()}
     assert len(cells) == 2 * 4 * 2
     few_shot = cells["few_shot=0.2+action_noise=cauchy/tmee/seed3"].config
@@ -50,7 +51,7 @@ def test_regime_tokens_set_the_config_fields_of_every_cell():
     assert cells["imbalance=10/mse/seed0"].config.imbalance_minority_demos == 10
     assert cells["imbalance=10/mse/seed0"].regime.imbalanced
     assert cells["image_noise=gaussian/mse/seed0"].regime.image_noise == "gaussian"
-    varied = StudySpec(base=PRESETS["demo"], arms=spec.arms, regimes=regimes[:1], seeds=(0, 3), vary_data_seed=True)
+    varied = StudySpec(base=base, arms=spec.arms, regimes=regimes[:1], seeds=(0, 3), vary_data_seed=True)
     assert [cell.config.data_seed for cell in varied.runs()] == [0, 0, 3, 3]
 
 

@@ -231,12 +231,15 @@ def build_dataset(
     if existing.exists() and not is_complete(existing):
         return complete_dataset(config, existing)
     _remove_empty_incomplete_directories(pathlib.Path(out) / config.name)
-    from envs.suites import SUITES as SUITE_SPECS  # the suite's sizes, without building its environment
+    if env is None:
+        from envs.suites import SUITES as SUITE_SPECS  # the suite's sizes, without building its environment
 
-    spec = SUITE_SPECS[config.suite]
+        sizes = SUITE_SPECS[config.suite]
+    else:
+        sizes = env
     memory.check_fits(
-        memory.build_bytes(num_tasks=len(spec.instructions), demos_per_task=config.demos_per_task,
-                           max_steps=spec.max_steps, image_size=config.image_size, cameras=config.cameras,
+        memory.build_bytes(num_tasks=len(sizes.instructions), demos_per_task=config.demos_per_task,
+                           max_steps=sizes.max_steps, image_size=config.image_size, cameras=config.cameras,
                            rollout_batch=config.rollout_batch),
         f"building {config.name} ({config.demos_per_task} demos per task, one rollout batch of "
         f"{config.rollout_batch} recorded episodes)",
