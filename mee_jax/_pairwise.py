@@ -44,8 +44,9 @@ The Gram form, and the difference form while every kept centred point lies withi
 (``products_are_exact``, a ``lax.cond`` in the backward pass), take the pulls as r_i x_i − (P y)_i and
 c_j y_j − (Pᵀ x)_j, with r and c from the same matrix products, P·[y, 1] and Pᵀ·[x, 1]. That leaves cancellation
 noise of order ε·r_i‖x_i‖ where the true gradient is ~0: at most ε·64 of the gradient's natural scale r_i/σ inside
-the radius, but unbounded beyond it (an isolated error of 10³⁰, whose gradient is exactly 0, got 10²⁰: the CPU
-contracts r_i x_i − (P y)_i into a fused multiply-add, which returns r_i x_i's rounding error). Beyond the radius
+the radius, but unbounded beyond it (an isolated error of 10³⁰, whose gradient is exactly 0, got 10²⁰: under
+jit on a CPU the difference came out as r_i x_i's rounding error, though P y and r x stored alone were equal, as a
+fused multiply-add of the two would give). Beyond the radius
 the difference form sums P_ij (x_i − y_j) over the pairs instead: exact to rounding, about 2× slower on a CPU. A
 pair beyond float32's range (d = inf, P = 0) adds 0 to Σ P d, not 0 · inf. The Gram form takes Σ P d from the
 products too: Σ_i r_i‖x_i‖² + Σ_j c_j‖y_j‖² − 2 Σ_i x_iᵀ(P y)_i, which is off by ~ε·Σ_i r_i‖x_i‖² (a large

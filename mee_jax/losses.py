@@ -264,7 +264,7 @@ def tmee(
       axis_name: compute the loss of the global batch over this ``pmap``/``shard_map`` axis.
       method: "dense" (N×N logits, plain autodiff: the reference), "blockwise" (streamed differences, O(N·block)
         memory, custom VJP), "gram" (streamed Gram form: faster for large D, exact only for errors within a few
-        σ of their mean) or "auto" (the default: blockwise; for D > 16, gram where it is exact; see
+        σ of their centre) or "auto" (the default: blockwise; for D > 16, gram where it is exact; see
         :mod:`mee_jax._pairwise`).
       block_rows: rows per block for the streamed forms, ≥ 1 (default: :func:`mee_jax._pairwise.default_block_rows`).
 
