@@ -25,6 +25,7 @@ import numpy as np
 import tqdm
 
 from mee_jax import watchdog
+from mee_jax.data import memory
 from mee_jax.data.cache import cache_dir
 from mee_jax.data.loader import TOKENIZER_FILENAME, save_dataset_statistics
 from mee_jax.data.rlds import VERSION, DatasetError, Episode, read_episodes, write_dataset
@@ -231,6 +232,20 @@ def build_dataset(
     existing = pathlib.Path(out) / config.name / VERSION
     if existing.exists() and not is_complete(existing):
         return complete_dataset(config, existing)
+    _remove_empty_incomplete_directories(pathlib.Path(out) / config.name)
+    if env is None:
+        from envs.suites import SUITES as SUITE_SPECS  # the suite's sizes, without building its environment
+
+        sizes = SUITE_SPECS[config.suite]
+    else:
+        sizes = env
+    memory.check_fits(
+        memory.build_bytes(num_tasks=len(sizes.instructions), demos_per_task=config.demos_per_task,
+                           max_steps=sizes.max_steps, image_size=config.image_size, cameras=config.cameras,
+                           rollout_batch=config.rollout_batch),
+        f"building {config.name} ({config.demos_per_task} demos per task, one rollout batch of "
+        f"{config.rollout_batch} recorded episodes)",
+    )
     if env is None or expert_policy is None or rollout is None:
         import envs
         import envs.experts
@@ -257,6 +272,15 @@ def build_dataset(
     )
     save_dataset_statistics(dataset_dir, stored)
     return dataset_dir, counts
+
+
+def _remove_empty_incomplete_directories(name_dir: pathlib.Path) -> None:
+    """Removes the empty ``incomplete.*`` directories that TFDS makes for a write and a killed build left
+    behind (a non-empty one may be another build's, still writing, and is left alone)."""
+    if name_dir.is_dir():
+        for leftover in name_dir.glob("incomplete.*"):
+            if leftover.is_dir() and not any(leftover.iterdir()):
+                leftover.rmdir()
 
 
 def is_complete(dataset_dir: pathlib.Path) -> bool:
@@ -352,12 +376,14 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--{field.replace('_', '-')} {rest}")
     if args.suite not in SUITES:
         parser.error(f"--suite must be one of {tuple(SUITES)}, got {args.suite!r}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} is a file: it must be the directory that holds the datasets")
     platform.configure(compilation_cache=cache_dir() / "xla")
     began = time.perf_counter()
     try:
         with watchdog.watch("dataset building", f"suite {config.suite}", timeout=args.stall_timeout):
             dataset_dir, counts = build_dataset(config, args.out)
-    except (DatasetError, FileExistsError) as error:  # bad data, a damaged or existing dataset: one line
+    except (DatasetError, OSError, memory.InsufficientMemoryError) as error:  # one line each
         parser.exit(1, f"{parser.prog}: error: {error}\n")
     print(
         f"{dataset_dir}: kept {counts.kept} successful episodes, dropped {counts.failed} failed ones"
