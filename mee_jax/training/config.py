@@ -32,7 +32,14 @@ from mee_jax.data.disk_store import DATA_SOURCES
 from mee_jax.data.layout import check_layout_name
 from mee_jax.data.regimes import IMBALANCE_TASKS, DataRegime
 from mee_jax.losses import GRANULARITIES, Objective
-from mee_jax.models import GENERATIVE_POLICIES, POLICY_NAMES, PRESET_NAMES, REGRESSION_POLICIES, make_policy, presets_of
+from mee_jax.models import (
+    GENERATIVE_POLICIES,
+    POLICY_NAMES,
+    PRESET_NAMES,
+    REGRESSION_POLICIES,
+    make_policy,
+    presets_of,
+)
 
 LR_SCHEDULES = ("constant", "cosine")
 
