@@ -36,6 +36,12 @@ EVALUATION_SEED = 0
 MAX_SPEED = 1000.0
 
 
+def diverged(qpos: jax.Array, max_speed: jax.Array) -> jax.Array:
+    """Whether a control step's physics diverged: its largest |qvel| passed ``MAX_SPEED`` (NaN included) or a
+    joint position is not finite. ``qpos`` (nq,), ``max_speed`` scalar -> bool scalar."""
+    return ~(max_speed <= MAX_SPEED) | ~jnp.all(jnp.isfinite(qpos))  # NaN fails the <=
+
+
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["data", "obs", "reward", "done", "info"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +147,11 @@ class Env:
         """
         self.check_task_id(task_id)
         task_id = jnp.asarray(task_id, jnp.int32)
+        return self.start_episode(mjx.forward(self.mjx_model, self.initial_data(rng, task_id)), task_id)
+
+    def initial_data(self, rng: jax.Array, task_id: jax.Array) -> mjx.Data:
+        """The physics inputs of a fresh episode (joint positions, mocap targets, controls) before the forward
+        pass: `reset` without its physics call, so that another physics engine can run that call."""
         layout = self.suite.sample_layout(rng, task_id)
         data = mjx.make_data(self.mjx_model)
         qpos = jnp.asarray(self.mj_model.qpos0)
@@ -158,9 +169,11 @@ class Env:
         mocap_pos = data.mocap_pos.at[hand.mocap].set(home[:3]).at[self.tables.fixture_mocap].set(
             layout.fixture_position)
         mocap_quat = data.mocap_quat.at[hand.mocap].set(home[3:])
-        data = data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
+        return data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
                             ctrl=jnp.full_like(data.ctrl, robot.FINGER_OPEN))
-        data = mjx.forward(self.mjx_model, data)
+
+    def start_episode(self, data: mjx.Data, task_id: jax.Array) -> State:
+        """The first `State` of an episode of ``task_id`` whose physics state ``data`` is after its forward pass."""
         info = {
             "success": jnp.zeros((), bool),
             "step": jnp.zeros((), jnp.int32),
@@ -175,13 +188,25 @@ class Env:
 
     def step(self, state: State, action: jax.Array) -> State:
         """One 20 Hz control step with a (7,) action in [-1, 1] (clipped; non-finite -> no-op)."""
-        action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
-        data = robot.apply_action(state.data, action, self.tables.hand.body, self.tables.hand.mocap)
+        data, action, invalid = self.command(state, action)
         data, max_speed = self._simulate(data)
-        physics_error = ~(max_speed <= MAX_SPEED) | ~jnp.all(jnp.isfinite(data.qpos))  # NaN fails the <=
+        physics_error = diverged(data.qpos, max_speed)
         # A diverged simulation keeps its last good state, so neither runaway nor non-finite values reach
         # observations, predicates or batch mates.
         data = jax.tree.map(lambda new, old: jnp.where(physics_error, old, new), data, state.data)
+        return self.conclude_step(state, data, max_speed, physics_error, action, invalid)
+
+    def command(self, state: State, action: jax.Array) -> tuple[mjx.Data, jax.Array, jax.Array]:
+        """The first part of `step`, before the physics: (the physics state with the action's mocap target and
+        finger controls, the sanitised (7,) action, whether the given one was invalid)."""
+        action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
+        data = robot.apply_action(state.data, action, self.tables.hand.body, self.tables.hand.mocap)
+        return data, action, invalid
+
+    def conclude_step(self, state: State, data: mjx.Data, max_speed: jax.Array, physics_error: jax.Array,
+                      action: jax.Array, invalid: jax.Array) -> State:
+        """The last part of `step`, after the physics: success, done, info and observations of ``data`` (already
+        the previous state where ``physics_error``), from the previous ``state`` and `command`'s outputs."""
         success = self.goal_reached(data, state.info["task_id"])
         step = state.info["step"] + 1
         done = success | physics_error | (step >= self.max_steps)
