@@ -14,19 +14,24 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from envs import physics as physics_engines
 from envs.core import EVALUATION_SEED, Env
-from envs.rollout import rollout, spread_over_devices
+from envs.rollout import spread_over_devices
 
 
-def initial_state_batch(env: Env, trials: int, seed: int = EVALUATION_SEED):
-    """Every task's ``trials`` initial states, concatenated task-major: (num_tasks * trials, ...)."""
-    per_task = [env.initial_states(task, trials, seed) for task in range(env.num_tasks)]
+def initial_state_batch(env: Env, trials: int, seed: int = EVALUATION_SEED, physics: str | None = None):
+    """Every task's ``trials`` initial states, concatenated task-major: (num_tasks * trials, ...); ``physics``
+    (`envs.physics`) runs the reset's forward pass."""
+    per_task = [physics_engines.initial_states(env, task, trials, seed, physics) for task in range(env.num_tasks)]
     return jax.tree.map(lambda *parts: jnp.concatenate(parts), *per_task)
 
 
 def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SEED, rng_seed: int = 0,
-                   policy_carry=None, tasks_per_batch: int | None = None) -> dict:
-    """{"success_rate", "tasks": [{"instruction", "successes", "trials", "success_rate"}]} for one suite.
+                   policy_carry=None, tasks_per_batch: int | None = None, physics: str | None = None) -> dict:
+    """{"success_rate", "physics", "tasks": [{"instruction", "successes", "trials", "success_rate"}]} for one
+    suite.
+
+    ``physics``: the engine (`envs.physics`: ``mjx`` or ``c``; default ``c`` on a CPU, ``mjx`` on an accelerator).
 
     ``policy_carry``: the policy's initial carry for all num_tasks × trials envs (default ``policy.init``).
     ``tasks_per_batch``: by default all tasks × trials run as one batch (what an accelerator wants); on a CPU,
@@ -36,12 +41,15 @@ def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SE
     tasks_per_batch = tasks_per_batch or env.num_tasks
     if env.num_tasks % tasks_per_batch or (policy_carry is not None and tasks_per_batch != env.num_tasks):
         raise ValueError("tasks_per_batch must divide the number of tasks, and policy_carry needs one batch")
-    everything = initial_state_batch(env, trials, seed)
+    physics = physics_engines.resolve(physics)
+    rollout = physics_engines.rollout_function(physics)
+    everything = initial_state_batch(env, trials, seed, physics)
     batch = tasks_per_batch * trials
     parts = [slice(first, first + batch) for first in range(0, env.num_tasks * trials, batch)]
     began, done = time.perf_counter(), []
     for part in parts:
-        states = spread_over_devices(jax.tree.map(operator.itemgetter(part), everything))
+        states = jax.tree.map(operator.itemgetter(part), everything)
+        states = spread_over_devices(states) if physics == "mjx" else states  # C runs its own threads
         done.append(np.asarray(rollout(env, policy, states, env.max_steps, jax.random.PRNGKey(rng_seed),
                                        policy_carry=policy_carry).success))
         _show_progress(env.suite.name, np.concatenate(done), env.num_tasks * trials, time.perf_counter() - began)
@@ -49,7 +57,7 @@ def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SE
     successes = success.reshape(env.num_tasks, trials).sum(axis=1)
     tasks = [{"instruction": instruction, "successes": int(s), "trials": trials, "success_rate": float(s) / trials}
              for instruction, s in zip(env.instructions, successes)]
-    return {"success_rate": float(successes.sum()) / (trials * env.num_tasks), "tasks": tasks}
+    return {"success_rate": float(successes.sum()) / (trials * env.num_tasks), "physics": physics, "tasks": tasks}
 
 
 def _show_progress(suite: str, success: np.ndarray, total: int, seconds: float) -> None:
@@ -60,7 +68,7 @@ def _show_progress(suite: str, success: np.ndarray, total: int, seconds: float) 
 
 def evaluate_suites(make_policy: Callable[[Env], object], suites: list[str], trials: int = 50,
                     seed: int = EVALUATION_SEED, image_size: int = 64, render: bool = True,
-                    tasks_per_batch: int | None = None) -> dict:
+                    tasks_per_batch: int | None = None, physics: str | None = None) -> dict:
     """Evaluate ``make_policy(env)`` on each suite: {"suites": {name: evaluate_suite(...)}, "average": x}.
 
     ``render=False`` skips the cameras (for policies that read privileged state only, such as the expert).
@@ -68,7 +76,8 @@ def evaluate_suites(make_policy: Callable[[Env], object], suites: list[str], tri
     report = {}
     for name in suites:
         env = envs.make(name, image_size=image_size, render=render)
-        report[name] = evaluate_suite(env, make_policy(env), trials, seed, tasks_per_batch=tasks_per_batch)
+        report[name] = evaluate_suite(env, make_policy(env), trials, seed, tasks_per_batch=tasks_per_batch,
+                                      physics=physics)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
     return {"suites": report, "average": average}
 
@@ -77,7 +86,8 @@ def format_report(report: dict) -> str:
     """A plain-text table of a report from `evaluate_suites`."""
     lines = []
     for name, suite in report["suites"].items():
-        lines.append(f"== {name}: {suite['success_rate']:.1%}")
+        lines.append(f"== {name}: {suite['success_rate']:.1%}" + (f" ({suite['physics']} physics)"
+                                                                 if "physics" in suite else ""))
         for task_id, task in enumerate(suite["tasks"]):
             lines.append(f"  {task_id:2d}  {task['successes']:3d}/{task['trials']:<3d} "
                          f"{task['success_rate']:6.1%}  {task['instruction']}")

@@ -212,7 +212,8 @@ def _assert_expert_success(success, num_tasks):
 
 
 def test_spatial_expert_succeeds_in_an_evaluation_report(spatial, capsys):
-    report = evaluate_suite(spatial, experts.expert_policy(spatial), trials=NUM_ENVS, tasks_per_batch=5)
+    report = evaluate_suite(spatial, experts.expert_policy(spatial), trials=NUM_ENVS, tasks_per_batch=5,
+                            physics="mjx")
     # Progress after each batch of five tasks: the episodes done so far and their successes.
     lines = capsys.readouterr().err.splitlines()
     first = sum(task["successes"] for task in report["tasks"][:5])
