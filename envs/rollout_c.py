@@ -15,6 +15,7 @@ state with zero actions.
 from __future__ import annotations
 
 import functools
+import time
 
 import jax
 import jax.numpy as jnp
@@ -51,10 +52,15 @@ def _conclude(env: Env, state: State, arrays: dict, max_speed: jax.Array, physic
 
 
 def rollout(env: Env, policy, initial_states: State, max_steps: int, rng: jax.Array, record: bool = False,
-            policy_carry=None, threads: int | None = None) -> RolloutResult:
+            policy_carry=None, threads: int | None = None, timings: dict[str, float] | None = None
+            ) -> RolloutResult:
     """Run ``policy`` from the batched ``initial_states`` (N envs) for ``max_steps`` control steps under
     MuJoCo C physics; arguments and result as `envs.rollout.rollout`. ``threads``: physics threads (default
-    one per core)."""
+    one per core). ``timings``: if given, seconds are added to its keys ``command`` (the policy and the action's
+    controls, JAX), ``physics`` (MuJoCo C), ``conclude`` (observations and predicates, JAX), ``record`` (copying
+    the recorded rows) and ``setup`` (loading the initial states), and physics steps to ``physics_steps``."""
+    timings = {} if timings is None else timings
+    clock = _Clock(timings)
     num_envs = initial_states.done.shape[0]
     data = initial_states.data
     contact_slots = data._impl.contact.dist.shape[-1]
@@ -67,24 +73,41 @@ def rollout(env: Env, policy, initial_states: State, max_steps: int, rng: jax.Ar
                        for name in ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl")))
         done = np.asarray(state.done)
         step = 0
+        clock.lap("setup")
         while step < max_steps and not done.all():
             carry, action, sanitised, invalid, mocap_pos, mocap_quat, ctrl = _command(
                 env, policy, carry, state, step_rngs[step])
-            max_speed, physics_error = physics.step(np.asarray(mocap_pos, np.float64),
-                                                    np.asarray(mocap_quat, np.float64),
-                                                    np.asarray(ctrl, np.float64), ~done, env.substeps)
+            mocap_pos, mocap_quat, ctrl = (np.asarray(x, np.float64) for x in (mocap_pos, mocap_quat, ctrl))
+            clock.lap("command")
+            max_speed, physics_error = physics.step(mocap_pos, mocap_quat, ctrl, ~done, env.substeps)
+            timings["physics_steps"] = timings.get("physics_steps", 0) + int((~done).sum()) * env.substeps
+            clock.lap("physics")
             arrays = jax.device_put(physics.arrays)
             obs, reward, next_done, info = _conclude(env, state, arrays, max_speed, physics_error, sanitised,
                                                      invalid)
-            if record:
-                rows.append(jax.device_get(dict(state.obs, action=action, active=~state.done, done=next_done,
-                                                success=info["success"])))
-            state = State(with_live_fields(state.data, arrays), obs, reward, next_done, info)
+            previous, state = state, State(with_live_fields(state.data, arrays), obs, reward, next_done, info)
             done = np.asarray(next_done)
+            clock.lap("conclude")
+            if record:
+                rows.append(jax.device_get(dict(previous.obs, action=action, active=~previous.done, done=next_done,
+                                                success=info["success"])))
+                clock.lap("record")
             step += 1
     if not record:
         return RolloutResult(state.info["success"], state.info["step"])
     return RolloutResult(state.info["success"], state.info["step"], _trajectory(rows, state, max_steps))
+
+
+class _Clock:
+    """Adds the seconds since the previous lap to ``timings[name]``."""
+
+    def __init__(self, timings: dict[str, float]):
+        self.timings, self.last = timings, time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + now - self.last
+        self.last = now
 
 
 def _trajectory(rows: list[dict], final: State, max_steps: int) -> dict[str, np.ndarray]:

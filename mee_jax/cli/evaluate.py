@@ -4,12 +4,15 @@
     python eval.py --checkpoint RUN_DIR --suites spatial --trials 50 --out results.json [--image-noise gaussian]
     python eval.py --checkpoint RUN_DIR --suites spatial --trials 5 --videos 3     # + GIFs of 3 episodes
     python eval.py --checkpoint RUN_DIR --suites spatial --trials 5 --videos 3 --video-format mp4   # MP4s
+    python eval.py --policy expert --suites spatial --physics mjx       # MJX physics instead of MuJoCo C
 
 Prints per-task and per-suite success and writes the JSON report (``envs.evaluate.evaluate_suites``'s schema,
 with a Wilson 95% interval ``ci95`` per task and suite for checkpoints). ``--seed`` other than 0 draws initial
 states other than the fixed evaluation set; ``--image-noise`` corrupts the policy's camera images (the paper's
 zero-shot robustness test). ``--replan-steps``, ``--temporal-ensemble`` and ``--binarize-gripper`` override
-how the checkpoint's predicted action chunks are executed (default: as its config says). A checkpoint's success
+how the checkpoint's predicted action chunks are executed (default: as its config says). ``--physics`` picks
+the engine (``envs.physics``: ``c``, MuJoCo C on the CPU's threads, the default on a CPU; ``mjx``, the default on
+an accelerator); the report records it per suite. A checkpoint's success
 on the fixed states, executed as trained, also goes to its run's TensorBoard log at the checkpoint's step.
 """
 
@@ -21,6 +24,7 @@ import time
 
 import envs
 from envs import evaluate, experts, platform
+from envs.physics import PHYSICS
 from envs.video import VIDEO_FORMATS, require_writer
 from mee_jax.data.cache import cache_dir
 from mee_jax.evaluation.report import add_intervals, evaluate_run, format_table, record_run_videos
@@ -66,6 +70,8 @@ def main() -> None:
     parser.add_argument("--video-dir", help="where the videos go (default: RUN_DIR/videos)")
     parser.add_argument("--video-size", type=_at_least(8, int),
                         help="camera pixels of the videos of a low-dim policy (default: the run's image size)")
+    parser.add_argument("--physics", choices=PHYSICS, default=None,
+                        help="physics engine (default: c on a CPU, mjx on an accelerator)")
     parser.add_argument("--tasks-per-batch", type=int,
                         help="expert only; default: all tasks in one batch; 1 or 2 on a CPU")
     # How the checkpoint's predicted chunks are executed (mee_jax.evaluation.execution); default: its config.
@@ -99,7 +105,7 @@ def main() -> None:
         try:
             report = evaluate_run(args.checkpoint, suites=suites, trials=args.trials, seed=args.seed,
                                   image_noise=args.image_noise, execution=execution, step=args.step,
-                                  params=args.params)
+                                  params=args.params, physics=args.physics)
         except (FileNotFoundError, ValueError) as error:  # no run there; settings the run cannot take
             parser.error(str(error))
         print(format_table({args.checkpoint: report}))
@@ -109,7 +115,7 @@ def main() -> None:
         # The expert reads privileged state only, so the cameras are skipped.
         report = add_intervals(evaluate.evaluate_suites(
             POLICIES[args.policy], suites, args.trials, args.seed, render=args.policy != "expert",
-            tasks_per_batch=args.tasks_per_batch))
+            tasks_per_batch=args.tasks_per_batch, physics=args.physics))
         print(evaluate.format_report(report))
     print(f"({time.time() - start:.0f} s)")
     if args.out:
@@ -118,7 +124,8 @@ def main() -> None:
     if args.checkpoint and args.videos > 0:
         for path in record_run_videos(args.checkpoint, suites=suites, videos=args.videos, video_dir=args.video_dir,
                                       seed=args.seed, image_noise=args.image_noise, execution=execution,
-                                      image_size=args.video_size, video_format=args.video_format):
+                                      image_size=args.video_size, video_format=args.video_format,
+                                      physics=args.physics):
             print(f"video: {path}")
 
 

@@ -36,7 +36,7 @@ def main() -> None:
         from mee_jax.evaluation.report import evaluate_run, format_table
         from mee_jax.evaluation.tensorboard import log_evaluation
 
-        results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)
+        results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials, physics=config.physics)
         print(format_table({f"{config.policy} + {config.objective.loss}": results}))
         log_evaluation(run_dir, results)
 

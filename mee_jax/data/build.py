@@ -1,7 +1,7 @@
 """``python -m mee_jax.data.build``: generate a suite's demonstration dataset with the scripted experts.
 
 For every task it draws ``demos_per_task * attempts_factor`` initial states, rolls the noisy scripted expert
-out from them batch by batch in MJX, and keeps the first ``demos_per_task`` successful episodes in
+out from them batch by batch (MJX or MuJoCo C physics, ``--physics``), and keeps the first ``demos_per_task`` successful episodes in
 initial-state order (failures are dropped and counted). Optionally, no-op steps are dropped as in OpenVLA's
 LIBERO regeneration. Episodes are written as an RLDS dataset (``rlds.py``) with the normalisation statistics
 and tokenizer beside it. Every random draw derives from ``--seed``, so identical arguments give identical
@@ -47,6 +47,7 @@ class BuildConfig:
     rollout_batch: int = 64
     cameras: bool = True  # False: a low-dimensional dataset (object state, no images; the renderer never runs)
     validation_fraction: float = 0.1  # the last round(fraction * demos_per_task) demos of each task are held out
+    physics: str | None = None  # envs.physics: "mjx" or "c"; None: c on a CPU, mjx on an accelerator
 
     def __post_init__(self):
         """Refuses counts and scales that cannot build a dataset, naming the field and the value (before any
@@ -65,6 +66,10 @@ class BuildConfig:
             raise ValueError(f"expert_noise_scale must be finite and >= 0, got {self.expert_noise_scale!r}")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise ValueError(f"validation_fraction must be in [0, 1), got {self.validation_fraction!r}")
+        if self.physics is not None:
+            from envs.physics import resolve  # envs (and JAX) only when an engine is named
+
+            resolve(self.physics)
 
     @property
     def name(self) -> str:
@@ -122,17 +127,23 @@ def _task_episodes(
 ) -> Iterator[Episode]:
     import jax  # only the generating side needs jax here
 
+    from envs import physics as physics_engines
+    from envs.core import Env
     from envs.rollout import spread_over_devices
+
+    physics = physics_engines.resolve(config.physics)
 
     num_states = int(np.ceil(config.demos_per_task * config.attempts_factor))
     # The experts rarely fail: roll out about as many episodes as are needed, then more only if some failed.
     batch_size = min(config.rollout_batch, config.demos_per_task + config.demos_per_task % 2)
-    initial = env.initial_states(task_id, num_states, config.seed)
+    initial = (physics_engines.initial_states(env, task_id, num_states, config.seed, physics)
+               if isinstance(env, Env) else env.initial_states(task_id, num_states, config.seed))
     instruction = env.instructions[task_id]
     kept = 0
     for batch_index, first in enumerate(range(0, num_states, batch_size)):
         indices = np.arange(first, min(first + batch_size, num_states))
-        states = spread_over_devices(jax.tree.map(operator.itemgetter(indices), initial))
+        states = jax.tree.map(operator.itemgetter(indices), initial)
+        states = spread_over_devices(states) if physics == "mjx" else states  # C runs its own threads
         rollout_seed = _rollout_seed(config.seed, task_id, batch_index)
         result = rollout(env, policy, states, env.max_steps, jax.random.key(rollout_seed), record=True)
         success, length = np.asarray(result.success), np.asarray(result.length)
@@ -183,6 +194,7 @@ def _task_episodes(
                     "expert_noise_scale": config.expert_noise_scale,
                     "expert_timing_jitter": config.expert_timing_jitter,
                     "kept_step_indices": steps.astype(np.int32),
+                    "physics": physics,
                 },
             )
             if kept == config.demos_per_task:
@@ -232,12 +244,12 @@ def build_dataset(
     if env is None or expert_policy is None or rollout is None:
         import envs
         import envs.experts
-        import envs.rollout
+        import envs.physics
 
         env = env if env is not None else envs.make(config.suite, image_size=config.image_size,
                                                      render=config.cameras)
         expert_policy = expert_policy or envs.experts.expert_policy
-        rollout = rollout or envs.rollout.rollout
+        rollout = rollout or envs.physics.rollout_function(config.physics)
     counts = BuildCounts()
     stored: list[Episode] = []
 
@@ -325,6 +337,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--attempts-factor", type=float, default=2.0, help="initial states per task / demos")
     parser.add_argument("--rollout-batch", type=int, default=64, help="episodes rolled out at once")
     parser.add_argument("--low-dim", action="store_true", help="no cameras: object state only (much cheaper)")
+    parser.add_argument("--physics", default=None,
+                        help="physics engine, mjx or c (default: c on a CPU, mjx on an accelerator)")
     parser.add_argument("--validation-fraction", type=float, default=0.1,
                         help="fraction of each task's demos held out from training (episode_metadata/split)")
     args = parser.parse_args(argv)
@@ -343,6 +357,7 @@ def main(argv: list[str] | None = None) -> None:
             rollout_batch=args.rollout_batch,
             cameras=not args.low_dim,
             validation_fraction=args.validation_fraction,
+            physics=args.physics,
         )
     except ValueError as error:  # a value out of range: one line naming its flag and value, before anything runs
         field, _, rest = str(error).partition(" ")

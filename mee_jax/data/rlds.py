@@ -98,6 +98,7 @@ METADATA_FEATURES: dict[str, Any] = {
     "expert_noise_scale": np.float32,
     "expert_timing_jitter": np.int32,
     "kept_step_indices": _vector(np.int32),
+    "physics": F.Text(),  # the engine that generated it: "mjx" or "c" (envs.physics); "synthetic": none
 }
 
 # Step keys the reader needs from any RLDS dataset ('/' separates nesting levels), and the ones it reads when

@@ -50,5 +50,6 @@ def synthetic_episode(
             "expert_noise_scale": 0.0,
             "expert_timing_jitter": 0,
             "kept_step_indices": np.arange(num_steps, dtype=np.int32),
+            "physics": "synthetic",
         },
     )

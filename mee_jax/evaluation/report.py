@@ -97,13 +97,15 @@ def evaluate_run(
     execution: dict | None = None,
     step: int | None = None,
     params: str = "deployed",
+    physics: str | None = None,
 ) -> dict:
     """Rolls out a run's checkpoint ``step`` (default: the latest) on ``suites`` × tasks × ``trials`` fixed
     initial states.
 
     ``execution`` overrides the run's chunk-execution settings, e.g. ``{"replan_steps": 5}``
     (:func:`execution_settings`; None: the run's config). ``params``: which of the checkpoint's parameters
-    (:data:`mee_jax.training.run.PARAMETER_CHOICES`; the report records it)."""
+    (:data:`mee_jax.training.run.PARAMETER_CHOICES`; the report records it). ``physics``: the engine
+    (`envs.physics`; default c on a CPU, mjx on an accelerator; each suite's report records it)."""
     from envs import evaluate
     from envs.core import EVALUATION_SEED
 
@@ -113,7 +115,8 @@ def evaluate_run(
         env, policy = _suite_env_and_policy(run, name, image_noise, execution=execution)
         carry = policy.initial_carry(jax.device_put(run.params), env.num_tasks * trials)
         initial_seed = EVALUATION_SEED if seed is None else seed
-        report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry)
+        report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry,
+                                               physics=physics)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
     return add_intervals({"suites": report, "average": average, "checkpoint_step": run.step, "params": params})
 
@@ -130,11 +133,13 @@ def record_run_videos(
     execution: dict | None = None,
     image_size: int | None = None,
     video_format: str = "gif",
+    physics: str | None = None,
 ) -> list[pathlib.Path]:
     """Videos (``video_format``: ``"gif"`` or ``"mp4"``) of trial 0 of the first ``videos`` tasks of each suite,
     named ``{suite}_task{k}_{success|failure}.{video_format}``, under ``video_dir`` (default ``RUN_DIR/videos``);
     returns their paths. ``execution``: as in :func:`evaluate_run`. ``image_size``: camera pixels of the videos
-    of a policy that does not observe the cameras (default: the run's image size)."""
+    of a policy that does not observe the cameras (default: the run's image size). ``physics``: as in
+    :func:`evaluate_run`."""
     from envs.core import EVALUATION_SEED
     from mee_jax.evaluation.videos import record_episodes, require_writer, write_video
 
@@ -147,7 +152,8 @@ def record_run_videos(
         env, policy = _suite_env_and_policy(run, name, image_noise, render=True, execution=execution,
                                             image_size=image_size)
         episodes = record_episodes(env, policy, jax.device_put(run.params), range(min(videos, env.num_tasks)),
-                                   seed=EVALUATION_SEED if seed is None else seed, rng_seed=rng_seed)
+                                   seed=EVALUATION_SEED if seed is None else seed, rng_seed=rng_seed,
+                                   physics=physics)
         for task, (frames, success) in enumerate(episodes):
             outcome = "success" if success else "failure"
             paths.append(write_video(frames, folder / f"{name}_task{task:02d}_{outcome}.{video_format}"))

@@ -15,23 +15,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import physics as physics_engines
 from envs.core import Env
-from envs.rollout import rollout
 from envs.video import VIDEO_FORMATS, require_writer, write_video
 
 __all__ = ["VIDEO_FORMATS", "record_episodes", "require_writer", "write_video"]
 
 
 def record_episodes(env: Env, policy: Any, params: Any, task_ids: Sequence[int], *, seed: int, trial: int = 0,
-                    rng_seed: int = 0) -> list[tuple[np.ndarray, bool]]:
+                    rng_seed: int = 0, physics: str | None = None) -> list[tuple[np.ndarray, bool]]:
     """For each task in ``task_ids``: (frames (T, H, 2W, 3) uint8 up to the episode's end, success).
 
-    ``policy`` is a `mee_jax.evaluation.policy.CheckpointPolicy` (its parameters travel in the carry).
+    ``policy`` is a `mee_jax.evaluation.policy.CheckpointPolicy` (its parameters travel in the carry);
+    ``physics``: the engine (`envs.physics`).
     """
-    initial = [jax.tree.map(lambda x: x[trial:trial + 1], env.initial_states(task, trial + 1, seed))
+    initial = [jax.tree.map(lambda x: x[trial:trial + 1],
+                            physics_engines.initial_states(env, task, trial + 1, seed, physics))
                for task in task_ids]
     initial = jax.tree.map(lambda *parts: jnp.concatenate(parts), *initial)
     carry = policy.initial_carry(params, len(task_ids))
+    rollout = physics_engines.rollout_function(physics)
     result = rollout(env, policy, initial, env.max_steps, jax.random.PRNGKey(rng_seed), record=True,
                      policy_carry=carry)
     frames = np.concatenate([np.asarray(result.trajectory["image"]), np.asarray(result.trajectory["wrist_image"])],

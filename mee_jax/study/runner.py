@@ -66,7 +66,8 @@ def run_cell(cell: RunSpec, run_dir: pathlib.Path, *, trials: int, eval_seed: in
         if not (run_dir / name).exists():
             noise = None if condition in ("clean", RAW_PARAMS) else condition
             report = evaluate_run(run_dir, suites=[cell.config.suite], trials=trials, seed=eval_seed,
-                                  image_noise=noise, params="raw" if condition == RAW_PARAMS else "deployed")
+                                  image_noise=noise, params="raw" if condition == RAW_PARAMS else "deployed",
+                                  physics=cell.config.physics)
             _write_json(run_dir / name, {"trials": trials, "eval_seed": eval_seed, **report})
 
 

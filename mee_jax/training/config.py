@@ -26,6 +26,7 @@ import typing
 from typing import Any
 
 from envs import SUITES
+from envs.physics import PHYSICS
 from mee_jax.batch import OBSERVATION_MODES
 from mee_jax.data.disk_store import DATA_SOURCES
 from mee_jax.data.layout import check_layout_name
@@ -170,8 +171,10 @@ class TrainConfig:
     validation_windows: int = 1024
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
-    # evaluation after training (0 trials: none)
+    # evaluation after training (0 trials: none), and the physics engine of it and of the dataset's build
+    # (envs.physics: mjx or c; None: c on a CPU, mjx on an accelerator)
     eval_trials: int = 50
+    physics: str | None = None
 
     def __getattr__(self, name: str) -> Any:
         """A nested field by its flat name (:data:`NESTED_FLAGS`): ``config.sigma`` is ``config.objective.sigma``,
@@ -193,6 +196,8 @@ class TrainConfig:
         _check_choice("model_preset", self.model_preset, PRESET_NAMES)
         _check_choice("observation", self.observation, OBSERVATION_MODES)
         _check_choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        if self.physics is not None:
+            _check_choice("physics", self.physics, PHYSICS)
         for name in ("demos_per_task", "batch_size", "epochs", "log_every", "checkpoint_every", "keep_checkpoints",
                      "validation_windows", "replan_steps"):
             _check_at_least(name, getattr(self, name), 1)

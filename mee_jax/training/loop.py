@@ -57,7 +57,8 @@ def dataset_dir_for(config: TrainConfig) -> pathlib.Path:
 
     root = cache.cache_dir() / "datasets" / f"{config.demos_per_task}_demos"
     build = BuildConfig(suite=config.suite, demos_per_task=config.demos_per_task, image_size=config.image_size,
-                        cameras="rgb" in config.observation, validation_fraction=config.validation_fraction)
+                        cameras="rgb" in config.observation, validation_fraction=config.validation_fraction,
+                        physics=config.physics)
     if build.validation_fraction != 0.1:
         root = root.with_name(f"{root.name}_val{build.validation_fraction:g}")
     if (root / build.name / VERSION / "tokenizer.json").exists():
