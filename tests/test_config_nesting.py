@@ -44,7 +44,7 @@ def test_a_flat_config_json_of_an_existing_run_loads(tmp_path):
     assert TrainConfig.load(path) == dataclasses.replace(PRESETS["demo"], ema_decay=0.0)
     # Fields added since that run take their defaults.
     added_since = {"imbalance_majority_demos": 40, "imbalance_majority_tasks": 5, "dataset_layout": "mee_jax",
-                   "data_source": "memory", "data_cache_episodes": 32,
+                   "data_source": "memory", "data_cache_episodes": 32, "physics": None,
                    "ema_decay": PRESETS["demo"].ema_decay}
     assert PRESETS["demo"].flags() == json.loads(FLAT_DEMO_CONFIG) | added_since
     # What is written now is nested, and reads back.

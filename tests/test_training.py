@@ -216,7 +216,7 @@ def test_a_run_reading_array_record_trains_on_the_batches_of_one_reading_memory(
     ("image_size", 4), ("eval_trials", -1), ("suite", "kitchen"), ("policy", "bc_mlp"), ("model_preset", "huge"),
     ("observation", "depth"), ("granularity", "nope"), ("warmup_fraction", float("nan")),
     ("imbalance_tasks", "nope"), ("adaptive_sigma_w", "maybe"), ("data_source", "disk"),
-    ("data_cache_episodes", 0),
+    ("data_cache_episodes", 0), ("physics", "bullet"),
 ])
 def test_config_refuses_out_of_range_values(field, value):
     with pytest.raises(ValueError, match=field):

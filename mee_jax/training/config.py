@@ -126,6 +126,11 @@ class TrainConfig:
     ``replan_steps`` executes that many actions of each predicted chunk open loop before predicting the next.
     ``temporal_ensemble`` averages every chunk's prediction for the current step with ACT's weights
     exp(-m·i), i = 0 for the oldest, m = this value (0 disables it; needs ``replan_steps`` = 1).
+
+    Evaluation: ``eval_trials`` initial states per task after training. ``physics`` (``mjx``, ``c``; see
+    ``envs.physics``) is the engine of that evaluation and of the expert dataset's build (None: MuJoCo C on a
+    CPU, MJX on an accelerator); it changes neither the task nor the policy, so it is not part of a run's
+    identity beyond its reports.
     """
 
     # data
