@@ -129,8 +129,7 @@ class TrainConfig:
 
     Evaluation: ``eval_trials`` initial states per task after training. ``physics`` (``mjx``, ``c``; see
     ``envs.physics``) is the engine of that evaluation and of the expert dataset's build (None: MuJoCo C on a
-    CPU, MJX on an accelerator); it changes neither the task nor the policy, so it is not part of a run's
-    identity beyond its reports.
+    CPU, MJX on an accelerator); the reports and the dataset's metadata record the engine that ran.
     """
 
     # data
