@@ -7,8 +7,10 @@
 For each suite, policy (the scripted expert; a trained checkpoint, ``--checkpoint SUITE=RUN_DIR``) and episode
 count (tasks × trials, the fixed evaluation states): the C rollout runs the whole batch at once; MJX runs it in
 batches of ``--mjx-batch`` episodes through one compiled program (as `envs.evaluate` does on a CPU), compile
-time reported apart. The limit: the physics steps the C episodes took, at MuJoCo C's single-thread rate on these
-same episodes (a ``threads=1`` C rollout of the smallest count) times the cores.
+time reported apart. Rates are per wall second and per CPU-second of the process (all threads): on a shared
+machine the CPU time is what the work cost. The limit, per CPU-second: the physics steps the C episodes took, at
+MuJoCo C's single-thread rate on these same episodes (a ``threads=1`` C rollout of the smallest count); per wall
+second on idle cores it is that times the cores.
 """
 
 from __future__ import annotations
@@ -49,19 +51,20 @@ def _checkpoint(suite: str, run_dir: str):
 
 
 def _c_rollout(env, policy, carry_for, states, threads=None):
-    """(seconds, result, timings) of one C rollout of ``states``."""
+    """(wall seconds, CPU seconds, success, timings) of one C rollout of ``states``."""
     timings: dict[str, float] = {}
     num = states.done.shape[0]
     carry = carry_for(num) if carry_for else None
-    began = time.perf_counter()
+    began, began_cpu = time.perf_counter(), time.process_time()
     result = rollout_c.rollout(env, policy, states, env.max_steps, jax.random.PRNGKey(0), policy_carry=carry,
                                threads=threads, timings=timings)
     success = np.asarray(result.success)
-    return time.perf_counter() - began, success, np.asarray(result.length), timings
+    return time.perf_counter() - began, time.process_time() - began_cpu, success, timings
 
 
 def _mjx_rollouts(env, policy, carry_for, states, batch):
-    """(compile-and-first-batch seconds, seconds of all batches once compiled, success) under MJX."""
+    """(compile-and-first-batch seconds, wall and CPU seconds of all batches once compiled, success) under
+    MJX."""
     num = states.done.shape[0]
     parts = [slice(first, first + batch) for first in range(0, num, batch)]
 
@@ -74,13 +77,13 @@ def _mjx_rollouts(env, policy, carry_for, states, batch):
     began = time.perf_counter()
     run(parts[0])
     first = time.perf_counter() - began
-    began = time.perf_counter()
+    began, began_cpu = time.perf_counter(), time.process_time()
     success = np.concatenate([run(part) for part in parts])
-    return first, time.perf_counter() - began, success
+    return first, time.perf_counter() - began, time.process_time() - began_cpu, success
 
 
 def mujoco_rollout_physics(env, states, control_steps: int, threads: int) -> tuple[float, float]:
-    """Physics-only seconds of ``control_steps`` control steps holding the initial controls, (own threads,
+    """Physics-only CPU seconds of ``control_steps`` control steps holding the initial controls, (own threads,
     ``mujoco.rollout`` with one ``MjData`` per thread); the latter without the forward pass per control step
     that the predicates and cameras would still need."""
     model, num = env.mj_model, states.done.shape[0]
@@ -89,10 +92,10 @@ def mujoco_rollout_physics(env, states, control_steps: int, threads: int) -> tup
     with BatchPhysics(model, num, states.data._impl.contact.dist.shape[-1], cameras=False,
                       threads=threads) as batch:
         batch.load(*fields)
-        began = time.perf_counter()
+        began = time.process_time()
         for _ in range(control_steps):
             batch.step(fields[2], fields[3], fields[4], np.ones(num, bool), env.substeps)
-        own = time.perf_counter() - began
+        own = time.process_time() - began
         full = mujoco.mjtState.mjSTATE_FULLPHYSICS
         spec = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT
         size = mujoco.mj_stateSize(model, full)
@@ -105,13 +108,13 @@ def mujoco_rollout_physics(env, states, control_steps: int, threads: int) -> tup
             mujoco.mj_getState(model, data, row, spec)
             control[index] = row
         datas = [mujoco.MjData(model) for _ in range(threads)]
-        began = time.perf_counter()
+        began = time.process_time()
         state = initial
         for _ in range(control_steps):
             state, _ = mujoco.rollout.rollout(model, datas, state, control, control_spec=spec, nstep=env.substeps,
                                               persistent_pool=True)
             state = state[:, -1]
-        return own, time.perf_counter() - began
+        return own, time.process_time() - began
 
 
 def main() -> None:
@@ -136,9 +139,14 @@ def main() -> None:
         print(line, flush=True)
         lines.append(line)
 
-    emit("| suite | policy | episodes | C ep/s | MJX ep/s | C / MJX | MJX compile (s) | C limit ep/s | C / limit "
-         "| C time: setup / policy+command / physics / conclude (s) | success C / MJX |")
-    emit("|---|---|---:|---:|---:|---:|---:|---:|---:|---|---|")
+    emit("Episodes per second of wall time and per CPU-second (this process, all threads; on a shared machine the "
+         "CPU time is what the work cost). The limit: the C episodes' physics steps at MuJoCo C's single-thread "
+         "rate per CPU-second (× the cores per wall second on idle cores).")
+    emit("")
+    emit("| suite | policy | episodes | C ep/s | MJX ep/s | C / MJX | C ep/CPU-s | MJX ep/CPU-s | C / MJX (CPU) "
+         "| MJX compile (s) | C limit ep/CPU-s | C / limit (CPU) | C CPU-s: setup / policy+command / physics / "
+         "conclude | success C / MJX |")
+    emit("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
     for suite in args.suites.split(","):
         for kind in args.policies.split(","):
             if kind == "checkpoint" and suite not in checkpoints:
@@ -150,31 +158,35 @@ def main() -> None:
                 states = initial_state_batch(env, trials, physics="c")
                 _c_rollout(env, policy, carry_for, jax.tree.map(lambda x: x[:1], states))  # compile the JAX side
                 _c_rollout(env, policy, carry_for, states)  # and for this batch shape
-                if single_rate is None:
-                    _, _, _, single = _c_rollout(env, policy, carry_for, states, threads=1)
-                    single_rate = single["physics_steps"] / single["physics"]
-                seconds, success_c, _, timings = _c_rollout(env, policy, carry_for, states)
-                limit = episodes / (timings["physics_steps"] / (single_rate * cores))
-                if args.no_mjx:
-                    mjx_rate, compile_s, success_mjx = float("nan"), float("nan"), np.array([np.nan])
-                else:
+                if single_rate is None:  # physics steps per CPU-second of one thread, on these episodes
+                    single = _c_rollout(env, policy, carry_for, states, threads=1)[3]
+                    single_rate = single["physics_steps"] / single["physics_cpu"]
+                seconds, cpu_seconds, success_c, timings = _c_rollout(env, policy, carry_for, states)
+                # The limit in CPU-seconds: every core stepping physics at the single-thread rate.
+                limit = episodes / (timings["physics_steps"] / single_rate)
+                mjx_rate = mjx_cpu_rate = compile_s = float("nan")
+                success_mjx = np.array([np.nan])
+                if not args.no_mjx:
                     mjx_states = initial_state_batch(env, trials, physics="mjx")
                     batch = min(args.mjx_batch, episodes)
-                    first, mjx_seconds, success_mjx = _mjx_rollouts(env, policy, carry_for, mjx_states, batch)
+                    first, mjx_seconds, mjx_cpu, success_mjx = _mjx_rollouts(env, policy, carry_for, mjx_states,
+                                                                             batch)
                     # The first batch's time less that of a compiled batch.
-                    mjx_rate, compile_s = episodes / mjx_seconds, first - mjx_seconds * batch / episodes
-                phases = " / ".join(f"{timings.get(name, 0.0):.2f}" for name in PHASES)
-                emit(f"| {suite} | {kind} | {episodes} | {episodes / seconds:.1f} | {mjx_rate:.2f} | "
-                     f"{episodes / seconds / mjx_rate:.0f}× | {compile_s:.0f} | {limit:.1f} | "
-                     f"{episodes / seconds / limit:.2f} | {phases} | {success_c.mean():.1%} / "
+                    mjx_rate, mjx_cpu_rate = episodes / mjx_seconds, episodes / mjx_cpu
+                    compile_s = first - mjx_seconds * batch / episodes
+                phases = " / ".join(f"{timings.get(name + '_cpu', 0.0):.2f}" for name in PHASES)
+                c_rate, c_cpu_rate = episodes / seconds, episodes / cpu_seconds
+                emit(f"| {suite} | {kind} | {episodes} | {c_rate:.1f} | {mjx_rate:.2f} | {c_rate / mjx_rate:.0f}× | "
+                     f"{c_cpu_rate:.1f} | {mjx_cpu_rate:.2f} | {c_cpu_rate / mjx_cpu_rate:.0f}× | {compile_s:.0f} | "
+                     f"{limit:.1f} | {c_cpu_rate / limit:.2f} | {phases} | {success_c.mean():.1%} / "
                      f"{np.nanmean(success_mjx):.1%} |")
             emit(f"<!-- {suite} {kind}: MuJoCo C single-thread rate on these episodes {single_rate:,.0f} physics "
-                 "steps/s -->")
+                 "steps per CPU-second -->")
     states = initial_state_batch(envs.make("spatial", render=False), 5, physics="c")
     own, library = mujoco_rollout_physics(envs.make("spatial", render=False), states, 20, cores)
     emit("")
     emit(f"Physics only, Spatial, 50 environments × 20 control steps holding still, {cores} threads: one MjData per "
-         f"environment on our threads {own:.2f} s; `mujoco.rollout` (one MjData per thread) {library:.2f} s "
+         f"environment on our threads {own:.2f} CPU-s; `mujoco.rollout` (one MjData per thread) {library:.2f} CPU-s "
          "before the forward pass it would still need per control step for the kinematics and contacts.")
     emit(f"Load average at the end {os.getloadavg()[0]:.1f}.")
     if args.out:

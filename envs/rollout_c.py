@@ -58,7 +58,8 @@ def rollout(env: Env, policy, initial_states: State, max_steps: int, rng: jax.Ar
     MuJoCo C physics; arguments and result as `envs.rollout.rollout`. ``threads``: physics threads (default
     one per core). ``timings``: if given, seconds are added to its keys ``command`` (the policy and the action's
     controls, JAX), ``physics`` (MuJoCo C), ``conclude`` (observations and predicates, JAX), ``record`` (copying
-    the recorded rows) and ``setup`` (loading the initial states), and physics steps to ``physics_steps``."""
+    the recorded rows) and ``setup`` (loading the initial states), the process's CPU seconds to the same keys
+    with ``_cpu`` appended, and the physics steps taken to ``physics_steps``."""
     timings = {} if timings is None else timings
     clock = _Clock(timings)
     num_envs = initial_states.done.shape[0]
@@ -99,15 +100,17 @@ def rollout(env: Env, policy, initial_states: State, max_steps: int, rng: jax.Ar
 
 
 class _Clock:
-    """Adds the seconds since the previous lap to ``timings[name]``."""
+    """Adds the wall seconds since the previous lap to ``timings[name]``, and this process's CPU seconds (all
+    threads) to ``timings[name + "_cpu"]``: on a shared machine the CPU time is what the work cost."""
 
     def __init__(self, timings: dict[str, float]):
-        self.timings, self.last = timings, time.perf_counter()
+        self.timings, self.last, self.last_cpu = timings, time.perf_counter(), time.process_time()
 
     def lap(self, name: str) -> None:
-        now = time.perf_counter()
+        now, now_cpu = time.perf_counter(), time.process_time()
         self.timings[name] = self.timings.get(name, 0.0) + now - self.last
-        self.last = now
+        self.timings[name + "_cpu"] = self.timings.get(name + "_cpu", 0.0) + now_cpu - self.last_cpu
+        self.last, self.last_cpu = now, now_cpu
 
 
 def _trajectory(rows: list[dict], final: State, max_steps: int) -> dict[str, np.ndarray]:
