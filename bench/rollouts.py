@@ -62,11 +62,11 @@ def _c_rollout(env, policy, carry_for, states, threads=None):
     return time.perf_counter() - began, time.process_time() - began_cpu, success, timings
 
 
-def _mjx_rollouts(env, policy, carry_for, states, batch):
+def _mjx_rollouts(env, policy, carry_for, states, batch, max_batches=None):
     """(compile-and-first-batch seconds, wall and CPU seconds of all batches once compiled, success) under
-    MJX."""
+    MJX; with ``max_batches``, only that many batches are timed (the times are then of those episodes)."""
     num = states.done.shape[0]
-    parts = [slice(first, first + batch) for first in range(0, num, batch)]
+    parts = [slice(first, first + batch) for first in range(0, num, batch)][:max_batches]
 
     def run(part):
         sub = rollout.spread_over_devices(jax.tree.map(operator.itemgetter(part), states))
@@ -127,6 +127,8 @@ def main() -> None:
                         help="the trained policy of a suite (repeatable)")
     parser.add_argument("--mjx-batch", type=int, default=50)
     parser.add_argument("--no-mjx", action="store_true", help="C rows only")
+    parser.add_argument("--mjx-batches", type=int, help="time only this many MJX batches per row (rates of those "
+                        "episodes; on a small CPU, MJX takes minutes per batch)")
     parser.add_argument("--out", help="markdown file to write")
     args = parser.parse_args()
     checkpoints = dict(item.split("=", 1) for item in args.checkpoint)
@@ -165,21 +167,21 @@ def main() -> None:
                 # The limit in CPU-seconds: every core stepping physics at the single-thread rate.
                 limit = episodes / (timings["physics_steps"] / single_rate)
                 mjx_rate = mjx_cpu_rate = compile_s = float("nan")
-                success_mjx = np.array([np.nan])
+                success_mjx = np.array([np.nan])  # no MJX row
                 if not args.no_mjx:
                     mjx_states = initial_state_batch(env, trials, physics="mjx")
                     batch = min(args.mjx_batch, episodes)
                     first, mjx_seconds, mjx_cpu, success_mjx = _mjx_rollouts(env, policy, carry_for, mjx_states,
-                                                                             batch)
+                                                                             batch, args.mjx_batches)
                     # The first batch's time less that of a compiled batch.
-                    mjx_rate, mjx_cpu_rate = episodes / mjx_seconds, episodes / mjx_cpu
-                    compile_s = first - mjx_seconds * batch / episodes
+                    mjx_rate, mjx_cpu_rate = success_mjx.size / mjx_seconds, success_mjx.size / mjx_cpu
+                    compile_s = first - mjx_seconds * batch / success_mjx.size
                 phases = " / ".join(f"{timings.get(name + '_cpu', 0.0):.2f}" for name in PHASES)
                 c_rate, c_cpu_rate = episodes / seconds, episodes / cpu_seconds
                 emit(f"| {suite} | {kind} | {episodes} | {c_rate:.1f} | {mjx_rate:.2f} | {c_rate / mjx_rate:.0f}× | "
                      f"{c_cpu_rate:.1f} | {mjx_cpu_rate:.2f} | {c_cpu_rate / mjx_cpu_rate:.0f}× | {compile_s:.0f} | "
                      f"{limit:.1f} | {c_cpu_rate / limit:.2f} | {phases} | {success_c.mean():.1%} / "
-                     f"{np.nanmean(success_mjx):.1%} |")
+                     f"{np.nanmean(success_mjx):.1%} ({success_mjx.size} episodes) |")
             emit(f"<!-- {suite} {kind}: MuJoCo C single-thread rate on these episodes {single_rate:,.0f} physics "
                  "steps per CPU-second -->")
     states = initial_state_batch(envs.make("spatial", render=False), 5, physics="c")
