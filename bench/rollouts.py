@@ -66,11 +66,14 @@ def _mjx_rollouts(env, policy, carry_for, states, batch, max_batches=None):
     """(compile-and-first-batch seconds, wall and CPU seconds of all batches once compiled, success) under
     MJX; with ``max_batches``, only that many batches are timed (the times are then of those episodes)."""
     num = states.done.shape[0]
-    parts = [slice(first, first + batch) for first in range(0, num, batch)][:max_batches]
+    # Strided batches, each of every task's episodes alike (the states are task-major), so that a few timed
+    # batches stand for all of them.
+    count = num // batch
+    parts = [np.arange(first, num, count) for first in range(count)][:max_batches]
 
     def run(part):
         sub = rollout.spread_over_devices(jax.tree.map(operator.itemgetter(part), states))
-        carry = carry_for(part.stop - part.start) if carry_for else None
+        carry = carry_for(part.size) if carry_for else None
         return np.asarray(rollout.rollout(env, policy, sub, env.max_steps, jax.random.PRNGKey(0),
                                           policy_carry=carry).success)
 
