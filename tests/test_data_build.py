@@ -102,6 +102,12 @@ def test_keeps_the_first_successes_and_counts_the_failures(tmp_path):
     assert (dataset_dir / STATS_FILENAME).exists() and (dataset_dir / TOKENIZER_FILENAME).exists()
 
 
+@pytest.mark.parametrize("physics", ["mjx", "c"])
+def test_every_episode_records_the_physics_engine(tmp_path, physics):
+    dataset_dir, _ = _build(tmp_path, physics=physics)
+    assert {episode.metadata["physics"] for episode in rlds.read_episodes(dataset_dir)} == {physics}
+
+
 def test_noop_filter_drops_the_noop_step_and_records_kept_steps(tmp_path):
     dataset_dir, counts = _build(tmp_path, filter_noops=True)
     episodes = rlds.read_episodes(dataset_dir)
@@ -154,6 +160,7 @@ def test_too_few_successes_is_an_error(tmp_path):
         ({"attempts_factor": float("nan")}, "attempts_factor must be finite and >= 1, got nan"),
         ({"expert_noise_scale": -0.1}, "expert_noise_scale must be finite and >= 0, got -0.1"),
         ({"validation_fraction": 1.0}, r"validation_fraction must be in \[0, 1\), got 1.0"),
+        ({"physics": "bullet"}, r"physics must be one of \('mjx', 'c'\), got 'bullet'"),
     ],
 )
 def test_non_positive_counts_are_refused_naming_the_value(tmp_path, changes, message):
