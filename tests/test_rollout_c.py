@@ -22,10 +22,11 @@ pytestmark = pytest.mark.slow  # each MJX rollout compiles for minutes on a smal
 
 NUM_ENVS = 2
 HORIZON = 8
-# Largest gap between the engines after HORIZON control steps of random actions (metres for positions, unit
-# quaternion components, metres or radians for joints): measured at most 0.0xx (bench/results/rollouts_cpu.md);
-# a wrong control, frame or timing gives centimetres to decimetres from the first step on.
-POSITION_TOLERANCE = 0.02
+# Largest gap between the engines over HORIZON control steps of random actions (metres for positions,
+# axis-angle and quaternion components, metres or radians for joints): 1.3 mm measured in Spatial and Goal (the
+# hand; the objects stayed untouched, equal in both); a wrong control, frame or timing gives centimetres from the
+# first step on (an action moves the hand up to 2.5 cm).
+POSITION_TOLERANCE = 5e-3
 
 
 class ReplayPolicy(NamedTuple):
