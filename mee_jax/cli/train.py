@@ -39,7 +39,8 @@ def main() -> None:
         from mee_jax.evaluation.tensorboard import log_evaluation
 
         with watchdog.watch("evaluation", f"{run_dir} on {config.suite}", timeout=args.stall_timeout):
-            results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)
+            results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials,
+                                   physics=config.physics)
         print(format_table({f"{config.policy} + {config.objective.loss}": results}))
         log_evaluation(run_dir, results)
 

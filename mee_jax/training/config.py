@@ -26,6 +26,7 @@ import typing
 from typing import Any
 
 from envs import SUITES
+from envs.physics import PHYSICS
 from mee_jax import watchdog
 from mee_jax.batch import OBSERVATION_MODES
 from mee_jax.data.disk_store import DATA_SOURCES
@@ -134,6 +135,10 @@ class TrainConfig:
     ``replan_steps`` executes that many actions of each predicted chunk open loop before predicting the next.
     ``temporal_ensemble`` averages every chunk's prediction for the current step with ACT's weights
     exp(-m·i), i = 0 for the oldest, m = this value (0 disables it; needs ``replan_steps`` = 1).
+
+    Evaluation: ``eval_trials`` initial states per task after training. ``physics`` (``mjx``, ``c``; see
+    ``envs.physics``) is the engine of that evaluation and of the expert dataset's build (None: MuJoCo C on a
+    CPU, MJX on an accelerator); the reports and the dataset's metadata record the engine that ran.
     """
 
     # data
@@ -179,8 +184,10 @@ class TrainConfig:
     validation_windows: int = 1024
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
-    # evaluation after training (0 trials: none)
+    # evaluation after training (0 trials: none), and the physics engine of it and of the dataset's build
+    # (envs.physics: mjx or c; None: c on a CPU, mjx on an accelerator)
     eval_trials: int = 50
+    physics: str | None = None
 
     def __getattr__(self, name: str) -> Any:
         """A nested field by its flat name (:data:`NESTED_FLAGS`): ``config.sigma`` is ``config.objective.sigma``,
@@ -205,6 +212,8 @@ class TrainConfig:
                              f"presets are {', '.join(presets_of(self.policy))}")
         _check_choice("observation", self.observation, OBSERVATION_MODES)
         _check_choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        if self.physics is not None:
+            _check_choice("physics", self.physics, PHYSICS)
         for name in ("demos_per_task", "batch_size", "epochs", "log_every", "checkpoint_every", "keep_checkpoints",
                      "validation_windows", "replan_steps"):
             _check_at_least(name, getattr(self, name), 1)
