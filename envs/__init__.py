@@ -7,14 +7,19 @@
 
 from __future__ import annotations
 
+from envs.bridge_env import BridgeEnv
 from envs.core import Env, State
 from envs.suites import SUITES as _SUITE_SPECS
+from envs.suites import bridge as _bridge
 
-SUITES: tuple[str, ...] = tuple(_SUITE_SPECS)
+# The LIBERO-style suites (floating gripper, `envs.core.Env`) and Bridge (the WidowX-like arm, `envs.bridge_env`).
+SUITES: tuple[str, ...] = (*_SUITE_SPECS, "bridge")
 
 
 def make(suite: str, *, image_size: int = 64, render: bool = True) -> Env:
     """The environment of ``suite`` (one of `SUITES`); ``render=False`` skips the cameras (black images)."""
+    if suite == "bridge":
+        return BridgeEnv(image_size=image_size, render=render)
     if suite not in _SUITE_SPECS:
         raise ValueError(f"unknown suite {suite!r}; choose from {SUITES}")
     return Env(_SUITE_SPECS[suite], image_size=image_size, render=render)
@@ -22,7 +27,7 @@ def make(suite: str, *, image_size: int = 64, render: bool = True) -> Env:
 
 def suite_instructions(suite: str) -> list[str]:
     """The suite's instructions; the list index is the task id."""
-    return _SUITE_SPECS[suite].instructions
+    return (_bridge.SUITE if suite == "bridge" else _SUITE_SPECS[suite]).instructions
 
 
 __all__ = ["SUITES", "Env", "State", "make", "suite_instructions"]

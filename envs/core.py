@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -22,8 +23,8 @@ import numpy as np
 from mujoco import mjx
 
 from envs import camera, predicates, robot, rotations, scene
-from envs.suites.base import SuiteSpec
-from envs.tables import SuiteTables, build_tables
+from envs.suites.base import Layout, SuiteSpec
+from envs.tables import HandIndices, SuiteTables, build_tables
 
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
@@ -68,26 +69,28 @@ class Env:
     model ids that reset, step, the predicates and the scripted expert index.
     """
 
+    control_dt: float = CONTROL_DT
+    # Observation key -> MJCF camera name.
+    camera_names: ClassVar[dict[str, str]] = {"image": "agentview", "wrist_image": "wrist"}
+
     def __init__(self, suite: SuiteSpec, image_size: int = 64, render: bool = True):
         """``render=False``: the cameras are never rendered, and observations have no image keys (low-dim
         policies and the privileged expert need none)."""
         self.suite = suite
         self.image_size = image_size
         self.render_images = render
-        mocap, gripper, equality, actuators = robot.gripper_xml()
+        mocap, gripper, equality, actuators = self._robot_xml()
         self.mjcf = scene.assemble(
             suite.name, suite.static_xml + "".join(f.xml for f in suite.fixtures),
             "".join(o.xml for o in suite.objects), gripper, mocap, equality, actuators, PHYSICS_DT)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.mjx_model = mjx.put_model(self.mj_model)
-        self.substeps = round(CONTROL_DT / PHYSICS_DT)
+        self.substeps = round(self.control_dt / PHYSICS_DT)
 
         # Every id and table the reset, the predicates and the expert index inside jit (envs.tables).
-        self.tables: SuiteTables = build_tables(suite, self.mj_model)
-        self.cameras = {
-            "image": camera.Camera.from_model(self.mj_model, "agentview", image_size, image_size),
-            "wrist_image": camera.Camera.from_model(self.mj_model, "wrist", image_size, image_size),
-        }
+        self.tables: SuiteTables = build_tables(suite, self.mj_model, self._hand_indices())
+        self.cameras = {key: camera.Camera.from_model(self.mj_model, name, image_size, image_size)
+                        for key, name in self.camera_names.items()}
         self.scene_geoms = camera.SceneGeoms.from_model(self.mj_model)
         self._initial_states = jax.jit(jax.vmap(self.reset))
 
@@ -141,26 +144,12 @@ class Env:
         """
         self.check_task_id(task_id)
         task_id = jnp.asarray(task_id, jnp.int32)
-        layout = self.suite.sample_layout(rng, task_id)
-        data = mjx.make_data(self.mjx_model)
-        qpos = jnp.asarray(self.mj_model.qpos0)
-        home = jnp.concatenate([jnp.asarray(robot.HOME_POSITION), jnp.asarray(robot.POINTING_DOWN)])
-        hand, joints = self.tables.hand, self.tables.joints
-        qpos = qpos.at[hand.qpos_adr:hand.qpos_adr + 7].set(home)
-        qpos = qpos.at[jnp.asarray(hand.finger_qpos_adr)].set(robot.FINGER_OPEN)
-        object_pose = jnp.concatenate([layout.object_position, rotations.yaw_quat(layout.object_yaw)], axis=1)
-        qpos = qpos.at[jnp.asarray(self.tables.objects.qpos_adr)[:, None] + jnp.arange(7)].set(object_pose)
-        if self.tables.num_joints:
-            qpos = qpos.at[jnp.asarray(joints.placement_qpos_adr)].set(
-                layout.fixture_position[jnp.asarray(joints.placement_fixture), :2])
-        if layout.joint_position is not None:
-            qpos = qpos.at[jnp.asarray(joints.qpos_adr)].set(layout.joint_position)
-        mocap_pos = data.mocap_pos.at[hand.mocap].set(home[:3]).at[self.tables.fixture_mocap].set(
-            layout.fixture_position)
-        mocap_quat = data.mocap_quat.at[hand.mocap].set(home[3:])
-        data = data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
-                            ctrl=jnp.full_like(data.ctrl, robot.FINGER_OPEN))
-        data = mjx.forward(self.mjx_model, data)
+        return self._reset_from_layout(self.suite.sample_layout(rng, task_id), task_id)
+
+    def _reset_from_layout(self, layout: Layout, task_id: jax.Array) -> State:
+        """A fresh episode of task ``task_id`` (int32) with the scene placed as ``layout`` says."""
+        data = self._place_scene(mjx.make_data(self.mjx_model), layout)
+        data = mjx.forward(self.mjx_model, self._place_robot(data))
         info = {
             "success": jnp.zeros((), bool),
             "step": jnp.zeros((), jnp.int32),
@@ -174,9 +163,9 @@ class Env:
         return State(data, self._observe(data), jnp.zeros(()), jnp.zeros((), bool), info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One 20 Hz control step with a (7,) action in [-1, 1] (clipped; non-finite -> no-op)."""
+        """One control step (``control_dt``) with a (7,) action in [-1, 1] (clipped; non-finite -> no-op)."""
         action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
-        data = robot.apply_action(state.data, action, self.tables.hand.body, self.tables.hand.mocap)
+        data = self._apply_action(state.data, action)
         data, max_speed = self._simulate(data)
         physics_error = ~(max_speed <= MAX_SPEED) | ~jnp.all(jnp.isfinite(data.qpos))  # NaN fails the <=
         # A diverged simulation keeps its last good state, so neither runaway nor non-finite values reach
@@ -196,6 +185,42 @@ class Env:
         return self._initial_states(keys, jnp.full((num,), task_id, jnp.int32))
 
     # ------------------------------------------------------------------------------------------- internals
+    def _robot_xml(self) -> tuple[str, str, str, str]:
+        """(mocap, robot body, equality, actuators) MJCF fragments of the robot: the floating gripper."""
+        return robot.gripper_xml()
+
+    def _hand_indices(self) -> HandIndices | None:
+        """Where the robot's hand is in the model; None = the floating gripper's names (`build_tables`)."""
+        return None
+
+    def _place_scene(self, data: mjx.Data, layout: Layout) -> mjx.Data:
+        """``data`` with the objects, fixtures and articulations where ``layout`` (`Layout`) puts them."""
+        joints = self.tables.joints
+        qpos = jnp.asarray(self.mj_model.qpos0)
+        object_pose = jnp.concatenate([layout.object_position, rotations.yaw_quat(layout.object_yaw)], axis=1)
+        qpos = qpos.at[jnp.asarray(self.tables.objects.qpos_adr)[:, None] + jnp.arange(7)].set(object_pose)
+        if self.tables.num_joints:
+            qpos = qpos.at[jnp.asarray(joints.placement_qpos_adr)].set(
+                layout.fixture_position[jnp.asarray(joints.placement_fixture), :2])
+        if layout.joint_position is not None:
+            qpos = qpos.at[jnp.asarray(joints.qpos_adr)].set(layout.joint_position)
+        return data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[self.tables.fixture_mocap].set(
+            layout.fixture_position))
+
+    def _place_robot(self, data: mjx.Data) -> mjx.Data:
+        """``data`` with the floating gripper (and its mocap target) at home, pointing down, fingers open."""
+        hand = self.tables.hand
+        home = jnp.concatenate([jnp.asarray(robot.HOME_POSITION), jnp.asarray(robot.POINTING_DOWN)])
+        qpos = data.qpos.at[hand.qpos_adr:hand.qpos_adr + 7].set(home)
+        qpos = qpos.at[jnp.asarray(hand.finger_qpos_adr)].set(robot.FINGER_OPEN)
+        return data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[hand.mocap].set(home[:3]),
+                            mocap_quat=data.mocap_quat.at[hand.mocap].set(home[3:]),
+                            ctrl=jnp.full_like(data.ctrl, robot.FINGER_OPEN))
+
+    def _apply_action(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        """``data`` with the robot's commands for a (clipped, finite) (7,) action (`envs.robot.apply_action`)."""
+        return robot.apply_action(data, action, self.tables.hand.body, self.tables.hand.mocap)
+
     def _simulate(self, data: mjx.Data) -> tuple[mjx.Data, jax.Array]:
         """``substeps`` physics steps; also the largest |qvel| component seen after any of them (NaN if one was
         NaN), so a blow-up inside a control step is seen even if the last physics step looks calmer."""

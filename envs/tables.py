@@ -118,8 +118,8 @@ class HandIndices:
     """Where the gripper lives in the model (Python ints: they slice arrays and stay static under jit)."""
 
     body: int  # the gripper body (its origin is the TCP)
-    mocap: int  # its mocap target's index in ``mocap_pos``
-    qpos_adr: int  # address of the gripper's free joint (7 qpos)
+    mocap: int  # its mocap target's index in ``mocap_pos`` (-1 for an arm: it has none)
+    qpos_adr: int  # address of the gripper's free joint (7 qpos) (-1 for an arm: it has none)
     finger_qpos_adr: tuple[int, int]  # left and right finger slides
 
 
@@ -165,8 +165,9 @@ class _Names:
         return int(self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, joint)])
 
 
-def build_tables(suite: SuiteSpec, model: mujoco.MjModel) -> SuiteTables:
-    """The tables of ``suite`` in ``model`` (the MJCF the env assembled from it)."""
+def build_tables(suite: SuiteSpec, model: mujoco.MjModel, hand: HandIndices | None = None) -> SuiteTables:
+    """The tables of ``suite`` in ``model`` (the MJCF the env assembled from it). ``hand``: where the robot's hand
+    is; by default the floating gripper's (`envs.robot`: bodies ``gripper``, ``gripper_target``)."""
     names = _Names(model)
     joints = _joint_table(suite, names)
     goals = _goal_table(suite, names, joints)
@@ -178,7 +179,7 @@ def build_tables(suite: SuiteSpec, model: mujoco.MjModel) -> SuiteTables:
         joints=joints,
         fixture_mocap=np.array([model.body_mocapid[names.body(f.name)] for f in suite.fixtures], np.int32),
         geom_body=model.geom_bodyid.copy(),
-        hand=HandIndices(
+        hand=hand or HandIndices(
             body=names.body("gripper"),
             mocap=int(model.body_mocapid[names.body("gripper_target")]),
             qpos_adr=names.qpos_adr("gripper_joint"),

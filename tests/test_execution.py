@@ -166,3 +166,44 @@ def test_execution_settings_default_to_the_run_config():
     assert overridden == {"binarize_gripper": True, "replan_steps": 1, "temporal_ensemble": 0.2}
     with pytest.raises(ValueError, match="replan"):
         execution_settings(config, {"replan": 2})
+
+
+def _simpler_adaptive_reference(chunks: np.ndarray, horizon: int, alpha: float) -> np.ndarray:
+    """SimplerEnv's adaptive ensembler, one environment, as a loop over a history of at most ``horizon`` chunks
+    (oldest first): (T, K, D) chunk predicted at each step -> (T, D) executed actions."""
+    history, actions = [], []
+    for chunk in chunks:
+        history = (history + [chunk])[-horizon:]
+        count = len(history)
+        predictions = np.stack([past[count - 1 - i] for i, past in enumerate(history)])  # oldest first
+        newest = predictions[-1]
+        cosine = predictions @ newest / (np.linalg.norm(predictions, axis=1) * np.linalg.norm(newest) + 1e-7)
+        weights = np.exp(alpha * cosine)
+        actions.append((weights[:, None] * predictions).sum(0) / weights.sum())
+    return np.stack(actions)
+
+
+def test_adaptive_ensembling_matches_simplerenvs_ensembler():
+    horizon, alpha, steps, chunk = 3, 0.7, 6, 4
+    rng = np.random.default_rng(0)
+    chunks = rng.uniform(-0.9, 0.9, (steps, N, chunk, D)).astype(np.float32)
+    execution = ChunkExecution(chunk, adaptive_ensemble=horizon, adaptive_alpha=alpha)
+    carry = execution.initial_carry(N, D)
+    executed = []
+    for t in range(steps):
+        carry, action = execution.step(carry, lambda t=t: jnp.asarray(chunks[t]))
+        executed.append(np.asarray(action))
+    executed = np.stack(executed, axis=1)  # (N, T, D)
+    for env in range(N):
+        np.testing.assert_allclose(executed[env], _simpler_adaptive_reference(chunks[:, env], horizon, alpha),
+                                   rtol=1e-5, atol=1e-6)
+    # The weights differ from a plain mean: the check above could not pass with equal weights.
+    plain = np.mean([chunks[steps - 1 - a, 0, a] for a in range(horizon)], axis=0)
+    assert not np.allclose(executed[0, -1], plain, atol=1e-4)
+
+
+def test_adaptive_ensembling_settings_are_checked():
+    with pytest.raises(ValueError, match="adaptive_ensemble 5 must be in"):
+        ChunkExecution(4, adaptive_ensemble=5)
+    with pytest.raises(ValueError, match="adaptive_ensemble 3 needs replan_steps 1"):
+        ChunkExecution(4, replan_steps=2, adaptive_ensemble=3)

@@ -10,6 +10,10 @@ A policy predicts a chunk of K actions (N, K, D) per step; evaluation executes o
 * temporal ensembling (``temporal_ensemble`` m > 0, ACT, Zhao et al. 2023): the weighted mean of the
   predictions for now of every chunk predicted in the last K steps of the episode, weights exp(-m·i) with
   i = 0 for the oldest;
+* adaptive ensembling (``adaptive_ensemble`` h > 0, SimplerEnv's evaluations of Octo and OpenVLA-style chunked
+  policies, horizon 7 and α = 0.1 there): the weighted mean of the predictions for now of the chunks predicted
+  in the last h steps, weights exp(α·cos(p_a, p_0)) where p_0 is the newest chunk's prediction — predictions
+  that disagree with the newest count less;
 
 and, with ``binarize_gripper``, the gripper command (the last action dimension) becomes its sign, as the
 LIBERO/OpenVLA evaluations do. Chunks are in the environment's action space (unnormalised) here.
@@ -50,6 +54,20 @@ def ensemble_weights(step: jax.Array, chunk: int, m: float) -> jax.Array:
     return weights / weights.sum(axis=1, keepdims=True)
 
 
+COSINE_EPSILON = 1e-7  # keeps the cosine finite for an all-zero prediction
+
+
+def adaptive_weights(now: jax.Array, step: jax.Array, horizon: int, alpha: float) -> jax.Array:
+    """(N, S, D) predictions for now (newest first, S >= ``horizon``) and (N,) steps since the episode start ->
+    (N, S) normalised weights exp(α·cos(now_a, now_0)) over the min(step + 1, horizon) newest, 0 elsewhere."""
+    newest = now[:, :1]
+    cosine = jnp.sum(now * newest, axis=-1) / (
+        jnp.linalg.norm(now, axis=-1) * jnp.linalg.norm(newest, axis=-1) + COSINE_EPSILON)
+    count = jnp.minimum(step + 1, horizon)[:, None]
+    weights = jnp.where(jnp.arange(now.shape[1]) < count, jnp.exp(alpha * cosine), 0.0)
+    return weights / weights.sum(axis=1, keepdims=True)
+
+
 def binarized_gripper(actions: jax.Array) -> jax.Array:
     """(..., D) env actions -> the same with the gripper command (the last dimension) replaced by its sign:
     +1 where it is >= 0, else -1."""
@@ -64,6 +82,8 @@ class ChunkExecution:
     replan_steps: int = 1
     temporal_ensemble: float = 0.0
     binarize_gripper: bool = False
+    adaptive_ensemble: int = 0
+    adaptive_alpha: float = 0.1
 
     def __post_init__(self):
         if not 1 <= self.replan_steps <= self.chunk:
@@ -76,10 +96,19 @@ class ChunkExecution:
             raise ValueError(
                 f"temporal_ensemble {self.temporal_ensemble} needs replan_steps 1, got {self.replan_steps}"
             )
+        if not 0 <= self.adaptive_ensemble <= self.chunk:
+            raise ValueError(f"adaptive_ensemble {self.adaptive_ensemble} must be in [0, the policy's chunk length "
+                             f"K={self.chunk}]")
+        if self.adaptive_ensemble and (self.replan_steps != 1 or self.temporal_ensemble > 0):
+            raise ValueError(f"adaptive_ensemble {self.adaptive_ensemble} needs replan_steps 1 and no "
+                             f"temporal_ensemble, got {self.replan_steps} and {self.temporal_ensemble}")
 
     @property
     def depth(self) -> int:
-        """How many past chunks can still matter: all K for ensembling, else the ``replan_steps`` newest."""
+        """How many past chunks can still matter: all K for temporal ensembling, the horizon for adaptive
+        ensembling, else the ``replan_steps`` newest."""
+        if self.adaptive_ensemble:
+            return self.adaptive_ensemble
         return self.chunk if self.temporal_ensemble > 0 else self.replan_steps
 
     def initial_carry(self, num_envs: int, action_dim: int) -> dict:
@@ -105,7 +134,10 @@ class ChunkExecution:
             chunk = jax.lax.cond(jnp.any(due), fresh, lambda: jnp.zeros_like(chunks[:, 0]))
         chunks = push_chunk(chunks, chunk)
         now = predictions_for_now(chunks)  # (N, depth, D)
-        if self.temporal_ensemble > 0:
+        if self.adaptive_ensemble:
+            weights = adaptive_weights(now, step, self.adaptive_ensemble, self.adaptive_alpha)
+            action = jnp.einsum("na,nad->nd", weights, now)
+        elif self.temporal_ensemble > 0:
             action = jnp.einsum("na,nad->nd", ensemble_weights(step, self.chunk, self.temporal_ensemble), now)
         else:
             age = step % self.replan_steps  # steps since the executed chunk was predicted
