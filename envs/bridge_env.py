@@ -64,7 +64,7 @@ class BridgeEnv(Env):
 
     control_dt = 0.2
     camera_names: ClassVar[dict[str, str]] = {"image": "agentview"}
-    evaluation_trials = bridge.EPISODES_PER_TASK
+    evaluation_episodes = bridge.EPISODES_PER_TASK
 
     def __init__(self, suite: SuiteSpec = bridge.SUITE, image_size: int = 64, render: bool = True):
         super().__init__(suite, image_size, render)
@@ -105,12 +105,15 @@ class BridgeEnv(Env):
         return self._reset_from_layout(bridge.evaluation_layout(task_id, episode), task_id)
 
     def initial_states(self, task_id: int, num: int = bridge.EPISODES_PER_TASK, seed: int = EVALUATION_SEED) -> State:
-        """``num`` initial states of ``task_id``: with the evaluation seed, grid episodes 0..num-1 (cycling after
-        24); otherwise ``num`` fresh layouts drawn from ``seed``."""
+        """``num`` initial states of ``task_id``: with the evaluation seed, grid episodes 0..num-1 (at most 24);
+        otherwise ``num`` fresh layouts drawn from ``seed``."""
         if seed != EVALUATION_SEED:
             return super().initial_states(task_id, num, seed)
         self.check_task_id(task_id)
-        episodes = jnp.arange(num, dtype=jnp.int32) % bridge.EPISODES_PER_TASK
+        if num > bridge.EPISODES_PER_TASK:
+            raise ValueError(f"the bridge suite has {bridge.EPISODES_PER_TASK} evaluation episodes per task, "
+                             f"asked for {num} (another seed gives any number of fresh layouts)")
+        episodes = jnp.arange(num, dtype=jnp.int32)
         return self._initial_episodes(jnp.full((num,), task_id, jnp.int32), episodes)
 
     def goal_reached(self, data: mjx.Data, task_id: jax.Array) -> jax.Array:

@@ -70,6 +70,8 @@ class Env:
     """
 
     control_dt: float = CONTROL_DT
+    # How many fixed evaluation episodes a task has (None: as many as asked, drawn from the evaluation seed).
+    evaluation_episodes: int | None = None
     # Observation key -> MJCF camera name.
     camera_names: ClassVar[dict[str, str]] = {"image": "agentview", "wrist_image": "wrist"}
 

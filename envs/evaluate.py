@@ -18,6 +18,14 @@ from envs.core import EVALUATION_SEED, Env
 from envs.rollout import rollout, spread_over_devices
 
 
+def trials_per_task(env: Env, trials: int, seed: int = EVALUATION_SEED) -> int:
+    """``trials``, or fewer where the suite has fewer fixed evaluation episodes per task (Bridge: 24) and
+    ``seed`` is the evaluation seed."""
+    if seed == EVALUATION_SEED and env.evaluation_episodes is not None:
+        return min(trials, env.evaluation_episodes)
+    return trials
+
+
 def initial_state_batch(env: Env, trials: int, seed: int = EVALUATION_SEED):
     """Every task's ``trials`` initial states, concatenated task-major: (num_tasks * trials, ...)."""
     per_task = [env.initial_states(task, trials, seed) for task in range(env.num_tasks)]
@@ -68,7 +76,8 @@ def evaluate_suites(make_policy: Callable[[Env], object], suites: list[str], tri
     report = {}
     for name in suites:
         env = envs.make(name, image_size=image_size, render=render)
-        report[name] = evaluate_suite(env, make_policy(env), trials, seed, tasks_per_batch=tasks_per_batch)
+        report[name] = evaluate_suite(env, make_policy(env), trials_per_task(env, trials, seed), seed,
+                                      tasks_per_batch=tasks_per_batch)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
     return {"suites": report, "average": average}
 

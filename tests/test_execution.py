@@ -160,10 +160,11 @@ def test_invalid_execution_settings_are_refused():
 
 def test_execution_settings_default_to_the_run_config():
     config = TrainConfig(replan_steps=3, binarize_gripper=True)
-    expected = {"binarize_gripper": True, "replan_steps": 3, "temporal_ensemble": 0.0}
+    adaptive = {"adaptive_ensemble": 0, "adaptive_alpha": 0.1}
+    expected = {"binarize_gripper": True, "replan_steps": 3, "temporal_ensemble": 0.0, **adaptive}
     assert execution_settings(config) == expected
     overridden = execution_settings(config, {"replan_steps": 1, "temporal_ensemble": 0.2})
-    assert overridden == {"binarize_gripper": True, "replan_steps": 1, "temporal_ensemble": 0.2}
+    assert overridden == {"binarize_gripper": True, "replan_steps": 1, "temporal_ensemble": 0.2, **adaptive}
     with pytest.raises(ValueError, match="replan"):
         execution_settings(config, {"replan": 2})
 

@@ -23,7 +23,13 @@ import envs
 from envs import evaluate, experts, platform
 from envs.video import VIDEO_FORMATS, require_writer
 from mee_jax.data.cache import cache_dir
-from mee_jax.evaluation.report import add_intervals, evaluate_run, format_table, record_run_videos
+from mee_jax.evaluation.report import (
+    add_intervals,
+    evaluate_run,
+    format_bridge_table,
+    format_table,
+    record_run_videos,
+)
 from mee_jax.evaluation.tensorboard import log_evaluation
 from mee_jax.training.run import PARAMETER_CHOICES
 
@@ -56,7 +62,8 @@ def main() -> None:
     parser.add_argument("--params", choices=PARAMETER_CHOICES, default="deployed",
                         help="--checkpoint: which parameters (deployed: the moving average of a run trained with "
                              "--ema-decay, else the last step's; raw: the last step's; ema: the average)")
-    parser.add_argument("--trials", type=_at_least(1, int), default=50, help="initial states per task")
+    parser.add_argument("--trials", type=_at_least(1, int), default=50,
+                        help="initial states per task (bridge: at most its 24 fixed episodes with --seed 0)")
     parser.add_argument("--seed", type=int, default=0, help="initial-state seed (0 = the fixed evaluation set)")
     parser.add_argument("--out", help="JSON report path")
     parser.add_argument("--videos", type=int, default=0,
@@ -75,10 +82,15 @@ def main() -> None:
                         help="execute N actions of each chunk open loop (N <= the policy's chunk length)")
     parser.add_argument("--temporal-ensemble", type=_at_least(0, float), metavar="M",
                         help="ACT's temporal ensembling, weights exp(-M·i) (0: off; needs --replan-steps 1)")
+    parser.add_argument("--adaptive-ensemble", type=_at_least(0, int), metavar="H",
+                        help="SimplerEnv's adaptive ensembling over the last H chunks (SimplerEnv: 7; 0: off)")
+    parser.add_argument("--adaptive-alpha", type=_at_least(0, float), metavar="A",
+                        help="its weights exp(A·cosine to the newest prediction) (SimplerEnv: 0.1)")
     args = parser.parse_args()
     binarize = None if args.binarize_gripper is None else args.binarize_gripper == "true"
     execution = {"binarize_gripper": binarize, "replan_steps": args.replan_steps,
-                 "temporal_ensemble": args.temporal_ensemble}
+                 "temporal_ensemble": args.temporal_ensemble, "adaptive_ensemble": args.adaptive_ensemble,
+                 "adaptive_alpha": args.adaptive_alpha}
     execution = {name: value for name, value in execution.items() if value is not None}  # None: the run's
 
     start = time.time()
@@ -91,7 +103,8 @@ def main() -> None:
         except ImportError as error:  # before the evaluation, not after it
             parser.error(str(error))
     if (execution or args.params != "deployed") and not args.checkpoint:
-        parser.error("--binarize-gripper, --replan-steps, --temporal-ensemble and --params need --checkpoint")
+        parser.error("--binarize-gripper, --replan-steps, --temporal-ensemble, --adaptive-ensemble, --adaptive-alpha "
+                     "and --params need --checkpoint")
     unknown = [name for name in suites if name not in envs.SUITES]
     if unknown:
         parser.error(f"--suites: unknown suite(s) {unknown}; choose from {list(envs.SUITES)}")
@@ -111,6 +124,8 @@ def main() -> None:
             POLICIES[args.policy], suites, args.trials, args.seed, render=args.policy != "expert",
             tasks_per_batch=args.tasks_per_batch))
         print(evaluate.format_report(report))
+        if "bridge" in report["suites"]:
+            print(format_bridge_table({args.policy: report}))
     print(f"({time.time() - start:.0f} s)")
     if args.out:
         with open(args.out, "w") as f:

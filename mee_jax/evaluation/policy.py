@@ -52,6 +52,8 @@ class CheckpointPolicy:
     binarize_gripper: bool = False
     replan_steps: int = 1
     temporal_ensemble: float = 0.0
+    adaptive_ensemble: int = 0
+    adaptive_alpha: float = 0.1
 
     def __post_init__(self):
         self.chunk_execution()  # validates the execution fields against the policy's chunk length
@@ -59,7 +61,8 @@ class CheckpointPolicy:
     def chunk_execution(self) -> ChunkExecution:
         """How this policy's chunks are executed (static settings; their state is ``carry["execution"]``)."""
         return ChunkExecution(
-            self.policy.chunk, self.replan_steps, self.temporal_ensemble, self.binarize_gripper
+            self.policy.chunk, self.replan_steps, self.temporal_ensemble, self.binarize_gripper,
+            self.adaptive_ensemble, self.adaptive_alpha
         )
 
     def initial_carry(self, params: Any, num_envs: int) -> dict:

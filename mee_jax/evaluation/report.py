@@ -19,8 +19,10 @@ from mee_jax.training.config import TrainConfig
 from mee_jax.training.run import TrainedRun, load_run
 
 SUITE_ORDER = ("spatial", "object", "goal", "long")
+# The paper's Table 2 (SimplerEnv-WidowX): one column per task of the bridge suite, in task order.
+BRIDGE_COLUMNS = ("Put Spoon", "Put Carrot", "Stack Cube", "Put Eggplant")
 # The fields of a run's config that say how predicted chunks are executed (mee_jax.evaluation.execution).
-EXECUTION_FIELDS = ("binarize_gripper", "replan_steps", "temporal_ensemble")
+EXECUTION_FIELDS = ("binarize_gripper", "replan_steps", "temporal_ensemble", "adaptive_ensemble", "adaptive_alpha")
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> list[float]:
@@ -99,7 +101,7 @@ def evaluate_run(
     params: str = "deployed",
 ) -> dict:
     """Rolls out a run's checkpoint ``step`` (default: the latest) on ``suites`` × tasks × ``trials`` fixed
-    initial states.
+    initial states (at most a suite's fixed episodes per task: Bridge has 24).
 
     ``execution`` overrides the run's chunk-execution settings, e.g. ``{"replan_steps": 5}``
     (:func:`execution_settings`; None: the run's config). ``params``: which of the checkpoint's parameters
@@ -111,9 +113,11 @@ def evaluate_run(
     report = {}
     for name in suites:
         env, policy = _suite_env_and_policy(run, name, image_noise, execution=execution)
-        carry = policy.initial_carry(jax.device_put(run.params), env.num_tasks * trials)
         initial_seed = EVALUATION_SEED if seed is None else seed
-        report[name] = evaluate.evaluate_suite(env, policy, trials, initial_seed, rng_seed, policy_carry=carry)
+        suite_trials = evaluate.trials_per_task(env, trials, initial_seed)
+        carry = policy.initial_carry(jax.device_put(run.params), env.num_tasks * suite_trials)
+        report[name] = evaluate.evaluate_suite(env, policy, suite_trials, initial_seed, rng_seed,
+                                               policy_carry=carry)
     average = float(np.mean([suite["success_rate"] for suite in report.values()]))
     return add_intervals({"suites": report, "average": average, "checkpoint_step": run.step, "params": params})
 
@@ -154,8 +158,29 @@ def record_run_videos(
     return paths
 
 
+def format_bridge_table(results: dict[str, dict]) -> str:
+    """The paper's Table 2: one row per method (those with a ``bridge`` suite), the success rate (%) of each
+    SimplerEnv-WidowX task with its Wilson 95% interval, and their average (a mean over the four tasks' rates,
+    which have equal trials)."""
+    rows = {label: report["suites"]["bridge"] for label, report in results.items() if "bridge" in report["suites"]}
+    width = max(12, *(len(label) for label in rows))
+    cell = 19
+    header = f"{'Method':<{width}} " + " ".join(f"{c:>{cell}}" for c in BRIDGE_COLUMNS) + f" {'Avg':>{cell}}"
+    lines = [header, "-" * len(header)]
+    for label, suite in rows.items():
+        cells = []
+        for task in suite["tasks"]:
+            low, high = task.get("ci95", wilson_interval(task["successes"], task["trials"]))
+            cells.append(f"{100 * task['success_rate']:5.1f} [{100 * low:4.1f}–{100 * high:5.1f}]")
+        low, high = suite.get("ci95", wilson_interval(0, 0))
+        cells.append(f"{100 * suite['success_rate']:5.1f} [{100 * low:4.1f}–{100 * high:5.1f}]")
+        lines.append(f"{label:<{width}} " + " ".join(f"{c:>{cell}}" for c in cells))
+    return "\n".join(lines)
+
+
 def format_table(results: dict[str, dict]) -> str:
-    """The paper's table: one row per method, success rates (%) per suite and their average."""
+    """The paper's table: one row per method, success rates (%) per suite and their average; for the bridge
+    suite, also Table 2's per-task columns (`format_bridge_table`)."""
     present = [s for s in SUITE_ORDER if any(s in r["suites"] for r in results.values())]
     extra = sorted({s for r in results.values() for s in r["suites"]} - set(SUITE_ORDER))
     columns = present + extra
@@ -177,4 +202,6 @@ def format_table(results: dict[str, dict]) -> str:
                     f"  {task_id:2d} {task['successes']:3d}/{task['trials']:<3d} {100 * task['success_rate']:5.1f}%  "
                     f"{task['instruction']}"
                 )
+    if any("bridge" in report["suites"] for report in results.values()):
+        lines.append("\n" + format_bridge_table(results))
     return "\n".join(lines)

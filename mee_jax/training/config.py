@@ -125,6 +125,9 @@ class TrainConfig:
     ``replan_steps`` executes that many actions of each predicted chunk open loop before predicting the next.
     ``temporal_ensemble`` averages every chunk's prediction for the current step with ACT's weights
     exp(-m·i), i = 0 for the oldest, m = this value (0 disables it; needs ``replan_steps`` = 1).
+    ``adaptive_ensemble`` h > 0 averages the predictions for the current step of the last h chunks with
+    SimplerEnv's adaptive weights exp(``adaptive_alpha``·cosine to the newest) (SimplerEnv: h = 7, α = 0.1;
+    needs ``replan_steps`` = 1 and no ``temporal_ensemble``).
     """
 
     # data
@@ -163,6 +166,8 @@ class TrainConfig:
     binarize_gripper: bool = False
     replan_steps: int = 1
     temporal_ensemble: float = 0.0
+    adaptive_ensemble: int = 0
+    adaptive_alpha: float = 0.1
     seed: int = 0
     # bookkeeping
     log_every: int = 50
@@ -196,7 +201,7 @@ class TrainConfig:
         for name in ("demos_per_task", "batch_size", "epochs", "log_every", "checkpoint_every", "keep_checkpoints",
                      "validation_windows", "replan_steps"):
             _check_at_least(name, getattr(self, name), 1)
-        for name in ("augment_shift", "warmup_steps", "validate_every", "eval_trials"):
+        for name in ("augment_shift", "warmup_steps", "validate_every", "eval_trials", "adaptive_ensemble"):
             _check_at_least(name, getattr(self, name), 0)
         _check_at_least("image_size", self.image_size, 8)
         check_layout_name(self.dataset_layout)
@@ -212,7 +217,7 @@ class TrainConfig:
         _check_number("learning_rate", self.learning_rate, low=0.0, low_open=True)
         _check_number("b1", self.b1, low=0.0, high=1.0)
         _check_number("b2", self.b2, low=0.0, high=1.0)
-        for name in ("weight_decay", "grad_clip", "color_jitter", "temporal_ensemble"):
+        for name in ("weight_decay", "grad_clip", "color_jitter", "temporal_ensemble", "adaptive_alpha"):
             _check_number(name, getattr(self, name), low=0.0)
         _check_number("validation_fraction", self.validation_fraction, low=0.0, high=1.0)
         _check_number("ema_decay", self.ema_decay, low=0.0, high=1.0)
@@ -221,6 +226,9 @@ class TrainConfig:
                 f"temporal_ensemble {self.temporal_ensemble} needs replan_steps 1 (it ensembles a prediction "
                 f"made at every step), got replan_steps {self.replan_steps}"
             )
+        if self.adaptive_ensemble and (self.replan_steps != 1 or self.temporal_ensemble > 0):
+            raise ValueError(f"adaptive_ensemble {self.adaptive_ensemble} needs replan_steps 1 and temporal_ensemble 0, "
+                             f"got {self.replan_steps} and {self.temporal_ensemble}")
 
     def model_overrides(self) -> dict[str, int]:
         """The policy config fields this run sets over its ``model_preset`` (``make_policy``'s overrides)."""

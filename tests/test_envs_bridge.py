@@ -1,0 +1,186 @@
+"""The Bridge suite: SimplerEnv's evaluation grids, its success rule on hand-placed states, the Table 2 format,
+and (slow) the scripted experts and MJX against MuJoCo C on the same controls."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs import robot, widowx
+from envs.bridge_env import simpler_success
+from envs.suites import bridge
+from mee_jax.evaluation.report import add_intervals, format_bridge_table
+
+CORNERS = [(1, 1), (1, -1), (-1, -1), (-1, 1)]
+
+
+def _episodes(task: int) -> list:
+    return [bridge.evaluation_layout(jnp.int32(task), jnp.int32(k)) for k in range(bridge.EPISODES_PER_TASK)]
+
+
+def _key(*values) -> tuple[int, ...]:
+    """Positions and angles to 0.1 mm / 0.1 mrad, as integers (float32 and float64 values compare equal)."""
+    return tuple(round(float(v) * 1e4) for v in np.concatenate([np.ravel(v) for v in values]))
+
+
+@pytest.mark.parametrize("task, source, target_fixture", [(0, bridge.SPOON, bridge.TOWEL),
+                                                          (1, bridge.CARROT, bridge.PLATE)])
+def test_pick_place_grids_are_simplerenvs_corner_pairs_times_two_yaws(task, source, target_fixture):
+    centre = np.array(bridge.WORKSPACE_CENTRE)
+    expected = {_key(centre + 0.075 * np.array(a), centre + 0.075 * np.array(b), yaw)
+                for a, b in itertools.permutations(CORNERS, 2) for yaw in (0.0, np.pi / 2)}
+    found = {_key(np.asarray(layout.object_position[source, :2]), np.asarray(layout.fixture_position[target_fixture, :2]),
+                  np.asarray(layout.object_yaw[source]))
+             for layout in _episodes(task)}
+    assert len(expected) == 24 and found == expected
+
+
+def test_cube_grid_is_the_corner_pairs_of_a_5_and_a_10_cm_square():
+    centre = np.array(bridge.WORKSPACE_CENTRE)
+    expected = {_key(centre + side / 2 * np.array(a), centre + side / 2 * np.array(b))
+                for side in (0.05, 0.10) for a, b in itertools.permutations(CORNERS, 2)}
+    layouts = _episodes(2)
+    found = {_key(np.asarray(layout.object_position[bridge.GREEN_CUBE, :2]),
+                  np.asarray(layout.object_position[bridge.YELLOW_CUBE, :2])) for layout in layouts}
+    assert len(expected) == 24 and found == expected
+    for layout in layouts:  # both cubes rest on the table (3 cm cubes)
+        np.testing.assert_allclose(layout.object_position[[bridge.GREEN_CUBE, bridge.YELLOW_CUBE], 2],
+                                   bridge.CUBE_HALF + 0.001, atol=1e-6)
+
+
+def test_eggplant_grid_is_8_positions_times_3_yaws_with_the_basket_in_the_sink():
+    expected = {_key((x, y), yaw) for x in bridge.EGGPLANT_X for y in bridge.EGGPLANT_Y for yaw in bridge.EGGPLANT_YAW}
+    layouts = _episodes(3)
+    found = {_key(np.asarray(layout.object_position[bridge.EGGPLANT, :2]),
+                  np.asarray(layout.object_yaw[bridge.EGGPLANT])) for layout in layouts}
+    assert len(expected) == 24 and found == expected
+    for layout in layouts:
+        np.testing.assert_allclose(layout.fixture_position[bridge.BASKET, :2], bridge.SINK_CENTRE, atol=1e-6)
+        np.testing.assert_allclose(layout.fixture_position[bridge.SINK, :2], bridge.SINK_CENTRE, atol=1e-6)
+
+
+def test_unused_objects_and_fixtures_are_parked_off_the_table():
+    for task in range(4):
+        layout = bridge.evaluation_layout(jnp.int32(task), jnp.int32(5))
+        used_objects = {0: [bridge.SPOON], 1: [bridge.CARROT], 2: [bridge.GREEN_CUBE, bridge.YELLOW_CUBE],
+                        3: [bridge.EGGPLANT]}[task]
+        used_fixtures = {0: [bridge.TOWEL], 1: [bridge.PLATE], 2: [], 3: [bridge.SINK, bridge.BASKET]}[task]
+        for k in range(len(bridge.OBJECTS)):
+            assert (abs(float(layout.object_position[k, 0])) < 0.5) == (k in used_objects)
+        for k in range(len(bridge.FIXTURES)):
+            assert (abs(float(layout.fixture_position[k, 0])) < 0.5) == (k in used_fixtures)
+
+
+# ------------------------------------------------------------------------------------------- success rule
+CARROT = np.array(bridge.CARROT_HALF)
+PLATE = np.array([bridge.PLATE_RADIUS, bridge.PLATE_RADIUS, bridge.PLATE_HALF_HEIGHT])
+
+
+def _success(offset, touches_target=True, touches_other=False) -> bool:
+    """A carrot whose bounding-box centre is ``offset`` from the plate's."""
+    plate_centre = np.array([0.1, -0.2, bridge.PLATE_HALF_HEIGHT])
+    return bool(simpler_success(jnp.asarray(plate_centre + np.asarray(offset)), jnp.asarray(CARROT),
+                                jnp.asarray(plate_centre), jnp.asarray(PLATE), jnp.asarray(touches_target),
+                                jnp.asarray(touches_other)))
+
+
+def test_simpler_success_on_hand_placed_states():
+    resting = PLATE[2] + CARROT[2]  # the carrot lying on the plate: boxes touching
+    half_diagonal = np.hypot(PLATE[0], PLATE[1])  # 0.0990
+    assert _success((0.0, 0.0, resting))
+    assert _success((0.06, 0.06, resting))  # 8.5 cm off centre: inside the half diagonal + 3 mm
+    assert _success((half_diagonal + 0.0025, 0.0, resting))
+    assert not _success((half_diagonal + 0.0035, 0.0, resting))
+    assert _success((0.0, 0.0, resting + 0.0195))  # a 2 cm gap is allowed ...
+    assert not _success((0.0, 0.0, resting + 0.0205))  # ... not more
+    assert not _success((0.0, 0.0, -0.001))  # below the plate's centre
+    assert not _success((0.0, 0.0, resting), touches_target=False)  # held above, not resting on it
+    assert not _success((0.0, 0.0, resting), touches_other=True)  # also touching the table or the fingers
+
+
+def test_bridge_table_has_table_2s_columns_with_wilson_intervals():
+    tasks = [{"instruction": text, "successes": s, "trials": 24, "success_rate": s / 24}
+             for text, s in zip(bridge.SUITE.instructions, (24, 12, 0, 6))]
+    report = add_intervals({"suites": {"bridge": {"success_rate": 42 / 96, "tasks": tasks}}, "average": 42 / 96})
+    table = format_bridge_table({"MSE": report})
+    header, _, row = table.splitlines()
+    assert header.split()[1:] == ["Put", "Spoon", "Put", "Carrot", "Stack", "Cube", "Put", "Eggplant", "Avg"]
+    # Wilson 95% for 12/24: centre (0.5 + 1.92/48)/(1 + 3.84/24) = 0.5, half 1.96·sqrt(1/96 + 3.84/2304)/1.16.
+    half = 1.959964 * np.sqrt(0.25 / 24 + 1.959964**2 / (4 * 24**2)) / (1 + 1.959964**2 / 24)
+    assert f"50.0 [{100 * (0.5 - half):4.1f}–{100 * (0.5 + half):5.1f}]" in row
+    assert row.split()[1] == "100.0" and "43.8 [" in row  # 42/96 = 43.75%
+
+
+def test_the_bridge_env_is_the_arm_at_5_hz_with_one_camera():
+    env = envs.make("bridge", render=False)
+    assert env.control_dt == 0.2 and env.substeps == 40 and env.max_steps == 120
+    assert list(env.cameras) == ["image"] and env.num_tasks == 4 and env.evaluation_episodes == 24
+    assert env.instructions == ["put the spoon on the towel", "put carrot on plate",
+                                "stack the green block on the yellow block", "put eggplant into yellow basket"]
+    model = env.mj_model
+    # Only the palm and finger pads of the arm collide (primitive, filtered contacts).
+    arm_bodies = {model.body(f"wx_{name}_link").id for name in widowx.JOINTS}
+    colliding = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(model.ngeom)
+                 if model.geom_bodyid[g] in arm_bodies | {model.body("gripper").id, model.body("finger_left").id,
+                                                          model.body("finger_right").id}
+                 and (model.geom_contype[g] or model.geom_conaffinity[g])}
+    assert colliding == {"palm", "finger_left", "finger_right"}
+    with pytest.raises(ValueError, match="24 evaluation episodes per task, asked for 25"):
+        env.initial_states(0, 25)
+
+
+# ------------------------------------------------------------------------------------------- slow tier
+def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
+    angle = np.linalg.norm(rotvec)
+    if angle < 1e-12:
+        return np.eye(3)
+    k = rotvec / angle
+    skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
+
+
+
+@pytest.mark.slow
+def test_experts_succeed_and_mjx_follows_mujoco_c_on_the_same_controls():
+    """One expert episode per task in MJX (episodes 0 and 13 of each grid); then MuJoCo C replays the first
+    control steps of each from the same initial state with the controller's own joint targets, and the TCP
+    follows the same path (before any contact, the two simulators differ only numerically)."""
+    from envs import experts
+    from envs.rollout import rollout
+
+    env = envs.make("bridge", render=False)
+    episodes = (0, 13)
+    states = [jax.tree.map(lambda x: x[np.array(episodes)], env.initial_states(task, 24)) for task in range(4)]
+    initial = jax.tree.map(lambda *parts: jnp.concatenate(parts), *states)
+    result = rollout(env, experts.expert_policy(env), initial, env.max_steps, jax.random.PRNGKey(0), record=True)
+    assert np.all(np.asarray(result.success)), np.asarray(result.success)
+
+    model = env.mj_model
+    data = mujoco.MjData(model)
+    tcp, arm = env.tables.hand.body, list(env.arm.joint_qpos_adr)
+    steps = 6
+    for k in range(len(episodes) * 4):
+        data.qpos[:] = np.asarray(initial.data.qpos[k])
+        data.qvel[:] = 0.0
+        data.ctrl[:] = np.asarray(initial.data.ctrl[k])
+        mujoco.mj_forward(model, data)
+        for t in range(steps):
+            action = np.asarray(result.trajectory["action"][k, t])
+            mjx_tcp = np.asarray(result.trajectory["state"][k, t, :3])
+            np.testing.assert_allclose(data.xpos[tcp], mjx_tcp, atol=3e-3)
+            target_position = data.xpos[tcp] + robot.POSITION_SCALE * action[:3]
+            target_rotation = _rodrigues(robot.ROTATION_SCALE * action[3:6]) @ data.xmat[tcp].reshape(3, 3)
+            joints = np.asarray(widowx.solve_ik(jnp.asarray(data.qpos[arm], jnp.float32),
+                                                jnp.asarray(target_position, jnp.float32),
+                                                jnp.asarray(target_rotation, jnp.float32)))
+            grip = action[6]  # the expert's actions are in [-1, 1] already
+            fingers = widowx.FINGER_OPEN * (1 - grip) / 2 + widowx.FINGER_CLOSED_TARGET * (1 + grip) / 2
+            data.ctrl[:] = np.concatenate([joints, [fingers, fingers]])
+            for _ in range(env.substeps):
+                mujoco.mj_step(model, data)
