@@ -1,4 +1,5 @@
-"""Write a GIF or MP4 (and optionally a PNG still) of an expert episode: agent view and wrist view side by side.
+"""Write a GIF or MP4 (and optionally a PNG still) of an expert episode: agent view and wrist view side by side
+(Bridge: its one third-person view).
 
     python -m envs.show --suite spatial --task 3 --out episode.gif [--still still.png] [--image-size 128]
     python -m envs.show --suite spatial --task 3 --out episode.mp4       # the format follows the suffix, or
@@ -25,14 +26,16 @@ FPS = 10
 
 def episode_frames(suite: str, task: int, trial: int = 0, seed: int = 0, image_size: int = 128,
                    max_steps: int | None = None) -> tuple[np.ndarray, bool]:
-    """(frames (T, H, 2W, 3) uint8 up to the episode's end, success) of the expert from initial state ``trial``."""
+    """(frames (T, H, C·W, 3) uint8 up to the episode's end, C = the suite's cameras, success) of the expert from
+    initial state ``trial``."""
     env = envs.make(suite, image_size=image_size)
     initial = jax.tree.map(lambda x: x[trial:trial + 1], env.initial_states(task, trial + 1, seed))
     result = rollout(env, experts.expert_policy(env), initial, max_steps or env.max_steps, jax.random.PRNGKey(seed),
                      record=True)
     trajectory = result.trajectory
     length = int(result.length[0])
-    frames = np.concatenate([np.asarray(trajectory["image"][0]), np.asarray(trajectory["wrist_image"][0])], 2)
+    views = [np.asarray(trajectory[key][0]) for key in env.cameras]  # agent view (and wrist view where there is one)
+    frames = np.concatenate(views, 2)
     return frames[:length + 1], bool(result.success[0])
 
 

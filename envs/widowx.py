@@ -60,6 +60,12 @@ LINK_MASS = (0.48, 0.43, 0.23, 0.22, 0.085, 0.11)
 IK_ITERATIONS = 6
 IK_DAMPING = 0.02  # λ of damped least squares: bounds the joint step near singularities (m, rad scale)
 
+# The finger pads (boxes in the TCP frame) reach this far past the TCP toward the fingertips: grasps of flat
+# objects put the TCP at least this high above the table.
+PAD_HALF = (0.009, 0.006, 0.022)
+PAD_CENTRE_Z = -0.005
+PAD_REACH = PAD_HALF[2] + PAD_CENTRE_Z
+
 _ARM_RGBA = "0.12 0.12 0.13 1"
 _PAD_RGBA = "0.25 0.25 0.27 1"
 
@@ -86,8 +92,8 @@ def arm_xml() -> tuple[str, str]:
         f'<body name="finger_{side}" gravcomp="1">'
         f'<joint name="finger_{side}" type="slide" axis="0 {sign} 0" range="0 {FINGER_OPEN}" damping="4" '
         f'armature="0.01"/>'
-        f'<geom name="finger_{side}" class="gripper" type="box" pos="0 {sign * 0.006} -0.005" '
-        f'size="0.009 0.006 0.022" mass="0.016" rgba="{_PAD_RGBA}"/>'
+        f'<geom name="finger_{side}" class="gripper" type="box" pos="0 {sign * PAD_HALF[1]} {PAD_CENTRE_Z}" '
+        f'size="{_vec(PAD_HALF)}" mass="0.016" rgba="{_PAD_RGBA}"/>'
         '</body>'
         for side, sign in (("left", 1), ("right", -1)))
     tcp = (f'<body name="gripper" pos="{TCP_OFFSET} 0 0" quat="{_vec(TOOL_QUAT)}" gravcomp="1">'

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import scene
+from envs import scene, widowx
 from envs.suites.base import GRASP_CENTRE, IN, ON, Fixture, FreeObject, Goal, Layout, Region, SuiteSpec, Task
 
 MAX_STEPS = 120  # SimplerEnv-WidowX's time limit (control steps at 5 Hz)
@@ -39,26 +39,31 @@ CARROT_HALF = (0.055, 0.016, 0.016)
 EGGPLANT_HALF = (0.05, 0.024, 0.024)
 TOWEL_HALF = (0.07, 0.07, 0.003)
 PLATE_RADIUS, PLATE_HALF_HEIGHT = 0.07, 0.006
-SINK_INNER_HALF, SINK_WALL_HEIGHT, SINK_WALL = 0.13, 0.04, 0.01
+SINK_INNER_HALF, SINK_WALL_HEIGHT, SINK_WALL = 0.11, 0.04, 0.01
 BASKET_INNER_HALF, BASKET_WALL_HEIGHT = 0.075, 0.05
 SINK_CENTRE = (-0.13, 0.11)
 # The eggplant's grid on the counter beside the sink: 2 rows (x) × 4 columns (y), and 3 yaws.
 EGGPLANT_X = (-0.17, -0.09)
-EGGPLANT_Y = (-0.05, -0.085, -0.12, -0.155)
+EGGPLANT_Y = (-0.085, -0.115, -0.145, -0.175)
 EGGPLANT_YAW = (np.pi / 2 - np.pi / 6, np.pi / 2, np.pi / 2 + np.pi / 6)
 CLEARANCE = 0.004  # released objects' bottom above the target's top
 
 _ORANGE, _GREEN, _YELLOW, _PURPLE = (0.95, 0.45, 0.08, 1), (0.15, 0.65, 0.2, 1), (0.95, 0.85, 0.15, 1), (0.4, 0.15, 0.45, 1)
 
 
+GRASP_TABLE_CLEARANCE = 0.003  # the finger pads' lowest point above the table at a grasp
+
+
 def _object(name: str, half, rgba, cls: str = "object", visual: str = "", axis: int = 1, mass: float = 0.06):
-    """A free body: a collision box (class ``cls``) of half extents ``half``, and visual decoration."""
+    """A free body: a collision box (class ``cls``) of half extents ``half``, and visual decoration. The expert
+    grasps it across local axis ``axis`` at its centre, or higher where the finger pads would reach the table."""
     return FreeObject(
         name, f'<body name="{name}"><freejoint name="{name}_joint"/>'
               + scene.box(f"{name}_geom", (0, 0, 0), half, (0, 0, 0, 0) if visual else rgba,
                           f"{cls}_hidden" if visual else cls, mass)
               + visual + '</body>',
-        GRASP_CENTRE, grasp_height=0.0, bottom=half[2], grasp_axis=axis)
+        GRASP_CENTRE, grasp_height=max(0.0, widowx.PAD_REACH + GRASP_TABLE_CLEARANCE - half[2]), bottom=half[2],
+        grasp_axis=axis)
 
 
 def _spoon() -> FreeObject:
