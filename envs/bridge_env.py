@@ -4,7 +4,7 @@ gripper, SimplerEnv-WidowX's 5 Hz control, one third-person camera, fixed evalua
 What differs from the LIBERO-style suites, and why:
 * Robot: the arm's joint servos take the inverse kinematics of the commanded TCP pose (`envs.widowx`); the action
   is the same 7-D delta end-effector + absolute gripper convention, at Bridge's 5 Hz (``control_dt`` 0.2 s).
-* Observations: ``image`` (the third-person ``agentview`` camera; Bridge has no wrist camera), ``state`` (8,)
+* Observations: ``image`` (the ``third_person`` camera; Bridge has no wrist camera), ``state`` (8,)
   as in `envs.robot.proprioception` (TCP position, orientation, fingers), ``object_state``.
 * Evaluation episodes: ``initial_states(task, n, seed=EVALUATION_SEED)`` are SimplerEnv's grid episodes 0..n-1
   of the task (24 per task, `envs.suites.bridge.evaluation_layout`); other seeds give fresh random layouts.
@@ -63,7 +63,7 @@ class BridgeEnv(Env):
     """SimplerEnv-WidowX's four tasks on the WidowX-like arm. Build with ``envs.make("bridge")``."""
 
     control_dt = 0.2
-    camera_names: ClassVar[dict[str, str]] = {"image": "agentview"}
+    camera_names: ClassVar[dict[str, str]] = {"image": "third_person"}
     evaluation_episodes = bridge.EPISODES_PER_TASK
 
     def __init__(self, suite: SuiteSpec = bridge.SUITE, image_size: int = 64, render: bool = True):

@@ -47,6 +47,20 @@ EGGPLANT_X = (-0.17, -0.09)
 EGGPLANT_Y = (-0.085, -0.115, -0.145, -0.175)
 EGGPLANT_YAW = (np.pi / 2 - np.pi / 6, np.pi / 2, np.pi / 2 + np.pi / 6)
 CLEARANCE = 0.004  # released objects' bottom above the target's top
+# The third-person camera: in front of the arm and to its right, looking down at the workspace (as Bridge's
+# over-the-table view does), closer than the LIBERO suites' agent view.
+CAMERA_POSITION, CAMERA_TARGET = np.array([0.28, -0.42, 0.5]), np.array([-0.14, 0.02, 0.03])
+
+
+def _camera() -> str:
+    forward = (CAMERA_TARGET - CAMERA_POSITION) / np.linalg.norm(CAMERA_TARGET - CAMERA_POSITION)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(-forward, right)
+    def numbers(values) -> str:
+        return " ".join(f"{float(v):.5g}" for v in values)
+
+    return f'<camera name="third_person" pos="{numbers(CAMERA_POSITION)}" xyaxes="{numbers([*right, *up])}" fovy="50"/>'
 
 _ORANGE, _GREEN, _YELLOW, _PURPLE = (0.95, 0.45, 0.08, 1), (0.15, 0.65, 0.2, 1), (0.95, 0.85, 0.15, 1), (0.4, 0.15, 0.45, 1)
 
@@ -248,7 +262,7 @@ def sample_layout(rng: jax.Array, task_id: jax.Array) -> Layout:
 SUITE = SuiteSpec(
     name="bridge",
     max_steps=MAX_STEPS,
-    static_xml=scene.table(),
+    static_xml=scene.table() + _camera(),
     fixtures=FIXTURES,
     objects=OBJECTS,
     tasks=TASKS,
