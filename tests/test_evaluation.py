@@ -127,6 +127,13 @@ def test_eval_cli_names_a_directory_that_is_not_a_run(tmp_path):
     assert not missing.exists()  # nothing was created on the way
 
 
+def test_eval_cli_refuses_execution_settings_without_a_checkpoint():
+    result = subprocess.run([sys.executable, "eval.py", "--policy", "expert", "--suites", "bridge",
+                             "--adaptive-ensemble", "7"], cwd=REPO, capture_output=True, text=True, check=False)
+    assert result.returncode == 2 and "--adaptive-ensemble, --adaptive-alpha and --params need --checkpoint" in (
+        result.stderr.replace("\n", " "))
+
+
 def test_failure_classes_of_hand_made_episodes():
     from mee_jax.evaluation.diagnose import OUTCOMES, classify_episode
 
