@@ -24,9 +24,9 @@ from envs.core import EVALUATION_SEED
 from envs.rollout import rollout
 
 
-def run_episodes(env, states, batch: int, timing: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(success (N,), length (N,)) of the expert from ``states`` (N episodes), ``batch`` at a time."""
-    policy = experts.expert_policy(env)
+def run_episodes(env, policy, states, batch: int, timing: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(success (N,), length (N,)) of ``policy`` from ``states`` (N episodes), ``batch`` at a time. Pass the same
+    ``policy`` object every time: the rollout is compiled for it (a new one would compile again)."""
     total = states.done.shape[0]
     success, length = [], []
     for first in range(0, total, batch):
@@ -59,6 +59,7 @@ def main() -> None:
         parser.error(f"--fresh-seed must differ from the evaluation seed {EVALUATION_SEED}")
 
     env = envs.make("bridge", render=False)
+    policy = experts.expert_policy(env)
     timing: dict = {}
     rows = []
     for task in range(env.num_tasks):
@@ -67,7 +68,7 @@ def main() -> None:
         if args.fresh:
             sets.append((f"fresh (seed {args.fresh_seed})", env.initial_states(task, args.fresh, args.fresh_seed)))
         for label, states in sets:
-            success, length = run_episodes(env, states, args.batch, timing)
+            success, length = run_episodes(env, policy, states, args.batch, timing)
             rows.append((task, env.instructions[task], label, int(success.sum()), success.size,
                          float(np.mean(length[success])) if success.any() else float("nan")))
             print(f"task {task} {label}: {int(success.sum())}/{success.size}", flush=True)
