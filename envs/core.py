@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -22,8 +23,8 @@ import numpy as np
 from mujoco import mjx
 
 from envs import camera, predicates, robot, rotations, scene
-from envs.suites.base import SuiteSpec
-from envs.tables import SuiteTables, build_tables
+from envs.suites.base import Layout, SuiteSpec
+from envs.tables import HandIndices, SuiteTables, build_tables
 
 CONTROL_DT = 0.05
 PHYSICS_DT = 0.005
@@ -76,6 +77,12 @@ class Env:
     model ids that reset, step, the predicates and the scripted expert index.
     """
 
+    control_dt: float = CONTROL_DT
+    # How many fixed evaluation episodes a task has (None: as many as asked, drawn from the evaluation seed).
+    evaluation_episodes: int | None = None
+    # Observation key -> MJCF camera name.
+    camera_names: ClassVar[dict[str, str]] = {"image": "agentview", "wrist_image": "wrist"}
+
     def __init__(self, suite: SuiteSpec, image_size: int = 64, render: bool = True):
         # 0 gave 0×0 images after a minute of model building, -5 a TypeError at the first reset.
         if not isinstance(image_size, (int, np.integer)) or isinstance(image_size, bool) or image_size < 1:
@@ -85,22 +92,21 @@ class Env:
         self.suite = suite
         self.image_size = image_size
         self.render_images = render
-        mocap, gripper, equality, actuators = robot.gripper_xml()
+        mocap, gripper, equality, actuators = self._robot_xml()
         self.mjcf = scene.assemble(
             suite.name, suite.static_xml + "".join(f.xml for f in suite.fixtures),
             "".join(o.xml for o in suite.objects), gripper, mocap, equality, actuators, PHYSICS_DT)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.mjx_model = mjx.put_model(self.mj_model)
-        self.substeps = round(CONTROL_DT / PHYSICS_DT)
+        self.substeps = round(self.control_dt / PHYSICS_DT)
 
         # Every id and table the reset, the predicates and the expert index inside jit (envs.tables).
-        self.tables: SuiteTables = build_tables(suite, self.mj_model)
-        self.cameras = {
-            "image": camera.Camera.from_model(self.mj_model, "agentview", image_size, image_size),
-            "wrist_image": camera.Camera.from_model(self.mj_model, "wrist", image_size, image_size),
-        }
+        self.tables: SuiteTables = build_tables(suite, self.mj_model, self._hand_indices())
+        self.cameras = {key: camera.Camera.from_model(self.mj_model, name, image_size, image_size)
+                        for key, name in self.camera_names.items()}
         self.scene_geoms = camera.SceneGeoms.from_model(self.mj_model)
         self._initial_states = jax.jit(jax.vmap(self.reset))
+        self._initial_data = jax.jit(jax.vmap(self.initial_data))
 
     # ------------------------------------------------------------------------------------------- public API
     @property
@@ -157,25 +163,15 @@ class Env:
     def initial_data(self, rng: jax.Array, task_id: jax.Array) -> mjx.Data:
         """The physics inputs of a fresh episode (joint positions, mocap targets, controls) before the forward
         pass: `reset` without its physics call, so that another physics engine can run that call."""
-        layout = self.suite.sample_layout(rng, task_id)
-        data = mjx.make_data(self.mjx_model)
-        qpos = jnp.asarray(self.mj_model.qpos0)
-        home = jnp.concatenate([jnp.asarray(robot.HOME_POSITION), jnp.asarray(robot.POINTING_DOWN)])
-        hand, joints = self.tables.hand, self.tables.joints
-        qpos = qpos.at[hand.qpos_adr:hand.qpos_adr + 7].set(home)
-        qpos = qpos.at[jnp.asarray(hand.finger_qpos_adr)].set(robot.FINGER_OPEN)
-        object_pose = jnp.concatenate([layout.object_position, rotations.yaw_quat(layout.object_yaw)], axis=1)
-        qpos = qpos.at[jnp.asarray(self.tables.objects.qpos_adr)[:, None] + jnp.arange(7)].set(object_pose)
-        if self.tables.num_joints:
-            qpos = qpos.at[jnp.asarray(joints.placement_qpos_adr)].set(
-                layout.fixture_position[jnp.asarray(joints.placement_fixture), :2])
-        if layout.joint_position is not None:
-            qpos = qpos.at[jnp.asarray(joints.qpos_adr)].set(layout.joint_position)
-        mocap_pos = data.mocap_pos.at[hand.mocap].set(home[:3]).at[self.tables.fixture_mocap].set(
-            layout.fixture_position)
-        mocap_quat = data.mocap_quat.at[hand.mocap].set(home[3:])
-        return data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
-                            ctrl=jnp.full_like(data.ctrl, robot.FINGER_OPEN))
+        return self._data_from_layout(self.suite.sample_layout(rng, task_id))
+
+    def _data_from_layout(self, layout: Layout) -> mjx.Data:
+        """The physics inputs, before the forward pass, of the scene placed as ``layout`` says."""
+        return self._place_robot(self._place_scene(mjx.make_data(self.mjx_model), layout))
+
+    def _reset_from_layout(self, layout: Layout, task_id: jax.Array) -> State:
+        """A fresh episode of task ``task_id`` (int32) with the scene placed as ``layout`` says."""
+        return self.start_episode(mjx.forward(self.mjx_model, self._data_from_layout(layout)), task_id)
 
     def start_episode(self, data: mjx.Data, task_id: jax.Array) -> State:
         """The first `State` of an episode of ``task_id`` whose physics state ``data`` is after its forward pass."""
@@ -192,7 +188,7 @@ class Env:
         return State(data, self._observe(data), jnp.zeros(()), jnp.zeros((), bool), info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One 20 Hz control step with a (7,) action in [-1, 1] (clipped; non-finite -> no-op).
+        """One control step (``control_dt``) with a (7,) action in [-1, 1] (clipped; non-finite -> no-op).
 
         An action of another shape is a ``ValueError`` (its shape is known even under jit): broadcast, a (5,)
         action failed deep inside the physics, and a (1,) one would have moved every joint alike."""
@@ -211,8 +207,7 @@ class Env:
             raise ValueError(f"action must have shape ({ACTION_DIM},) (one environment; vmap for a batch), "
                              f"got shape {jnp.shape(action)}")
         action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
-        data = robot.apply_action(state.data, action, self.tables.hand.body, self.tables.hand.mocap)
-        return data, action, invalid
+        return self._apply_action(state.data, action), action, invalid
 
     def conclude_step(self, state: State, data: mjx.Data, max_speed: jax.Array, physics_error: jax.Array,
                       action: jax.Array, invalid: jax.Array) -> State:
@@ -227,13 +222,57 @@ class Env:
 
     def initial_states(self, task_id: int, num: int = 50, seed: int = EVALUATION_SEED) -> State:
         """``num`` initial states of task ``task_id``, batched; a pure function of (task_id, num, seed)."""
+        return self._initial_states(self._layout_keys(task_id, num, seed), jnp.full((num,), task_id, jnp.int32))
+
+    def initial_data_batch(self, task_id: int, num: int = 50, seed: int = EVALUATION_SEED) -> mjx.Data:
+        """The physics inputs (before the forward pass) of `initial_states` (task_id, num, seed), batched: the
+        same layouts, for another physics engine to run the forward pass (`envs.physics.initial_states`)."""
+        return self._initial_data(self._layout_keys(task_id, num, seed), jnp.full((num,), task_id, jnp.int32))
+
+    def _layout_keys(self, task_id: int, num: int, seed: int) -> jax.Array:
+        """The (num,) keys of `initial_states`' layouts, after checking its arguments."""
         if not isinstance(num, (int, np.integer)) or isinstance(num, bool) or num < 1:
             raise ValueError(f"num must be an integer >= 1 (initial states), got {num!r}")
         self.check_task_id(task_id)
-        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), task_id), num)
-        return self._initial_states(keys, jnp.full((num,), task_id, jnp.int32))
+        return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), task_id), num)
 
     # ------------------------------------------------------------------------------------------- internals
+    def _robot_xml(self) -> tuple[str, str, str, str]:
+        """(mocap, robot body, equality, actuators) MJCF fragments of the robot: the floating gripper."""
+        return robot.gripper_xml()
+
+    def _hand_indices(self) -> HandIndices | None:
+        """Where the robot's hand is in the model; None = the floating gripper's names (`build_tables`)."""
+        return None
+
+    def _place_scene(self, data: mjx.Data, layout: Layout) -> mjx.Data:
+        """``data`` with the objects, fixtures and articulations where ``layout`` (`Layout`) puts them."""
+        joints = self.tables.joints
+        qpos = jnp.asarray(self.mj_model.qpos0)
+        object_pose = jnp.concatenate([layout.object_position, rotations.yaw_quat(layout.object_yaw)], axis=1)
+        qpos = qpos.at[jnp.asarray(self.tables.objects.qpos_adr)[:, None] + jnp.arange(7)].set(object_pose)
+        if self.tables.num_joints:
+            qpos = qpos.at[jnp.asarray(joints.placement_qpos_adr)].set(
+                layout.fixture_position[jnp.asarray(joints.placement_fixture), :2])
+        if layout.joint_position is not None:
+            qpos = qpos.at[jnp.asarray(joints.qpos_adr)].set(layout.joint_position)
+        return data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[self.tables.fixture_mocap].set(
+            layout.fixture_position))
+
+    def _place_robot(self, data: mjx.Data) -> mjx.Data:
+        """``data`` with the floating gripper (and its mocap target) at home, pointing down, fingers open."""
+        hand = self.tables.hand
+        home = jnp.concatenate([jnp.asarray(robot.HOME_POSITION), jnp.asarray(robot.POINTING_DOWN)])
+        qpos = data.qpos.at[hand.qpos_adr:hand.qpos_adr + 7].set(home)
+        qpos = qpos.at[jnp.asarray(hand.finger_qpos_adr)].set(robot.FINGER_OPEN)
+        return data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[hand.mocap].set(home[:3]),
+                            mocap_quat=data.mocap_quat.at[hand.mocap].set(home[3:]),
+                            ctrl=jnp.full_like(data.ctrl, robot.FINGER_OPEN))
+
+    def _apply_action(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        """``data`` with the robot's commands for a (clipped, finite) (7,) action (`envs.robot.apply_action`)."""
+        return robot.apply_action(data, action, self.tables.hand.body, self.tables.hand.mocap)
+
     def _simulate(self, data: mjx.Data) -> tuple[mjx.Data, jax.Array]:
         """``substeps`` physics steps; also the largest |qvel| component seen after any of them (NaN if one was
         NaN), so a blow-up inside a control step is seen even if the last physics step looks calmer."""

@@ -53,21 +53,14 @@ def initial_states(env: Env, task_id: int, num: int = 50, seed: int = EVALUATION
         return env.initial_states(task_id, num, seed)
     from envs.physics_c import BatchPhysics, with_live_fields
 
-    env.check_task_id(task_id)
-    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), task_id), num)
+    data = env.initial_data_batch(task_id, num, seed)
     task_ids = jnp.full((num,), task_id, jnp.int32)
-    data = _initial_data(env, keys, task_ids)
     slots = data._impl.contact.dist.shape[-1]
     with BatchPhysics(env.mj_model, num, slots, cameras=env.render_images, threads=1) as physics_c:
         physics_c.load(*(np.asarray(getattr(data, name), np.float64)
                          for name in ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl")))
         arrays = physics_c.arrays
     return _start_episodes(env, with_live_fields(data, arrays), task_ids)
-
-
-@functools.partial(jax.jit, static_argnames=("env",))
-def _initial_data(env: Env, keys: jax.Array, task_ids: jax.Array):
-    return jax.vmap(env.initial_data)(keys, task_ids)
 
 
 @functools.partial(jax.jit, static_argnames=("env",))
