@@ -45,6 +45,19 @@ def diverged(qpos: jax.Array, max_speed: jax.Array) -> jax.Array:
     return ~(max_speed <= MAX_SPEED) | ~jnp.all(jnp.isfinite(qpos))  # NaN fails the <=
 
 
+def _check_action_shape(action: jax.Array) -> None:
+    """One environment's action is (7,), a ``ValueError`` otherwise (its shape is known even under jit)."""
+    if jnp.shape(action) != (ACTION_DIM,):
+        raise ValueError(f"action must have shape ({ACTION_DIM},) (one environment; vmap for a batch), "
+                         f"got shape {jnp.shape(action)}")
+
+
+def _check_count(num: int) -> None:
+    """A number of initial states is an integer >= 1."""
+    if not isinstance(num, (int, np.integer)) or isinstance(num, bool) or num < 1:
+        raise ValueError(f"num must be an integer >= 1 (initial states), got {num!r}")
+
+
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["data", "obs", "reward", "done", "info"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +205,7 @@ class Env:
 
         An action of another shape is a ``ValueError`` (its shape is known even under jit): broadcast, a (5,)
         action failed deep inside the physics, and a (1,) one would have moved every joint alike."""
+        _check_action_shape(action)
         data, action, invalid = self.command(state, action)
         data, max_speed = self._simulate(data)
         physics_error = diverged(data.qpos, max_speed)
@@ -203,9 +217,7 @@ class Env:
     def command(self, state: State, action: jax.Array) -> tuple[mjx.Data, jax.Array, jax.Array]:
         """The first part of `step`, before the physics: (the physics state with the action's mocap target and
         finger controls, the sanitised (7,) action, whether the given one was invalid)."""
-        if jnp.shape(action) != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},) (one environment; vmap for a batch), "
-                             f"got shape {jnp.shape(action)}")
+        _check_action_shape(action)
         action, invalid = robot.sanitize_action(jnp.asarray(action, jnp.float32), state.info["gripper_command"])
         return self._apply_action(state.data, action), action, invalid
 
@@ -222,17 +234,17 @@ class Env:
 
     def initial_states(self, task_id: int, num: int = 50, seed: int = EVALUATION_SEED) -> State:
         """``num`` initial states of task ``task_id``, batched; a pure function of (task_id, num, seed)."""
+        _check_count(num)
         return self._initial_states(self._layout_keys(task_id, num, seed), jnp.full((num,), task_id, jnp.int32))
 
     def initial_data_batch(self, task_id: int, num: int = 50, seed: int = EVALUATION_SEED) -> mjx.Data:
         """The physics inputs (before the forward pass) of `initial_states` (task_id, num, seed), batched: the
         same layouts, for another physics engine to run the forward pass (`envs.physics.initial_states`)."""
+        _check_count(num)
         return self._initial_data(self._layout_keys(task_id, num, seed), jnp.full((num,), task_id, jnp.int32))
 
     def _layout_keys(self, task_id: int, num: int, seed: int) -> jax.Array:
-        """The (num,) keys of `initial_states`' layouts, after checking its arguments."""
-        if not isinstance(num, (int, np.integer)) or isinstance(num, bool) or num < 1:
-            raise ValueError(f"num must be an integer >= 1 (initial states), got {num!r}")
+        """The (num,) keys of `initial_states`' layouts (of a checked ``task_id``)."""
         self.check_task_id(task_id)
         return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), task_id), num)
 
