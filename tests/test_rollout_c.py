@@ -90,8 +90,10 @@ def test_c_rollouts_are_deterministic_whatever_the_threads():
     assert trajectory["image"].shape == (env.num_tasks, steps, 8, 8, 3)
     assert trajectory["image"].dtype == np.uint8 and trajectory["image"].std() > 0
     np.testing.assert_array_equal(np.asarray(trajectory["active"]).sum(axis=1), length)
-    for row in np.flatnonzero(np.asarray(result.success)):  # after the end: the final state, zero actions
+    for row in np.flatnonzero(np.asarray(result.success)):  # after the end: the final state, repeated
         end = length[row]
         assert (trajectory["state"][row, end:] == trajectory["state"][row, -1]).all()
-        assert not trajectory["action"][row, end:].any()
         assert trajectory["done"][row, end - 1] and not trajectory["done"][row, :end - 1].any()
+    # After the last episode's end the loop stopped: zero actions (before it, a finished episode's rows hold what
+    # the policy chose, as under MJX, and are never used).
+    assert not trajectory["action"][:, length.max():].any()
