@@ -3,7 +3,8 @@
 ``State`` is a pytree; every function here is jit/vmap-able. The task id is data (``State.info["task_id"]``),
 so one compiled program serves all tasks of a suite.
 
-Control: 20 Hz; each ``step`` applies the action (see `envs.robot`) and runs ``substeps`` physics steps.
+Control: 20 Hz (``Env.control_dt``; the Bridge suite's arm, `envs.bridge_env`, 5 Hz); each ``step`` applies the action
+(see `envs.robot`) and runs ``substeps`` physics steps.
 Observations (``State.obs``): ``state`` (8,) float32 proprioception; ``object_state`` (O·7 + F·3 + A,) float32, what
 a camera could reveal of the scene (see `Env.object_state_layout`); and, unless ``render=False``, ``image`` and
 ``wrist_image`` (H, W, 3) uint8. Everything else (velocities, contacts, the expert's targets) lives in
