@@ -29,7 +29,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -356,6 +356,20 @@ def _stack_trailing(errors: jax.Array, mask: jax.Array, axes: int) -> tuple[jax.
     return zeroed.reshape(*leading, -1), jnp.any(mask.reshape(*leading, -1), axis=-1)
 
 
+class ObjectiveWeights(NamedTuple):
+    """The numbers of an :class:`Objective` that may be traced arrays: α, σ, σ_w and the first step with α > 0.
+
+    A population of runs (:mod:`mee_jax.training.population`) trains members that differ in these as one
+    program, each member's passed as a scalar array under ``vmap``; a single run passes none, and its
+    objective's Python numbers are compiled in as constants (:meth:`Objective.weights`).
+    """
+
+    alpha: float | jax.Array
+    sigma: float | jax.Array
+    sigma_w: float | jax.Array
+    switch_step: int | jax.Array
+
+
 @dataclasses.dataclass(frozen=True)
 class Objective:
     """The training objective of Eq. (total_loss) with the paper's two-phase schedule.
@@ -403,22 +417,43 @@ class Objective:
         _check_positive("sigma", self.sigma)
         _check_positive("sigma_w", self.sigma_w)
 
-    def mee_weight(self, step: jax.Array | int, total_steps: int) -> jax.Array:
-        """α at ``step`` of ``total_steps``: 0 before ⌈warmup_fraction · total_steps⌉, ``alpha`` from then on."""
+    def switch_step(self, total_steps: int) -> int:
+        """The first step of ``total_steps`` with α > 0: ⌈warmup_fraction · total_steps⌉."""
+        return math.ceil(self.warmup_fraction * total_steps)
+
+    def weights(self, total_steps: int) -> ObjectiveWeights:
+        """This objective's α, σ, σ_w and switch step as Python numbers (a run of ``total_steps`` steps)."""
+        return ObjectiveWeights(self.alpha, self.sigma, self.sigma_w, self.switch_step(total_steps))
+
+    def mee_weight(
+        self, step: jax.Array | int, total_steps: int, weights: ObjectiveWeights | None = None
+    ) -> jax.Array:
+        """α at ``step`` of ``total_steps``: 0 before ⌈warmup_fraction · total_steps⌉, ``alpha`` from then on
+        (``weights``' α and switch step in place of this objective's, when given)."""
         if self.loss == "mse":
             return jnp.zeros((), jnp.float32)
-        switch_step = math.ceil(self.warmup_fraction * total_steps)
-        return jnp.where(jnp.asarray(step) >= switch_step, self.alpha, 0.0).astype(jnp.float32)
+        weights = self.weights(total_steps) if weights is None else weights
+        return jnp.where(jnp.asarray(step) >= weights.switch_step, weights.alpha, 0.0).astype(jnp.float32)
 
-    def mee(self, errors: jax.Array, where: jax.Array | None, axis_name: str | None = None) -> jax.Array:
+    def mee(
+        self,
+        errors: jax.Array,
+        where: jax.Array | None,
+        axis_name: str | None = None,
+        weights: ObjectiveWeights | None = None,
+    ) -> jax.Array:
         """The configured MEE term of (..., K, D) chunk errors, (..., T, K, D) for "window" (for "mse", T-MEE,
-        as a diagnostic)."""
+        as a diagnostic); ``weights``' σ and σ_w in place of this objective's, when given."""
         samples, mask = error_samples(errors, where, granularity=self.granularity)
+        sigma = self.sigma if weights is None else weights.sigma
         if self.loss in ("mse", "tmee"):
-            return tmee(samples, sigma=self.sigma, where=mask, axis_name=axis_name)
-        sigma_w = ADAPTIVE if self.adaptive_sigma_w else self.sigma_w
+            return tmee(samples, sigma=sigma, where=mask, axis_name=axis_name)
+        if self.adaptive_sigma_w:
+            sigma_w = ADAPTIVE
+        else:
+            sigma_w = self.sigma_w if weights is None else weights.sigma_w
         return MEE_LOSSES[self.loss](
-            samples, sigma=self.sigma, sigma_w=sigma_w, where=mask, axis_name=axis_name
+            samples, sigma=sigma, sigma_w=sigma_w, where=mask, axis_name=axis_name
         )
 
     def __call__(
@@ -429,6 +464,7 @@ class Objective:
         step: jax.Array | int,
         total_steps: int,
         axis_name: str | None = None,
+        weights: ObjectiveWeights | None = None,
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """Total loss and its terms for (..., K, D) chunk errors with (..., K) mask at training ``step``.
 
@@ -439,6 +475,8 @@ class Objective:
             train state's step is, so that every device takes the same branch of the MEE term's ``lax.cond``).
           total_steps: the number of training steps of the schedule.
           axis_name: compute every term over the global batch of this ``pmap``/``shard_map`` axis.
+          weights: α, σ, σ_w and the switch step to use in place of this objective's (traced arrays, one
+            population member's); None: this objective's own, compiled in as constants.
 
         Returns:
           (total, terms): scalars in :func:`_compute_dtype` of ``errors``; terms holds "loss" (the total),
@@ -446,13 +484,22 @@ class Objective:
           evaluated (the warm-up, ``loss="mse"``, ``alpha=0``).
         """
         squared = mse(errors, jnp.zeros_like(errors), where=where, axis_name=axis_name)
-        weight = self.mee_weight(step, total_steps)
+        weight = self.mee_weight(step, total_steps, weights)
         # A zero typed like the MEE value: under shard_map, varying over the axes the errors vary over.
         skipped = jnp.zeros_like(errors, squared.dtype, shape=())
-        if self.loss == "mse" or self.alpha == 0:
+        alpha = self.alpha if weights is None else weights.alpha
+        if self.loss == "mse" or (isinstance(alpha, (int, float)) and alpha == 0):
             mee_term = skipped
-        else:
+        elif weights is None:
             # Under pmap/shard_map every device takes the same branch: the step is replicated.
             mee_term = jax.lax.cond(weight > 0, lambda: self.mee(errors, where, axis_name), lambda: skipped)
+        else:
+            # A population member's: the branch is chosen by the step alone, so that members sharing their switch
+            # step skip the MEE term together during the warm-up under vmap (a predicate that varies over the
+            # members would turn the cond into a select computing it at every step); a member with α = 0 then
+            # keeps the skipped value.
+            started = jnp.asarray(step) >= weights.switch_step
+            mee_term = jax.lax.cond(started, lambda: self.mee(errors, where, axis_name, weights), lambda: skipped)
+            mee_term = jnp.where(weight > 0, mee_term, skipped)
         total = squared + weight * mee_term
         return total, {"loss": total, "mse": squared, "mee": mee_term, "mee_weight": weight}

@@ -255,3 +255,27 @@ def test_protocol_options_are_study_tokens():
     assert regime.overrides() == {"action_noise": "cauchy", "action_noise_draw": "per_batch"}
     with pytest.raises(StudySpecError, match="action_noise_draw"):
         parse_regimes(["action_noise=cauchy+action_noise_draw=always"])
+
+
+def test_cells_are_packed_into_populations_of_one_kind_with_mse():
+    from mee_jax.study.runner import pack_cells
+
+    regimes = parse_regimes(["standard", "few_shot=0.2"])
+    spec = StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "tmee", "ew_tmee"]), regimes=regimes,
+                     seeds=(0, 1, 2))
+    groups = pack_cells(spec.runs(), population_size=8)
+    keys = [[cell.key for cell in group] for group in groups]
+    # MSE and T-MEE cells of both regimes share programs (the regime is a member's data); Ew-TMEE is other
+    # code, so it gets populations of its own; no group exceeds 8; every cell is in exactly one group.
+    assert sorted(key for group in keys for key in group) == sorted(cell.key for cell in spec.runs())
+    # First fit in cell order: the 12 MSE/T-MEE cells fill 8 then 4, the 6 Ew-TMEE cells one group between.
+    assert [len(group) for group in groups] == [8, 6, 4]
+    for group in groups:
+        losses = {cell.config.loss for cell in group}
+        assert len(group) <= 8 and (losses <= {"mse", "tmee"} or losses == {"ew_tmee"})
+    assert sum(len(group) for group in groups if {c.config.loss for c in group} == {"ew_tmee"}) == 6
+    assert pack_cells(spec.runs(), population_size=1) == [[cell] for cell in spec.runs()]
+    # A run of epochs (no fixed step count: its length depends on its regime's dataset) runs alone.
+    epochs = StudySpec(base=dataclasses.replace(PRESETS["demo"], steps=None), arms=spec.arms, regimes=regimes,
+                       seeds=(0,))
+    assert all(len(group) == 1 for group in pack_cells(epochs.runs(), population_size=8))

@@ -3,6 +3,7 @@
     python train.py                                   # the demo preset: CPU, minutes, prints a success table
     python train.py --preset paper-small --loss tmee --alpha 1.0 --workdir runs/spatial_tmee
     python train.py --workdir runs/spatial_tmee --preset paper-small --loss tmee --alpha 1.0 --resume
+    python train.py --population-seeds 0-15 --workdir runs/demo16   # 16 seeds as one program, then evaluated
 
 Every field of mee_jax.training.config.TrainConfig is a flag (--field-name value). Multi-host: start one process
 per host with --distributed (jax.distributed.initialize() reads the coordinator from the cluster environment).
@@ -25,6 +26,9 @@ def main() -> None:
     if args.distributed:
         jax.distributed.initialize()
     try:
+        if args.population_seeds is not None:
+            _train_population(config, args)
+            return
         run_dir = train(config, args.workdir, resume=args.resume)
     except (ValueError, OSError, NonFiniteTrainingError) as error:  # bad input or a diverged run: one line
         if os.environ.get("MEE_JAX_TRACEBACK"):
@@ -39,6 +43,25 @@ def main() -> None:
         results = evaluate_run(run_dir, suites=[config.suite], trials=config.eval_trials)
         print(format_table({f"{config.policy} + {config.objective.loss}": results}))
         log_evaluation(run_dir, results)
+
+
+def _train_population(config, args) -> None:
+    """``--population-seeds``: the config once per seed, trained as one population, then evaluated as one
+    (each member's report in its run directory, as ``eval.py --out`` writes it)."""
+    import dataclasses
+
+    from mee_jax.training.population import default_member_dirs, train_population
+
+    configs = [dataclasses.replace(config, seed=seed) for seed in args.population_seeds]
+    run_dirs = train_population(configs, default_member_dirs(configs, args.workdir), resume=args.resume)
+    print("member run directories:\n  " + "\n  ".join(str(run_dir) for run_dir in run_dirs))
+    if config.eval_trials > 0:
+        from mee_jax.evaluation.population import evaluate_population, write_member_reports
+        from mee_jax.evaluation.report import format_table
+
+        reports = evaluate_population(run_dirs, suites=[config.suite], trials=config.eval_trials)
+        write_member_reports(run_dirs, reports)
+        print(format_table({f"seed {c.seed}": r for c, r in zip(configs, reports)}))
 
 
 if __name__ == "__main__":

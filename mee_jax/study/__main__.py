@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--trials", type=int, default=50, help="evaluation initial states per task (default 50)")
     parser.add_argument("--eval-seed", type=int, default=None, help="initial-state seed (default: the fixed set)")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once, each in its own process (default 1)")
+    parser.add_argument("--population-size", type=int, default=16,
+                        help="cells trained and evaluated together as one program, at most (same preset, policy, "
+                             "dataset and loss kind; MSE joins any kind); 1: every run alone (default 16)")
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished runs")
     return parser
 
@@ -68,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
             study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed)
         else:
             study = run_study(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, jobs=args.jobs,
-                              compilation_cache=compilation_cache)
+                              compilation_cache=compilation_cache, population_size=args.population_size)
     except (StudySpecError, ValueError, OSError) as error:
         if os.environ.get("MEE_JAX_TRACEBACK"):
             raise

@@ -441,6 +441,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Nam
     parser.add_argument("--workdir", default=None, help="run directory (default: under the cache directory)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --workdir from its last checkpoint")
     parser.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize()")
+    parser.add_argument("--population-seeds", type=_seed_list, default=None, metavar="SEEDS",
+                        help="train one run per seed (e.g. 0-15 or 0,2,5-7) as one population, one compiled "
+                             "program (mee_jax.training.population); members go to WORKDIR/memberNN_seedS")
     choices = _flag_choices()
     names = []
     for name, group, field in _flags():
@@ -458,6 +461,30 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, argparse.Nam
         return dataclasses.replace(PRESETS[args.preset], **overrides), args
     except ValueError as error:  # a value out of range: one line naming it, and nothing written yet
         parser.error(str(error))
+
+
+def parse_seed_list(text: str) -> tuple[int, ...]:
+    """``"0-3,7"`` -> (0, 1, 2, 3, 7): comma-separated seeds and inclusive ranges, each seed once."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        first, dash, last = part.strip().partition("-")
+        try:
+            low, high = int(first), int(last if dash else first)
+        except ValueError:
+            raise ValueError(f"seeds {text!r}: {part!r} is not a seed or a range such as 0-15") from None
+        if high < low:
+            raise ValueError(f"seeds {text!r}: the range {part!r} is empty")
+        seeds += range(low, high + 1)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds {text!r}: a seed is listed twice")
+    return tuple(seeds)
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    try:
+        return parse_seed_list(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def _paper_small_alpha(preset: TrainConfig, overrides: dict[str, Any]) -> dict[str, float]:

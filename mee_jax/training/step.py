@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import optax
 
 from mee_jax import diagnostics
-from mee_jax.losses import Objective, error_samples
+from mee_jax.losses import Objective, ObjectiveWeights, error_samples
 from mee_jax.models import Policy
 from mee_jax.training.augment import augment_observation
 from mee_jax.training.sharding import AXIS, shard_step
@@ -161,9 +161,15 @@ def train_step_fn(
     majority's (A) in the global batch, at the objective's σ (NaN when the batch lacks either group).
     With ``ema_decay`` > 0 the state must hold an average (``init_state(..., ema=True)``), updated after every
     finite step with the weight :func:`ema_decay_at`; it never feeds back into training.
+
+    The step's optional fourth argument, ``weights`` (:class:`~mee_jax.losses.ObjectiveWeights`), replaces the
+    objective's α, σ, σ_w and switch step by (traced) arrays, for the members of a population
+    (:mod:`mee_jax.training.population`); left out, the objective's Python numbers are compiled in.
     """
 
-    def step(state: TrainState, batch: Batch, rng: jax.Array) -> tuple[TrainState, Metrics]:
+    def step(
+        state: TrainState, batch: Batch, rng: jax.Array, weights: ObjectiveWeights | None = None
+    ) -> tuple[TrainState, Metrics]:
         if (ema_decay > 0) != (state.ema_params is not None):
             raise ValueError(f"ema_decay {ema_decay} needs a state with an average (init_state(..., ema=True)) "
                              "and a state with an average needs ema_decay > 0")
@@ -174,7 +180,8 @@ def train_step_fn(
 
         def loss_fn(params):
             errors, mask = policy.errors(params, batch, device_rng)
-            total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name)
+            total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name,
+                                     weights=weights)
             return total, (terms, errors, mask)
 
         (total, (terms, errors, mask)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -193,11 +200,13 @@ def train_step_fn(
             decay = jnp.where(finite, ema_decay_at(ema_decay, state.step), 1.0)  # a skipped step keeps it too
             ema_params = update_ema(ema_params, params, decay)
 
+        sigma = objective.sigma if weights is None else weights.sigma
+
         def entropy(_):
             samples, sample_mask = error_samples(errors, mask, granularity=objective.granularity)
             flat = jax.lax.all_gather(samples.reshape(-1, samples.shape[-1]), axis_name, tiled=True)
             flat_mask = jax.lax.all_gather(sample_mask.reshape(-1), axis_name, tiled=True)
-            return diagnostics.renyi_entropy(flat, sigma=objective.sigma, where=flat_mask)
+            return diagnostics.renyi_entropy(flat, sigma=sigma, where=flat_mask)
 
         def coupling(_):
             samples, sample_mask = error_samples(errors, mask, granularity=objective.granularity)
@@ -205,7 +214,7 @@ def train_step_fn(
             flat = jax.lax.all_gather(samples.reshape(-1, samples.shape[-1]), axis_name, tiled=True)
             kept = jax.lax.all_gather(sample_mask.reshape(-1), axis_name, tiled=True)
             in_a = jax.lax.all_gather(majority.reshape(-1), axis_name, tiled=True)
-            return diagnostics.coupling_ratio(flat, flat, sigma=objective.sigma, where_a=kept & in_a,
+            return diagnostics.coupling_ratio(flat, flat, sigma=sigma, where_a=kept & in_a,
                                               where_b=kept & ~in_a)
 
         completed = state.step + 1
