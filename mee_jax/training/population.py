@@ -210,14 +210,26 @@ def _stop_member(run_dir: pathlib.Path, step: int, metrics: dict, index: int, la
     kept = f"its last good checkpoint is step {latest}" if latest is not None else "it has no checkpoint"
     message = (f"population member {index} ({run_dir}) stopped at step {step}: non-finite "
                f"{', '.join(f'{k}={v}' for k, v in bad.items()) or 'loss'} ({kept}); the others go on")
-    (run_dir / STOPPED_FILE).write_text(json.dumps({"step": step, "non_finite": bad, "last_checkpoint": latest,
-                                                    "message": message}, indent=2) + "\n")
+    # The values as text ("inf", "nan"): JSON has no numbers for them.
+    record = {"step": step, "non_finite": {key: str(value) for key, value in bad.items()},
+              "last_checkpoint": latest, "message": message}
+    (run_dir / STOPPED_FILE).write_text(json.dumps(record, indent=2) + "\n")
     return message
 
 
 def _prepare_members(configs: Sequence[TrainConfig]):
-    """Every member's data (its own loader), and the policy, validator, step count and mesh they share."""
-    prepared = [single._prepare(config) for config in configs]
+    """Every member's data (its own loader), and the policy, validator, step count and mesh they share.
+
+    Members of one data regime share its episodes in memory (read and shaped once; a 64-member population of
+    seeds holds one copy of the dataset): each gets its own loader over them, with its own seed."""
+    by_regime: dict = {}
+    prepared = []
+    for config in configs:
+        if config.data not in by_regime:
+            by_regime[config.data] = single._prepare(config)
+        dataset_dir, data, policy, validator, total_steps, mesh = by_regime[config.data]
+        data = dataclasses.replace(data, loader=dataclasses.replace(data.loader, seed=config.seed))
+        prepared.append((dataset_dir, data, policy, validator, total_steps, mesh))
     steps = {total for _, _, _, _, total, _ in prepared}
     if len(steps) != 1:
         raise ValueError(f"population members train for different numbers of steps {sorted(steps)} (a regime "
