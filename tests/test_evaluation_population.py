@@ -40,7 +40,8 @@ def test_each_member_acts_in_the_population_as_it_acts_alone():
                          object_state_dim=OBJECT_DIM)
     zeros = jax.tree.map(lambda spec: jnp.zeros(spec.shape, spec.dtype), example_batch(policy.config))
     params = [policy.init(jax.random.key(member), zeros) for member in range(MEMBERS)]
-    tokens = np.arange(TASKS * 4, dtype=np.int32).reshape(TASKS, 4) % 16
+    length = zeros["instruction_tokens"].shape[-1]
+    tokens = np.arange(TASKS * length, dtype=np.int32).reshape(TASKS, length) % 16
     # Open-loop execution of 2-step chunks: the execution state in the carry is per member too.
     member = CheckpointPolicy(policy, stats(), tokens, image_size=8, replan_steps=2)
     population = PopulationPolicy(member, MEMBERS)

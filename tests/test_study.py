@@ -265,15 +265,13 @@ def test_cells_are_packed_into_populations_of_one_kind_with_mse():
                      seeds=(0, 1, 2))
     groups = pack_cells(spec.runs(), population_size=8)
     keys = [[cell.key for cell in group] for group in groups]
-    # MSE and T-MEE cells of both regimes share programs (the regime is a member's data); Ew-TMEE is other
-    # code, so it gets populations of its own; no group exceeds 8; every cell is in exactly one group.
+    # Both regimes' cells share programs (the regime is a member's data); Ew-TMEE is other code than T-MEE, and
+    # MSE joins either. First fit in cell order (regime, seed, arm): the first 8 MSE/T-MEE cells fill group 0,
+    # the Ew-TMEE cells and the 2 MSE cells that come after that group 1, the last 2 T-MEE cells group 2.
     assert sorted(key for group in keys for key in group) == sorted(cell.key for cell in spec.runs())
-    # First fit in cell order: the 12 MSE/T-MEE cells fill 8 then 4, the 6 Ew-TMEE cells one group between.
-    assert [len(group) for group in groups] == [8, 6, 4]
-    for group in groups:
-        losses = {cell.config.loss for cell in group}
-        assert len(group) <= 8 and (losses <= {"mse", "tmee"} or losses == {"ew_tmee"})
-    assert sum(len(group) for group in groups if {c.config.loss for c in group} == {"ew_tmee"}) == 6
+    assert [len(group) for group in groups] == [8, 8, 2]
+    losses = [sorted(cell.config.loss for cell in group) for group in groups]
+    assert losses == [["mse"] * 4 + ["tmee"] * 4, ["ew_tmee"] * 6 + ["mse"] * 2, ["tmee"] * 2]
     assert pack_cells(spec.runs(), population_size=1) == [[cell] for cell in spec.runs()]
     # A run of epochs (no fixed step count: its length depends on its regime's dataset) runs alone.
     epochs = StudySpec(base=dataclasses.replace(PRESETS["demo"], steps=None), arms=spec.arms, regimes=regimes,
