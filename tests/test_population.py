@@ -10,12 +10,14 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from mee_jax.data.loader import save_dataset_statistics
 from mee_jax.data.rlds import write_dataset
 from mee_jax.data.synthetic import SYNTHETIC_OBJECT_STATE_DIM, synthetic_episode
+from mee_jax.losses import Objective, ObjectiveWeights
 from mee_jax.training.config import PRESETS, TrainConfig
 from mee_jax.training.loop import train
 from mee_jax.training.metrics import read_metrics
@@ -153,3 +155,27 @@ def test_sigkill_and_resume_reproduce_the_uninterrupted_population(dataset_dir, 
     # A member directory is an ordinary run: it restores as one.
     assert load_run(killed / "member01_seed1").step == 8
     assert TrainConfig.load(killed / "member01_seed1" / "config.json").seed == 1
+
+
+def _numpy_objective(errors: np.ndarray, alpha: float, sigma: float, started: bool) -> tuple[float, float]:
+    """(total, MEE term) in float64: MSE over all entries + α·T-MEE over the per-step vectors once started."""
+    flat = errors.reshape(-1, errors.shape[-1]).astype(np.float64)
+    squared = np.square(flat[:, None, :] - flat[None, :, :]).sum(-1)
+    tmee = -np.log(np.mean(np.exp(-squared / (2 * sigma**2))))
+    mee = tmee if started and alpha > 0 else 0.0
+    return float(np.mean(flat**2) + (alpha if started else 0.0) * mee), mee
+
+
+def test_traced_weights_give_the_objective_of_those_numbers():
+    """One jitted T-MEE objective with α, σ and the switch step as arrays: each member's numbers give its own
+    loss (NumPy float64 reference), before and after its switch step, and α = 0 (an MSE member) logs no MEE."""
+    errors = np.random.default_rng(0).normal(size=(4, 3, 7)).astype(np.float32)
+    template = Objective(loss="tmee", alpha=0.1, sigma=0.5)
+    objective = jax.jit(lambda weights, step: template(errors, None, step=step, total_steps=6, weights=weights))
+    for alpha, sigma, switch, step in [(0.7, 0.3, 3, 5), (0.7, 0.3, 3, 1), (0.0, 0.8, 3, 5), (2.0, 1.5, 0, 0)]:
+        weights = ObjectiveWeights(jnp.float32(alpha), jnp.float32(sigma), jnp.float32(0.5), jnp.int32(switch))
+        total, terms = objective(weights, jnp.int32(step))
+        expected_total, expected_mee = _numpy_objective(errors, alpha, sigma, started=step >= switch)
+        np.testing.assert_allclose(total, expected_total, rtol=1e-5, err_msg=str((alpha, sigma, step)))
+        np.testing.assert_allclose(terms["mee"], expected_mee, rtol=1e-5, err_msg=str((alpha, sigma, step)))
+        assert float(terms["mee_weight"]) == pytest.approx(alpha if step >= switch else 0.0)
