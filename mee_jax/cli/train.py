@@ -47,21 +47,25 @@ def main() -> None:
 
 def _train_population(config, args) -> None:
     """``--population-seeds``: the config once per seed, trained as one population, then evaluated as one
-    (each member's report in its run directory, as ``eval.py --out`` writes it)."""
+    (each member's success rates logged to its run's TensorBoard and metrics.jsonl, as for a single run)."""
     import dataclasses
 
     from mee_jax.training.population import default_member_dirs, train_population
 
     configs = [dataclasses.replace(config, seed=seed) for seed in args.population_seeds]
-    run_dirs = train_population(configs, default_member_dirs(configs, args.workdir), resume=args.resume)
+    workdirs = None if args.workdir is None else default_member_dirs(configs, args.workdir)
+    run_dirs = train_population(configs, workdirs, resume=args.resume)
     print("member run directories:\n  " + "\n  ".join(str(run_dir) for run_dir in run_dirs))
     if config.eval_trials > 0:
-        from mee_jax.evaluation.population import evaluate_population, write_member_reports
+        from mee_jax.evaluation.population import evaluate_population
         from mee_jax.evaluation.report import format_table
+        from mee_jax.evaluation.tensorboard import log_evaluation
 
         reports = evaluate_population(run_dirs, suites=[config.suite], trials=config.eval_trials)
-        write_member_reports(run_dirs, reports)
-        print(format_table({f"seed {c.seed}": r for c, r in zip(configs, reports)}))
+        for run_dir, report in zip(run_dirs, reports):
+            log_evaluation(run_dir, report)
+        print(format_table({f"{config.policy} + {c.objective.loss}, seed {c.seed}": r
+                            for c, r in zip(configs, reports)}))
 
 
 if __name__ == "__main__":

@@ -248,8 +248,8 @@ def default_member_dirs(configs: Sequence[TrainConfig], workdir: str | pathlib.P
     """Member run directories: ``workdir/member{index:02d}_seed{seed}`` (a population directory), or one
     default run directory each under the cache (:func:`mee_jax.training.loop.default_workdir`)."""
     if workdir is None:
-        return [single.default_workdir(config).with_name(f"{single.default_workdir(config).name}_m{index}")
-                for index, config in enumerate(configs)]
+        named = [single.default_workdir(config) for config in configs]
+        return [path.with_name(f"{path.name}_m{index}") for index, path in enumerate(named)]
     return [pathlib.Path(workdir) / f"member{index:02d}_seed{config.seed}" for index, config in enumerate(configs)]
 
 
@@ -262,6 +262,8 @@ def train_population(
     each what :func:`mee_jax.training.loop.train` writes for one run (plus :data:`STOPPED_FILE` for a member
     stopped on a non-finite step)."""
     objective = population_objective(configs)
+    if workdirs is None and resume:
+        raise ValueError("--resume needs the --workdir of the population to continue")
     workdirs = default_member_dirs(configs, None) if workdirs is None else [pathlib.Path(w) for w in workdirs]
     if len(workdirs) != len(configs) or len(set(workdirs)) != len(workdirs):
         raise ValueError(f"a population of {len(configs)} members needs as many distinct run directories, got "
