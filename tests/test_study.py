@@ -256,3 +256,25 @@ def test_protocol_options_are_study_tokens():
     assert regime.overrides() == {"action_noise": "cauchy", "action_noise_draw": "per_batch"}
     with pytest.raises(StudySpecError, match="action_noise_draw"):
         parse_regimes(["action_noise=cauchy+action_noise_draw=always"])
+
+
+def test_cells_are_packed_into_populations_of_one_kind_with_mse():
+    from mee_jax.study.runner import pack_cells
+
+    regimes = parse_regimes(["standard", "few_shot=0.2"])
+    spec = StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "tmee", "ew_tmee"]), regimes=regimes,
+                     seeds=(0, 1, 2))
+    groups = pack_cells(spec.runs(), population_size=8)
+    keys = [[cell.key for cell in group] for group in groups]
+    # Both regimes' cells share programs (the regime is a member's data); Ew-TMEE is other code than T-MEE, and
+    # MSE joins either. First fit in cell order (regime, seed, arm): the first 8 MSE/T-MEE cells fill group 0,
+    # the Ew-TMEE cells and the 2 MSE cells that come after that group 1, the last 2 T-MEE cells group 2.
+    assert sorted(key for group in keys for key in group) == sorted(cell.key for cell in spec.runs())
+    assert [len(group) for group in groups] == [8, 8, 2]
+    losses = [sorted(cell.config.loss for cell in group) for group in groups]
+    assert losses == [["mse"] * 4 + ["tmee"] * 4, ["ew_tmee"] * 6 + ["mse"] * 2, ["tmee"] * 2]
+    assert pack_cells(spec.runs(), population_size=1) == [[cell] for cell in spec.runs()]
+    # A run of epochs (no fixed step count: its length depends on its regime's dataset) runs alone.
+    epochs = StudySpec(base=dataclasses.replace(PRESETS["demo"], steps=None), arms=spec.arms, regimes=regimes,
+                       seeds=(0,))
+    assert all(len(group) == 1 for group in pack_cells(epochs.runs(), population_size=8))

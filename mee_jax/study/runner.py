@@ -1,14 +1,17 @@
 """Runs every cell of a study: train (resuming an interrupted run), evaluate, record; then the report.
 
-Each cell lives in ``OUT/runs/<regime>/<arm>/seed<N>/``, an ordinary ``train.py`` run directory, plus
+Cells that can share a program (same preset, policy, dataset and loss kind, MSE joining any kind; see
+:func:`pack_cells`) are trained as one population and evaluated as one (:mod:`mee_jax.training.population`,
+:mod:`mee_jax.evaluation.population`), up to ``population_size`` cells at a time; the others run alone. Either
+way each cell lives in ``OUT/runs/<regime>/<arm>/seed<N>/``, an ordinary ``train.py`` run directory, plus
 ``eval.json`` (the fixed initial states) and, for an image-noise regime, ``eval_<noise>.json`` (the same states
 with the test-time corruption). A cell whose files exist is not run again, and a run killed mid-training continues
 from its last checkpoint (bitwise, see :mod:`mee_jax.training.loop`), so a killed study started again with the
 same command finishes with the same ``study.json`` as one that was never interrupted.
 
-Every cell runs in a process of its own under a watchdog (`mee_jax.watchdog`): a cell that fails or stalls
-leaves ``failed.json`` (the message) in its directory, is listed as failed in the report, and the study goes on
-with the others; running it again retries the failed cells.
+Every group (one cell, or a population) runs in a process of its own under a watchdog (`mee_jax.watchdog`): a
+group that fails or stalls leaves ``failed.json`` (the message) in each of its cells' directories, its cells are
+listed as failed in the report, and the study goes on with the others; running it again retries them.
 """
 
 from __future__ import annotations
@@ -67,68 +70,147 @@ def run_cell(cell: RunSpec, run_dir: pathlib.Path, *, trials: int, eval_seed: in
             write_json(run_dir / name, {"trials": trials, "eval_seed": eval_seed, **report})
 
 
+def pack_cells(cells: list[RunSpec], population_size: int) -> list[list[RunSpec]]:
+    """The cells in groups of at most ``population_size`` that one population program can train, in order of
+    first appearance: cells whose configs differ only in what a member may vary
+    (:func:`mee_jax.training.population.population_objective`) and that train for a fixed number of steps (an
+    epoch-based run's length depends on its regime's dataset). Every other cell is a group of its own."""
+    from mee_jax.training.population import population_objective
+
+    groups: list[list[RunSpec]] = []
+    for cell in cells:
+        home = None
+        if population_size > 1 and cell.config.steps is not None:
+            for group in groups:
+                if len(group) < population_size and group[0].config.steps is not None:
+                    try:
+                        population_objective([group[0].config, *(member.config for member in group[1:]),
+                                              cell.config])
+                    except ValueError:
+                        continue
+                    home = group
+                    break
+        if home is None:
+            groups.append([cell])
+        else:
+            home.append(cell)
+    return groups
+
+
+def run_population_cells(cells: list[RunSpec], run_dirs: list[pathlib.Path], *, trials: int,
+                         eval_seed: int | None) -> None:
+    """:func:`run_cell` for cells packed into one population: trains those not finished together (resuming
+    the population if it started), then evaluates, per condition, every cell missing it in one rollout."""
+    from mee_jax.evaluation.population import evaluate_population
+    from mee_jax.training.loop import CONFIG_FILE
+    from mee_jax.training.population import train_population
+
+    for cell, run_dir in zip(cells, run_dirs):
+        check_cell_config(cell, run_dir)
+    training = [(cell, run_dir) for cell, run_dir in zip(cells, run_dirs) if not (run_dir / "summary.json").exists()]
+    if training:
+        # A population writes every member's config before its first step: all or none of them have one.
+        resume = all((run_dir / CONFIG_FILE).exists() for _, run_dir in training)
+        train_population([cell.config for cell, _ in training], [run_dir for _, run_dir in training], resume=resume)
+    # Per condition, every cell that has it is rolled out, so that a resumed study evaluates in the batch layout
+    # an uninterrupted one used (contact dynamics make episodes depend on it); only missing files are written.
+    conditions: dict[str, list[tuple[pathlib.Path, str]]] = {}
+    for cell, run_dir in zip(cells, run_dirs):
+        for condition, name in eval_files(cell).items():
+            conditions.setdefault(condition, []).append((run_dir, name))
+    for condition, members in conditions.items():
+        if all((run_dir / name).exists() for run_dir, name in members):
+            continue
+        noise = None if condition in ("clean", RAW_PARAMS) else condition
+        reports = evaluate_population([run_dir for run_dir, _ in members], suites=[cells[0].config.suite],
+                                      trials=trials, seed=eval_seed, image_noise=noise,
+                                      params="raw" if condition == RAW_PARAMS else "deployed")
+        for (run_dir, name), report in zip(members, reports):
+            if not (run_dir / name).exists():
+                write_json(run_dir / name, {"trials": trials, "eval_seed": eval_seed, **report})
+
+
+def _run_group(cells: list[RunSpec], run_dirs: list[pathlib.Path], *, trials: int, eval_seed: int | None) -> None:
+    if len(cells) == 1:
+        run_cell(cells[0], run_dirs[0], trials=trials, eval_seed=eval_seed)
+    else:
+        run_population_cells(cells, run_dirs, trials=trials, eval_seed=eval_seed)
+
+
 def cell_done(cell: RunSpec, run_dir: pathlib.Path) -> bool:
     return (run_dir / "summary.json").exists() and all((run_dir / n).exists() for n in eval_files(cell).values())
 
 
-def _record_failure(run_dir: pathlib.Path, message: str, exit_code: int | None = None) -> None:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_json(run_dir / FAILED_FILE, {"message": message, "exit_code": exit_code})
+def _group_name(cells: list[RunSpec]) -> str:
+    return cells[0].key if len(cells) == 1 else f"{cells[0].key} + {len(cells) - 1} more (population)"
 
 
-def _cell_process(cell: RunSpec, run_dir: pathlib.Path, trials: int, eval_seed: int | None,
-                  compilation_cache: str | None, stall_timeout: float) -> None:
-    """``run_cell`` in this (fresh) process under a watchdog: XLA's settings first, before JAX starts. A failure
-    or a stall is written to the cell's ``failed.json`` before the process ends."""
+def _record_failure(run_dirs: list[pathlib.Path], message: str, exit_code: int | None) -> None:
+    for run_dir in run_dirs:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(run_dir / FAILED_FILE, {"message": message, "exit_code": exit_code})
+
+
+def _group_process(cells: list[RunSpec], run_dirs: list[pathlib.Path], trials: int, eval_seed: int | None,
+                   compilation_cache: str | None, stall_timeout: float) -> None:
+    """`_run_group` in this (fresh) process under a watchdog: XLA's settings first, before JAX starts. A failure
+    or a stall is written to every cell's ``failed.json`` before the process ends."""
     from envs import platform
 
     platform.configure(compilation_cache=compilation_cache)
     try:
-        with watchdog.watch("study cell", cell.key, timeout=stall_timeout,
-                            on_stall=lambda message: _record_failure(run_dir, message, watchdog.STALLED_EXIT_CODE)):
-            run_cell(cell, run_dir, trials=trials, eval_seed=eval_seed)
+        with watchdog.watch("study", _group_name(cells), timeout=stall_timeout, on_stall=lambda message:
+                            _record_failure(run_dirs, message, watchdog.STALLED_EXIT_CODE)):
+            _run_group(cells, run_dirs, trials=trials, eval_seed=eval_seed)
     except BaseException as error:
-        _record_failure(run_dir, f"{type(error).__name__}: {error}", 1)
+        _record_failure(run_dirs, f"{type(error).__name__}: {error}", 1)
         raise
 
 
-def _run_in_processes(todo: list[RunSpec], run_dir: dict[str, pathlib.Path], jobs: int, finished, *,
+def _run_in_processes(groups: list[list[RunSpec]], run_dir: dict[str, pathlib.Path], jobs: int, finished, *,
                       trials: int, eval_seed: int | None, compilation_cache: str | None, stall_timeout: float):
-    """Runs ``todo`` in fresh processes, ``jobs`` at a time; ``finished(cell, seconds, failure)`` after each."""
+    """Runs ``groups`` in fresh processes, ``jobs`` at a time; ``finished(group, seconds, failure)`` after each
+    (``failure``: None, or the ``failed.json`` content)."""
     context = multiprocessing.get_context("spawn")
-    waiting, running = list(todo), {}
+    waiting, running = list(groups), {}
     while waiting or running:
         while waiting and len(running) < jobs:
-            cell = waiting.pop(0)
-            (run_dir[cell.key] / FAILED_FILE).unlink(missing_ok=True)  # this attempt decides anew
-            process = context.Process(target=_cell_process, name=cell.key, args=(
-                cell, run_dir[cell.key], trials, eval_seed, compilation_cache, stall_timeout))
+            group = waiting.pop(0)
+            dirs = [run_dir[cell.key] for cell in group]
+            for directory in dirs:  # this attempt decides anew
+                (directory / FAILED_FILE).unlink(missing_ok=True)
+            process = context.Process(target=_group_process, name=_group_name(group), args=(
+                group, dirs, trials, eval_seed, compilation_cache, stall_timeout))
             process.start()
-            running[process.sentinel] = (cell, process, time.perf_counter())
+            running[process.sentinel] = (group, process, time.perf_counter())
         for sentinel in multiprocessing.connection.wait(list(running)):
-            cell, process, began = running.pop(sentinel)
+            group, process, began = running.pop(sentinel)
             process.join()
             failure = None
             if process.exitcode != 0:
-                failure = read_failure(run_dir[cell.key])
+                failure = read_failure(run_dir[group[0].key])
                 if failure is None:  # ended before it could say why (killed, out of memory)
                     failure = {"message": f"its process ended with exit code {process.exitcode}",
                                "exit_code": process.exitcode}
-                    _record_failure(run_dir[cell.key], failure["message"], process.exitcode)
-            finished(cell, time.perf_counter() - began, failure)
+                    _record_failure([run_dir[cell.key] for cell in group], failure["message"], process.exitcode)
+            finished(group, time.perf_counter() - began, failure)
 
 
 def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, eval_seed: int | None = None,
-              jobs: int = 1, compilation_cache: str | pathlib.Path | None = None,
+              jobs: int = 1, compilation_cache: str | pathlib.Path | None = None, population_size: int = 16,
               stall_timeout: float = watchdog.DEFAULT_TIMEOUT_S) -> dict:
-    """Runs every cell of ``spec`` not yet done under ``out_dir`` (``jobs`` at a time, each in its own process),
-    writing the report after each; returns the final ``study.json`` content (failed cells under ``failed``)."""
+    """Runs every cell of ``spec`` not yet done under ``out_dir``, packed into populations of at most
+    ``population_size`` cells (:func:`pack_cells`; 1: every cell alone), ``jobs`` groups at a time, each in its
+    own process; writes the report after each group; returns the final ``study.json`` content (failed cells
+    under ``failed``)."""
     from mee_jax.study.report import write_report
 
     if trials < 1:
         raise StudySpecError(f"trials must be >= 1, got {trials}")
     if jobs < 1:
         raise StudySpecError(f"jobs must be >= 1, got {jobs}")
+    if population_size < 1:
+        raise StudySpecError(f"population_size must be >= 1, got {population_size}")
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cells = spec.runs()
@@ -137,27 +219,31 @@ def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, 
         check_cell_config(cell, run_dir[cell.key])
     write_json(out_dir / "spec.json", {**spec.to_dict(), "trials": trials, "eval_seed": eval_seed})
     todo = [cell for cell in cells if not cell_done(cell, run_dir[cell.key])]
+    # Packed over every cell, then the groups with work left: a resumed study forms the groups it formed first.
+    groups = [group for group in pack_cells(cells, population_size)
+              if any(not cell_done(cell, run_dir[cell.key]) for cell in group)]
     print(f"study in {out_dir}: {len(cells)} runs ({len(spec.arms)} objectives × {len(spec.regimes)} regimes × "
-          f"{len(spec.seeds)} seeds), {len(cells) - len(todo)} done, {len(todo)} to run", flush=True)
+          f"{len(spec.seeds)} seeds), {len(cells) - len(todo)} done, {len(todo)} to run in {len(groups)} "
+          f"program(s)", flush=True)
     timings_path = out_dir / "timings.json"
     timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
-    count = iter(range(1, len(todo) + 1))
+    count = iter(range(1, len(groups) + 1))
 
-    def finished(cell: RunSpec, seconds: float, failure: dict | None) -> None:
-        index = next(count)
+    def finished(group: list[RunSpec], seconds: float, failure: dict | None) -> None:
+        index, name = next(count), _group_name(group)
         if failure is None:
-            timings[cell.key] = round(seconds, 1)
+            timings[name] = round(seconds, 1)
             write_json(timings_path, timings)
         report = write_report(spec, out_dir, trials=trials, eval_seed=eval_seed)
         outcome = "done" if failure is None else f"FAILED ({failure['message']})"
-        print(f"[{index}/{len(todo)}] {cell.key} {outcome} in {seconds:.0f} s; {report['progress']}", flush=True)
+        print(f"[{index}/{len(groups)}] {name} {outcome} in {seconds:.0f} s; {report['progress']}", flush=True)
 
     # Processes sharing one accelerator: none preallocates (the default takes 75% of the card at the first
     # operation, and this process computes the report's entropies too), and each is capped at a slice of its
     # memory. Both are ignored on a CPU, and must be set before this process's first JAX operation.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / (jobs + 1):.2f}")
-    _run_in_processes(todo, run_dir, jobs, finished, trials=trials, eval_seed=eval_seed,
+    _run_in_processes(groups, run_dir, jobs, finished, trials=trials, eval_seed=eval_seed,
                       compilation_cache=None if compilation_cache is None else str(compilation_cache),
                       stall_timeout=stall_timeout)
     return write_report(spec, out_dir, trials=trials, eval_seed=eval_seed)
