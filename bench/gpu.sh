@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Every GPU table of issue 14 §3 (and the physics-stability run of issue 17 §4), in stages that each fit one
-# device call of under 10 minutes. Run from the repository root on the device machine, with the wheels made by
+# Every GPU table of bench/results (losses, environments, models, the train step's MEE cost, physics stability),
+# in stages that each fit one device call of under 10 minutes. Run from the repository root on the device machine, with the wheels made by
 # `../shared/tools/device-wheels` in .whl/ (carried with the call); results go to $OUT (or OUT_DIR below).
 #
 #   bash bench/gpu.sh BUDGET_S STAGE...

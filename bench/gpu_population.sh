@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The population table of issue 25 on one GPU, unattended, in under 10 minutes: bench/population.py with the demo
+# The population table (bench/results/population_*.md) on one GPU, unattended, in under 10 minutes: bench/population.py with the demo
 # preset's Spatial dataset (built on the card first), P = 1, 4, 16, 64 against 1 and 4 separate runs, then the
 # 16-member evaluation against the scripted expert's rollout of the same 800 episodes. Run from the repository
 # root on the device machine, with the wheels made by `../shared/tools/device-wheels` in .whl/ (as bench/gpu.sh).

@@ -2,13 +2,13 @@
 # MSE vs MSE + α·T-MEE on one accelerator: the paper-small BC-Transformer (or any preset) on the Spatial suite,
 # several arms (objective × seed) trained side by side as processes sharing the card, then evaluated on 50 fixed
 # initial states per task. Every stage is timed; a stage that runs out of its time budget is stopped and the
-# next stage works from the last checkpoint, so a short lease still gives a (partial, labelled) result.
+# next stage works from the last checkpoint, so a short time budget still gives a (partial, labelled) result.
 #
 #   bench/paper_small.sh OUT_DIR [STEPS] [IMAGE_SIZE] [DEMOS_PER_TASK] [TRAIN_BUDGET_S] [EVAL_BUDGET_S]
 #
 # Environment:
 #   ARMS         space-separated LOSS:SEED pairs (default "mse:0 tmee:0")
-#   STAGES       comma-separated subset of build,train,eval,report (default all), so that one lease can run
+#   STAGES       comma-separated subset of build,train,eval,report (default all), so that one budget can run
 #                them as separate calls on the same warm machine
 #   TRAIN_FLAGS  extra train.py flags for every arm (e.g. "--binarize-gripper true --lr-schedule cosine")
 #   PRESET       train.py preset (default paper-small); ALPHA the MEE weight (default 1.0, the appendix's Spatial α)

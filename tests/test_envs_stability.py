@@ -1,4 +1,4 @@
-"""Physics stability (issue 17 §4): the cause of the random-action blow-ups, its fix in the scenes, and divergence
+"""Physics stability: the cause of the random-action blow-ups, its fix in the scenes, and divergence
 detection in `Env.step`.
 
 The cause: MJX integrates the gyroscopic force ω × Iω explicitly, so a small free body with unequal principal
