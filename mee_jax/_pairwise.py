@@ -295,6 +295,9 @@ def _blockwise(x, y, a, b, sigma, block_rows):
 
 
 def _gram(x, y, a, b, sigma, block_rows):
+    # Re-centred on the mean: the Gram form's rounding grows with ‖x̃‖², which the nearest point's centre can
+    # double. Where ``auto`` takes this form every kept point is within 8σ, so no outlier can move the mean.
+    x, y = _centred(x, y, a, b, centre="mean")
     return _streamed(x, y, a, b, sigma, block_rows, "gram")
 
 
@@ -313,7 +316,13 @@ def _nearest_kept_point(points: jax.Array, keep: jax.Array) -> jax.Array:
     return jnp.where(jnp.any(keep), nearest, jnp.zeros_like(nearest))
 
 
-def _centred(x, y, log_weight_x, log_weight_y):
+def _kept_mean(points: jax.Array, keep: jax.Array) -> jax.Array:
+    """(D,) mean of the kept rows of (n, D) ``points``; 0 where none is kept."""
+    kept = jnp.where(keep[:, None], points, jnp.zeros_like(points))
+    return jnp.sum(kept, axis=0) / jnp.maximum(jnp.sum(keep, dtype=points.dtype), 1)
+
+
+def _centred(x, y, log_weight_x, log_weight_y, centre: str = "nearest"):
     """x and y shifted by the kept point (log-weight > −inf) of x and y together nearest the origin, dropped
     points set to 0.
 
@@ -323,12 +332,11 @@ def _centred(x, y, log_weight_x, log_weight_y):
     carries no gradient: the kernel sum is invariant to a common shift of x and y, so its derivative through the
     shift is exactly 0, and a dropped point's values reach neither the shift nor anything else."""
     keep_x, keep_y = log_weight_x > -jnp.inf, log_weight_y > -jnp.inf
+    pick = _nearest_kept_point if centre == "nearest" else _kept_mean
     if x is y:  # a self-sum: one pass over the points kept on either side
-        centre = _nearest_kept_point(x, keep_x | keep_y)
+        centre = pick(x, keep_x | keep_y)
     else:
-        centre = _nearest_kept_point(
-            jnp.concatenate([x, y], axis=0), jnp.concatenate([keep_x, keep_y], axis=0)
-        )
+        centre = pick(jnp.concatenate([x, y], axis=0), jnp.concatenate([keep_x, keep_y], axis=0))
     centre = jax.lax.stop_gradient(centre)
     # The centre is rounded to one bit less than its dtype holds (any shift will do). Without an op between them,
     # XLA may fuse the centre's computation into each consumer of x − c, and the CPU backend may contract an
