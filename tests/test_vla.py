@@ -91,9 +91,9 @@ def test_pi0_expert_mask_state_sees_prefix_and_itself_actions_see_all():
 def test_backbone_prefix_never_sees_the_suffix():
     """Changing the suffix tokens changes the suffix's hidden states and none of the prefix's; changing a word of
     the instruction changes the prefix."""
-    config = miniature("vla_oft").config
+    policy = miniature("vla_oft")
+    config, batch = policy.config, batch_of(policy)
     model = backbone.Backbone(config)
-    batch = batch_of(make_policy("vla_oft", "tiny", **MINIATURE, **HEAD_MINIATURE["vla_oft"]))
     rng = np.random.default_rng(0)
     suffix = jnp.asarray(rng.normal(size=(3, 4, config.width)), jnp.float32)
     blocks = jnp.ones(4, jnp.int32)

@@ -101,10 +101,10 @@ class DiTActionHead(nn.Module):
         """context (N, C, Wc), context_valid (N, C), state (N, S), noisy (N, K, D), time (N,) -> (N, K, D)."""
         c = self.config
         w, (n, k, _) = c.head_width, noisy.shape
-        buckets = time_buckets(time)
-        embedding = MLP((w, w), name="timestep")(timestep_embedding(buckets, w))  # (N, W)
+        sinusoid = timestep_embedding(time_buckets(time), w)  # (N, W)
+        embedding = MLP((w, w), name="timestep")(sinusoid)
         # The action encoder mixes each noisy action with the bucketed time (GR00T's W1, W2, W3).
-        tau = jnp.broadcast_to(timestep_embedding(buckets, w)[:, None], (n, k, w))
+        tau = jnp.broadcast_to(sinusoid[:, None], (n, k, w))
         actions = nn.Dense(w)(nn.swish(nn.Dense(w)(jnp.concatenate([nn.Dense(w)(noisy), tau], axis=-1))))
         actions = actions + self.param("action_positions", nn.initializers.normal(0.02), (k, w))
         state_token = MLP((w, w), name="state")(state)[:, None]
