@@ -418,7 +418,7 @@ def log_kernel_sum(
     if method == "gram":
         return _gram(*operands, block_rows)
     return jax.lax.cond(
-        gram_is_exact(x, y, sigma),
+        gram_is_exact(*_centred(x, y, log_weight_x, log_weight_y, centre="mean"), sigma),  # the Gram form's frame
         lambda *ops: _gram(*ops, block_rows),
         lambda *ops: _blockwise(*ops, block_rows),
         *operands,

@@ -202,7 +202,7 @@ def test_auto_picks_gram_only_where_it_is_exact():
     }
     for (scale, sigma), expected in cases.items():
         x = points(10, (20, 24), scale, offset=3.0 * scale)
-        centred, _ = _pairwise._centred(x, x, a, a)
+        centred, _ = _pairwise._centred(*_pairwise._centred(x, x, a, a), a, a, centre="mean")  # the Gram form's
         assert bool(_pairwise.gram_is_exact(centred, centred, jnp.float32(sigma))) == expected, (scale, sigma)
         np.testing.assert_allclose(
             _pairwise.log_kernel_sum(x, x, a, a, sigma), np_log_kernel_sum(x, x, a, a, sigma)[0], rtol=1e-5
