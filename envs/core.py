@@ -66,7 +66,8 @@ class State:
     """One environment's state (add leading axes when batched).
 
     ``info``: ``success`` bool, ``step`` int32 (control steps taken), ``task_id`` int32, ``invalid_action`` bool
-    (the last action had a NaN/inf and was replaced by a no-op), ``physics_error`` bool (the simulation diverged:
+    (the last action had a NaN/inf and was replaced by a no-op), ``invalid_actions`` int32 (how many of the
+    episode's actions were), ``physics_error`` bool (the simulation diverged:
     a velocity passed ``MAX_SPEED`` at some physics step, or a value stopped being finite; the state stays the last
     good one and the episode ends), ``max_speed`` float32 (the largest |qvel| component over the last control
     step's physics steps; inf if it was not finite), ``gripper_command`` float32 (last valid gripper action, the
@@ -194,6 +195,7 @@ class Env:
             "step": jnp.zeros((), jnp.int32),
             "task_id": task_id,
             "invalid_action": jnp.zeros((), bool),
+            "invalid_actions": jnp.zeros((), jnp.int32),
             "physics_error": jnp.zeros((), bool),
             "max_speed": jnp.zeros((), jnp.float32),
             "gripper_command": jnp.full((), -1.0, jnp.float32),
@@ -229,7 +231,9 @@ class Env:
         success = self.goal_reached(data, state.info["task_id"])
         step = state.info["step"] + 1
         done = success | physics_error | (step >= self.max_steps)
-        info = dict(state.info, success=success, step=step, invalid_action=invalid, physics_error=physics_error,
+        invalid_actions = state.info["invalid_actions"] + invalid.astype(jnp.int32)
+        info = dict(state.info, success=success, step=step, invalid_action=invalid, invalid_actions=invalid_actions,
+                    physics_error=physics_error,
                     max_speed=jnp.where(jnp.isnan(max_speed), jnp.inf, max_speed), gripper_command=action[6])
         return State(data, self._observe(data), success.astype(jnp.float32), done, info)
 

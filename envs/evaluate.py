@@ -37,8 +37,9 @@ def initial_state_batch(env: Env, trials: int, seed: int = EVALUATION_SEED, phys
 def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SEED, rng_seed: int = 0,
                    policy_carry=None, tasks_per_batch: int | None = None, physics: str | None = None,
                    on_progress: Callable[[str], None] | None = None) -> dict:
-    """{"success_rate", "physics", "tasks": [{"instruction", "successes", "trials", "success_rate"}]} for one
-    suite.
+    """{"success_rate", "physics", "tasks": [{"instruction", "successes", "trials", "success_rate"}],
+    "invalid_action_episodes"} for one suite (the last: episodes in which the policy gave a non-finite action,
+    which the environment executed as a no-op; a warning line says so when there are any).
 
     ``physics``: the engine (`envs.physics`: ``mjx`` or ``c``; default ``c`` on a CPU, ``mjx`` on an accelerator).
 
@@ -57,21 +58,27 @@ def evaluate_suite(env: Env, policy, trials: int = 50, seed: int = EVALUATION_SE
     everything = initial_state_batch(env, trials, seed, physics)
     batch = tasks_per_batch * trials
     parts = [slice(first, first + batch) for first in range(0, env.num_tasks * trials, batch)]
-    began, done = time.perf_counter(), []
+    began, done, invalid = time.perf_counter(), [], []
     show = on_progress or _print_progress
     show(f"{env.suite.name}: 0/{env.num_tasks * trials} episodes, starting")
     for part in parts:
         states = jax.tree.map(operator.itemgetter(part), everything)
         states = spread_over_devices(states) if physics == "mjx" else states  # C runs its own threads
-        done.append(np.asarray(rollout(env, policy, states, env.max_steps, jax.random.PRNGKey(rng_seed),
-                                       policy_carry=policy_carry).success))
+        result = rollout(env, policy, states, env.max_steps, jax.random.PRNGKey(rng_seed), policy_carry=policy_carry)
+        done.append(np.asarray(result.success))
+        invalid.append(np.asarray(result.invalid_actions))
         show(_progress_line(env.suite.name, np.concatenate(done), env.num_tasks * trials,
                             time.perf_counter() - began))
     success = np.concatenate(done)
     successes = success.reshape(env.num_tasks, trials).sum(axis=1)
     tasks = [{"instruction": instruction, "successes": int(s), "trials": trials, "success_rate": float(s) / trials}
              for instruction, s in zip(env.instructions, successes)]
-    return {"success_rate": float(successes.sum()) / (trials * env.num_tasks), "physics": physics, "tasks": tasks}
+    invalid_episodes = int((np.concatenate(invalid) > 0).sum())
+    if invalid_episodes:
+        show(f"{env.suite.name}: warning: the policy gave a non-finite action (executed as a no-op) in "
+             f"{invalid_episodes} of {success.size} episodes")
+    return {"success_rate": float(successes.sum()) / (trials * env.num_tasks), "physics": physics, "tasks": tasks,
+            "invalid_action_episodes": invalid_episodes}
 
 
 def _progress_line(suite: str, success: np.ndarray, total: int, seconds: float) -> str:

@@ -19,7 +19,8 @@ from envs.core import Env, State
 
 
 class RolloutResult(NamedTuple):
-    """Per-episode ``success`` (N,) bool and ``length`` (N,) int32 (control steps until done); with ``record``,
+    """Per-episode ``success`` (N,) bool, ``length`` (N,) int32 (control steps until done) and
+    ``invalid_actions`` (N,) int32 (actions with a NaN/inf, executed as no-ops); with ``record``,
     ``trajectory``: batch-major per-step arrays (N, max_steps, ...) — ``image``, ``wrist_image``, ``state`` (the
     observation the action was chosen from), ``action``, ``active`` (the episode was still running at that step),
     and ``done``, ``success`` (after the step). Without ``record``, ``trajectory`` is None."""
@@ -27,6 +28,7 @@ class RolloutResult(NamedTuple):
     success: jax.Array
     length: jax.Array
     trajectory: dict | None = None
+    invalid_actions: jax.Array | None = None
 
 
 def spread_over_devices(batch):
@@ -92,7 +94,7 @@ def rollout(env: Env, policy, initial_states: State, max_steps: int, rng: jax.Ar
         buffer = jax.tree.map(lambda x: jnp.zeros((max_steps, *x.shape), x.dtype), shapes)
     end, (final, _), buffer = jax.lax.while_loop(unfinished, advance, (jnp.zeros((), jnp.int32), carry, buffer))
     if not record:
-        return RolloutResult(final.info["success"], final.info["step"])
+        return RolloutResult(final.info["success"], final.info["step"], invalid_actions=final.info["invalid_actions"])
     # The steps after the loop ended record the frozen final states, as a full-length loop would (with zero
     # actions: what a policy would do in a finished episode is never used).
     frozen = dict(final.obs, action=jnp.zeros_like(buffer["action"][0]), active=jnp.zeros_like(final.done),
@@ -101,4 +103,4 @@ def rollout(env: Env, policy, initial_states: State, max_steps: int, rng: jax.Ar
     trajectory = jax.tree.map(
         lambda rows, row: jnp.swapaxes(jnp.where(after_end.reshape(-1, *([1] * row.ndim)), row[None], rows), 0, 1),
         buffer, frozen)
-    return RolloutResult(final.info["success"], final.info["step"], trajectory)
+    return RolloutResult(final.info["success"], final.info["step"], trajectory, final.info["invalid_actions"])

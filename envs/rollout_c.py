@@ -94,9 +94,11 @@ def rollout(env: Env, policy, initial_states: State, max_steps: int, rng: jax.Ar
                                                 success=info["success"])))
                 clock.lap("record")
             step += 1
+    invalid_actions = state.info["invalid_actions"]
     if not record:
-        return RolloutResult(state.info["success"], state.info["step"])
-    return RolloutResult(state.info["success"], state.info["step"], _trajectory(rows, state, max_steps))
+        return RolloutResult(state.info["success"], state.info["step"], invalid_actions=invalid_actions)
+    return RolloutResult(state.info["success"], state.info["step"], _trajectory(rows, state, max_steps),
+                         invalid_actions)
 
 
 class _Clock:

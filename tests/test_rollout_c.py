@@ -20,6 +20,8 @@ from envs.evaluate import evaluate_suite, initial_state_batch
 
 pytestmark = pytest.mark.slow  # each MJX rollout compiles for minutes on a small CPU; the C side for seconds
 
+# The floating-gripper suites; the Bridge arm's engines and expert are tested in test_envs_bridge.py.
+LIBERO_SUITES = ("spatial", "object", "goal", "long")
 NUM_ENVS = 2
 HORIZON = 8
 # Largest gap between the engines over HORIZON control steps of random actions (metres for positions,
@@ -40,7 +42,7 @@ def _replay(actions: jax.Array) -> ReplayPolicy:
     return ReplayPolicy(lambda num_envs: jnp.zeros((), jnp.int32), lambda t, state, rng: (t + 1, actions[t]))
 
 
-@pytest.mark.parametrize("suite", envs.SUITES)
+@pytest.mark.parametrize("suite", LIBERO_SUITES)
 def test_mjx_and_c_agree_on_the_same_actions(suite):
     env = envs.make(suite, render=False)
     states = physics.initial_states(env, 1, NUM_ENVS, physics="mjx")
@@ -59,7 +61,7 @@ def test_mjx_and_c_agree_on_the_same_actions(suite):
     assert np.abs(moved).max() > 0.02
 
 
-@pytest.mark.parametrize("suite", envs.SUITES)
+@pytest.mark.parametrize("suite", LIBERO_SUITES)
 def test_experts_succeed_under_c_physics(suite):
     """Every task's expert succeeds from its first evaluation states (the 50-state rates:
     bench/results/rollouts_cpu.md)."""
@@ -97,3 +99,15 @@ def test_c_rollouts_are_deterministic_whatever_the_threads():
     # After the last episode's end the loop stopped: zero actions (before it, a finished episode's rows hold what
     # the policy chose, as under MJX, and are never used).
     assert not trajectory["action"][:, length.max():].any()
+
+
+def test_an_evaluation_counts_the_episodes_with_non_finite_actions():
+    """A policy that gives NaN actions in one environment of two: the environment executes no-ops, the episode
+    counts as one with invalid actions, under both engines' result alike (`RolloutResult.invalid_actions`)."""
+    env = envs.make("spatial", render=False)
+    actions = jnp.zeros((env.max_steps, env.num_tasks, 7)).at[:3, 0].set(jnp.nan)  # env 0: 3 NaN actions
+    report = evaluate_suite(env, _replay(actions), trials=1, physics="c")
+    assert report["invalid_action_episodes"] == 1
+    states = initial_state_batch(env, 1, physics="c")
+    result = rollout_c.rollout(env, _replay(actions), states, 5, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(result.invalid_actions), [3] + [0] * (env.num_tasks - 1))
