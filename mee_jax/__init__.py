@@ -6,7 +6,18 @@ The top level holds the losses and diagnostics only (they import nothing but JAX
 """
 
 from mee_jax.diagnostics import coupling_ratio, information_potential, mee_force, renyi_entropy
-from mee_jax.losses import MEE_LOSSES, Objective, cw_tmee, error_samples, ew_tmee, mse, tmee
+from mee_jax.losses import (
+    MEE_LOSSES,
+    Objective,
+    cw_tmee,
+    error_samples,
+    ew_tmee,
+    huber,
+    l1,
+    mse,
+    tmee,
+    variance_penalty,
+)
 
 __all__ = [
     "MEE_LOSSES",
@@ -15,11 +26,14 @@ __all__ = [
     "cw_tmee",
     "error_samples",
     "ew_tmee",
+    "huber",
     "information_potential",
+    "l1",
     "mee_force",
     "mse",
     "renyi_entropy",
     "tmee",
+    "variance_penalty",
 ]
 __version__ = "0.1.0"
 

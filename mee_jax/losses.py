@@ -38,7 +38,8 @@ import numpy as np
 from mee_jax import _collectives, _pairwise
 from mee_jax._pairwise import Method
 
-LossName = Literal["mse", "tmee", "cw_tmee", "ew_tmee"]
+LossName = Literal["mse", "tmee", "cw_tmee", "ew_tmee", "variance"]
+BaseLossName = Literal["mse", "l1", "huber"]
 Granularity = Literal["step", "chunk", "window"]
 GRANULARITIES: tuple[str, ...] = ("step", "chunk", "window")
 # ``cw_tmee(sigma_w=ADAPTIVE)``: σ_w = √(N / ADAPTIVE_SIGMA_W_SCALE), N the kept samples (the authors' code).
@@ -306,6 +307,117 @@ def ew_tmee(
 MEE_LOSSES = {"tmee": tmee, "cw_tmee": cw_tmee, "ew_tmee": ew_tmee}
 
 
+@functools.partial(jax.jit, static_argnames=("axis_name",))
+def _variance_penalty(errors: jax.Array, sigma: float | jax.Array, where: jax.Array | None,
+                      axis_name: str | None) -> jax.Array:
+    samples, mask, count = _kept_samples(errors, where, axis_name)
+    kept = mask[:, None]
+    mean = jnp.sum(samples, axis=0) / jnp.maximum(count, 1)  # (D,)
+    # Two passes (mean, then squared deviations): no cancellation for errors far from 0.
+    deviations = jnp.where(kept, samples - mean, 0.0)  # (N, D)
+    variance_sum = jnp.sum(jnp.square(deviations)) / jnp.maximum(count, 1)
+    return variance_sum / jnp.square(jnp.asarray(sigma, samples.dtype))
+
+
+def variance_penalty(
+    errors: jax.Array,
+    *,
+    sigma: float | jax.Array = 0.5,
+    where: jax.Array | None = None,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """T-MEE's second-order expansion: the summed per-dimension variance of the errors over σ².
+
+        Var-penalty = Σ_d Var(e_d) / σ²,   Var the population variance (1/N) over the N kept samples.
+
+    Expanding the kernel to first order, 1/N² Σ_ij exp(−‖e_i − e_j‖²/2σ²) ≈ 1 − Σ_d Var(e_d)/σ², so
+    T-MEE = −log(...) → Σ_d Var(e_d)/σ² as σ → ∞ (relative error of order Σ_d Var(e_d)/σ²). As a control it has
+    T-MEE's scale at the errors of a trained policy but none of its heavy-tail robustness.
+
+    Args: ``errors``, ``sigma``, ``where`` and ``axis_name`` as :func:`tmee` (σ checked the same way).
+
+    Returns: as :func:`tmee` (0 when no sample is kept).
+    """
+    _check_bandwidth("sigma", sigma)
+    return _variance_penalty(errors, sigma, where, axis_name)
+
+
+def _mean_over_kept(
+    elementwise: Callable[[jax.Array], jax.Array],
+    predictions: jax.Array,
+    targets: jax.Array,
+    where: jax.Array | None,
+    axis_name: str | None,
+) -> jax.Array:
+    """Mean of ``elementwise(prediction − target)`` over kept samples and all D dimensions, as :func:`mse`
+    computes its mean (dropped samples zeroed first; global under ``axis_name``)."""
+    predictions, targets = jnp.asarray(predictions), jnp.asarray(targets)
+    dtype = _compute_dtype(jnp.result_type(predictions, targets))
+    errors, mask = _flatten(predictions.astype(dtype) - targets.astype(dtype), where, "predictions - targets")
+    total = jnp.sum(jnp.where(mask[:, None], elementwise(jnp.where(mask[:, None], errors, 0.0)), 0.0))
+    count = jnp.sum(mask, dtype=dtype) * errors.shape[-1]
+    if axis_name is not None:
+        total = _collectives.sum_replicated(total, axis_name)
+        count = jax.lax.psum(count, axis_name)
+    return total / jnp.maximum(count, 1)
+
+
+@functools.partial(jax.jit, static_argnames=("axis_name",))
+def l1(
+    predictions: jax.Array,
+    targets: jax.Array,
+    *,
+    where: jax.Array | None = None,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """Mean absolute error over kept samples and all D dimensions (the base loss of OpenVLA-OFT).
+
+    Args and returns: as :func:`mse`.
+    """
+    return _mean_over_kept(jnp.abs, predictions, targets, where, axis_name)
+
+
+@functools.partial(jax.jit, static_argnames=("axis_name",))
+def _huber(predictions: jax.Array, targets: jax.Array, delta: float | jax.Array, where: jax.Array | None,
+           axis_name: str | None) -> jax.Array:
+    def elementwise(error: jax.Array) -> jax.Array:
+        size = jnp.abs(error)
+        delta_ = jnp.asarray(delta, error.dtype)
+        return jnp.where(size <= delta_, 0.5 * jnp.square(error), delta_ * (size - 0.5 * delta_))
+
+    return _mean_over_kept(elementwise, predictions, targets, where, axis_name)
+
+
+def huber(
+    predictions: jax.Array,
+    targets: jax.Array,
+    *,
+    delta: float | jax.Array = 1.0,
+    where: jax.Array | None = None,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """Mean Huber loss over kept samples and all D dimensions (PyTorch's ``HuberLoss`` convention):
+
+        h(x) = x²/2 for |x| ≤ δ,   δ·(|x| − δ/2) beyond,
+
+    quadratic for small errors and linear (gradient bounded by δ) for large ones.
+
+    Args: as :func:`mse`, plus ``delta`` δ > 0 (checked when a Python/NumPy scalar).
+
+    Returns: as :func:`mse`.
+    """
+    _check_bandwidth("delta", delta)
+    return _huber(predictions, targets, delta, where, axis_name)
+
+
+# The regularisers an Objective adds to its base loss: the MEE losses and T-MEE's quadratic expansion.
+REGULARISERS: tuple[str, ...] = (*MEE_LOSSES, "variance")
+# The loss names an Objective accepts: "mse" (no regulariser) or a regulariser.
+OBJECTIVE_LOSSES: tuple[str, ...] = ("mse", *REGULARISERS)
+# The data-fitting term of an Objective.
+BASE_LOSSES: tuple[str, ...] = ("mse", "l1", "huber")
+
+
 def error_samples(
     errors: jax.Array, where: jax.Array | None = None, *, granularity: Granularity = "step"
 ) -> tuple[jax.Array, jax.Array]:
@@ -366,7 +478,7 @@ class Objective:
     during the warm-up, so that neither its value nor its gradient is computed there.
 
     Attributes:
-      loss: "mse" (α ≡ 0), "tmee", "cw_tmee" or "ew_tmee".
+      loss: "mse" (α ≡ 0), "tmee", "cw_tmee", "ew_tmee" or "variance" (:func:`variance_penalty`).
       alpha: MEE weight after warm-up, finite and ≥ 0 (paper: 0.01, 0.1 or 1.0).
       sigma: kernel bandwidth, finite and > 0 (paper: 0.5).
       sigma_w: bandwidth of the reliability weights of the weighted variants, finite and > 0 (paper: 0.5).
@@ -375,6 +487,13 @@ class Objective:
       adaptive_sigma_w: Cw-TMEE with σ_w = √(N/1000) of the N kept samples (the authors' code) instead of the
         fixed ``sigma_w`` (the paper); only for ``loss="cw_tmee"``, where it is refused otherwise (it would
         change nothing, and Ew-TMEE's authors' bandwidth is not known here). See docs/protocol.md.
+      base_loss: the data-fitting term in place of MSE: "mse", "l1" (:func:`l1`) or "huber" (:func:`huber`).
+        ``loss`` names the regulariser added to it ("mse": none; "variance": :func:`variance_penalty`).
+      huber_delta: Huber's δ, finite and > 0 (used by ``base_loss="huber"``).
+      match_gradient_scale: the control "base loss at the regulariser's gradient scale": the regulariser is
+        never trained; at the switch step the train step measures r = ‖∇(base + α·MEE)‖ / ‖∇base‖ (parameter
+        gradients of that step's batch) and trains r·base from then on (``base_scale`` in ``__call__``). Needs
+        a regulariser ``loss`` and ``alpha`` > 0.
     """
 
     loss: LossName = "tmee"
@@ -384,10 +503,14 @@ class Objective:
     warmup_fraction: float = 1.0 / 3.0
     granularity: Granularity = "step"
     adaptive_sigma_w: bool = False
+    base_loss: BaseLossName = "mse"
+    huber_delta: float = 1.0
+    match_gradient_scale: bool = False
 
     def __post_init__(self):
-        if self.loss not in ("mse", *MEE_LOSSES):
-            raise ValueError(f"loss must be one of mse, {', '.join(MEE_LOSSES)}; got {self.loss!r}")
+        if self.loss not in OBJECTIVE_LOSSES:
+            raise ValueError(f"loss must be one of {', '.join(OBJECTIVE_LOSSES)}; got {self.loss!r}")
+        self._check_control_fields()
         if self.granularity not in GRANULARITIES:
             raise ValueError(
                 f"granularity must be one of {', '.join(GRANULARITIES)}; got {self.granularity!r}"
@@ -403,6 +526,36 @@ class Objective:
         _check_positive("sigma", self.sigma)
         _check_positive("sigma_w", self.sigma_w)
 
+    def _check_control_fields(self) -> None:
+        """Refuses a bad base loss, δ or gradient-scale control (the fields of the study's control arms)."""
+        if self.base_loss not in BASE_LOSSES:
+            raise ValueError(f"base_loss must be one of {', '.join(BASE_LOSSES)}; got {self.base_loss!r}")
+        _check_positive("huber_delta", self.huber_delta)
+        if type(self.match_gradient_scale) is not bool:
+            raise ValueError(f"match_gradient_scale must be true or false, got {self.match_gradient_scale!r}")
+        if self.match_gradient_scale and (self.loss not in REGULARISERS or self.alpha == 0):
+            raise ValueError("match_gradient_scale needs a regulariser loss "
+                             f"({', '.join(REGULARISERS)}) and alpha > 0, got loss {self.loss!r}, alpha {self.alpha!r}")
+
+    def switch_step(self, total_steps: int) -> int:
+        """The first step with the regulariser on: ⌈warmup_fraction · total_steps⌉."""
+        return math.ceil(self.warmup_fraction * total_steps)
+
+    def base(self, errors: jax.Array, where: jax.Array | None, axis_name: str | None = None) -> jax.Array:
+        """The configured base loss of (..., K, D) chunk errors (targets 0)."""
+        zeros = jnp.zeros_like(errors)
+        if self.base_loss == "l1":
+            return l1(errors, zeros, where=where, axis_name=axis_name)
+        if self.base_loss == "huber":
+            return huber(errors, zeros, delta=self.huber_delta, where=where, axis_name=axis_name)
+        return mse(errors, zeros, where=where, axis_name=axis_name)
+
+    def gradient_scale_references(self) -> tuple[Objective, Objective]:
+        """For ``match_gradient_scale``: (base + α·regulariser, base alone), the two objectives whose parameter
+        gradients at the switch step give the base loss's weight r."""
+        reference = dataclasses.replace(self, match_gradient_scale=False)
+        return reference, dataclasses.replace(reference, loss="mse", alpha=0.0)
+
     def mee_weight(self, step: jax.Array | int, total_steps: int) -> jax.Array:
         """α at ``step`` of ``total_steps``: 0 before ⌈warmup_fraction · total_steps⌉, ``alpha`` from then on."""
         if self.loss == "mse":
@@ -414,6 +567,8 @@ class Objective:
         """The configured MEE term of (..., K, D) chunk errors, (..., T, K, D) for "window" (for "mse", T-MEE,
         as a diagnostic)."""
         samples, mask = error_samples(errors, where, granularity=self.granularity)
+        if self.loss == "variance":
+            return variance_penalty(samples, sigma=self.sigma, where=mask, axis_name=axis_name)
         if self.loss in ("mse", "tmee"):
             return tmee(samples, sigma=self.sigma, where=mask, axis_name=axis_name)
         sigma_w = ADAPTIVE if self.adaptive_sigma_w else self.sigma_w
@@ -429,6 +584,7 @@ class Objective:
         step: jax.Array | int,
         total_steps: int,
         axis_name: str | None = None,
+        base_scale: jax.Array | float = 1.0,
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """Total loss and its terms for (..., K, D) chunk errors with (..., K) mask at training ``step``.
 
@@ -439,20 +595,30 @@ class Objective:
             train state's step is, so that every device takes the same branch of the MEE term's ``lax.cond``).
           total_steps: the number of training steps of the schedule.
           axis_name: compute every term over the global batch of this ``pmap``/``shard_map`` axis.
+          base_scale: the base loss's weight (the measured r of ``match_gradient_scale``; 1 otherwise).
 
         Returns:
           (total, terms): scalars in :func:`_compute_dtype` of ``errors``; terms holds "loss" (the total),
           "mse", "mee" and "mee_weight". "mee" is the MEE value where its weight is > 0 and 0 where it is not
-          evaluated (the warm-up, ``loss="mse"``, ``alpha=0``).
+          evaluated (the warm-up, ``loss="mse"``, ``alpha=0``, ``match_gradient_scale``). With a base loss
+          other than MSE, "base" holds it ("mse" stays the MSE, for comparison across arms); with
+          ``match_gradient_scale``, "base_scale" holds the weight.
         """
         squared = mse(errors, jnp.zeros_like(errors), where=where, axis_name=axis_name)
         weight = self.mee_weight(step, total_steps)
+        extra = {}
+        if self.base_loss != "mse":
+            extra["base"] = self.base(errors, where, axis_name)
+        fitted = extra.get("base", squared)
+        if self.match_gradient_scale:
+            weight = jnp.zeros((), jnp.float32)
+            extra["base_scale"] = jnp.asarray(base_scale, jnp.float32)
         # A zero typed like the MEE value: under shard_map, varying over the axes the errors vary over.
         skipped = jnp.zeros_like(errors, squared.dtype, shape=())
-        if self.loss == "mse" or self.alpha == 0:
+        if self.loss == "mse" or self.alpha == 0 or self.match_gradient_scale:
             mee_term = skipped
         else:
             # Under pmap/shard_map every device takes the same branch: the step is replicated.
             mee_term = jax.lax.cond(weight > 0, lambda: self.mee(errors, where, axis_name), lambda: skipped)
-        total = squared + weight * mee_term
-        return total, {"loss": total, "mse": squared, "mee": mee_term, "mee_weight": weight}
+        total = base_scale * fitted + weight * mee_term
+        return total, {"loss": total, "mse": squared, "mee": mee_term, "mee_weight": weight, **extra}

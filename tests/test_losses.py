@@ -650,7 +650,7 @@ def test_objective_is_mse_plus_alpha_mee(name):
 
 
 def test_objective_rejects_bad_config():
-    with pytest.raises(ValueError, match="loss must be one of mse, tmee, cw_tmee, ew_tmee; got 'mae'"):
+    with pytest.raises(ValueError, match="loss must be one of mse, tmee, cw_tmee, ew_tmee, variance; got 'mae'"):
         Objective(loss="mae")
     with pytest.raises(ValueError, match="granularity must be one of step, chunk, window; got 'episode'"):
         Objective(granularity="episode")
