@@ -331,8 +331,8 @@ def _sensitivity_figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) ->
 
     made = {}
     for regime, arms in study["regimes"].items():
-        for loss in sorted({arm.loss for arm in spec.arms if not arm.is_baseline}):
-            grid_arms = [arm for arm in spec.arms if arm.loss == loss and arm.name in arms]
+        for loss in sorted({arm.head for arm in spec.arms if not arm.is_baseline}):
+            grid_arms = [arm for arm in spec.arms if arm.head == loss and arm.name in arms]
             default = spec.base.objective
             points = {(dict(a.settings).get("sigma", default.sigma), dict(a.settings).get("alpha", default.alpha)): a
                       for a in grid_arms}

@@ -3,9 +3,13 @@
 A study is written on the command line as short tokens, parsed here into frozen specs and validated in full
 before anything is trained, so that a typo in the fifth regime fails at once, naming it:
 
-* an **objective** token is ``loss`` or ``loss:field=value:...`` with fields ``alpha``, ``sigma``, ``sigma_w``,
-  ``adaptive_sigma_w``, ``granularity`` (step, chunk, window), ``warmup_fraction``; a value may list alternatives with ``|`` and the token expands to their
-  product, so ``tmee:alpha=0.1|1:sigma=0.25|0.5|1`` is the paper's σ × α sensitivity grid (6 arms);
+* an **objective** token is ``head`` or ``head:field=value:...``. The head is a loss (``mse``, ``tmee``, ``cw_tmee``,
+  ``ew_tmee``, ``variance``: MSE plus that regulariser), a base loss alone (``l1``, ``huber``) or ``base+loss``
+  (``l1+tmee``: L1 + α·T-MEE). Fields are ``alpha``, ``sigma``, ``sigma_w``, ``adaptive_sigma_w``, ``granularity``
+  (step, chunk, window), ``warmup_fraction``, ``huber_delta`` and ``match_gradient_scale`` (true: the base loss at
+  the regulariser's gradient scale, :class:`mee_jax.Objective`); a value may list alternatives with ``|`` and the
+  token expands to their product, so ``tmee:alpha=0.1|1:sigma=0.25|0.5|1`` is the paper's σ × α sensitivity grid
+  (6 arms);
 * a **regime** token is ``standard`` or ``+``-joined parts ``few_shot=R``, ``imbalance=M`` (M demonstrations for
   the minority tasks, :class:`mee_jax.data.regimes.DataRegime`'s majority of 40 for the others),
   ``action_noise=KIND``, ``action_noise_draw=per_batch`` (the noise drawn anew on every batch's normalised
@@ -23,17 +27,21 @@ import dataclasses
 import itertools
 import re
 
-from mee_jax.losses import MEE_LOSSES
+from mee_jax.losses import BASE_LOSSES, OBJECTIVE_LOSSES
 from mee_jax.training.config import NESTED_FLAGS, PRESETS, TrainConfig, parse_flag
 
-LOSSES = ("mse", *MEE_LOSSES)
+LOSSES = OBJECTIVE_LOSSES
+# The heads an objective token may start with: a loss (MSE plus it), a base loss alone, or ``base+loss``.
+HEADS = (*dict.fromkeys((*LOSSES, *BASE_LOSSES)), *(f"{base}+{loss}" for base in BASE_LOSSES[1:] for loss in LOSSES[1:]))
 # The evaluation condition of a run trained with a parameter average (``ema_decay`` > 0) run with its last step's
 # parameters instead, on the same checkpoint and initial states: the average's effect, paired run by run.
 RAW_PARAMS = "raw_params"
 
 # Objective fields an arm may set: every field of mee_jax.Objective but the loss (the token's head). Their values
-# are parsed as train.py parses the flags of the same names (mee_jax.training.config.parse_flag).
-_OBJECTIVE_FIELDS = tuple(name for name, (group, _) in NESTED_FLAGS.items() if group == "objective" and name != "loss")
+# are parsed as train.py parses the flags of the same names (mee_jax.training.config.parse_flag). The base loss is
+# part of the head too.
+_OBJECTIVE_FIELDS = tuple(name for name, (group, _) in NESTED_FLAGS.items()
+                          if group == "objective" and name not in ("loss", "base_loss"))
 # Regime part name -> the TrainConfig flag (a field of its DataRegime) it sets.
 _REGIME_PARTS = {
     "few_shot": "few_shot_fraction",
@@ -51,22 +59,33 @@ class StudySpecError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Arm:
-    """One objective: ``loss`` with the objective fields in ``settings`` (the rest from the base config)."""
+    """One objective: ``base`` loss plus the regulariser ``loss`` (``mse``: none) with the objective fields in
+    ``settings`` (the rest from the base config)."""
 
     loss: str
     settings: tuple[tuple[str, object], ...] = ()
+    base: str = "mse"
+
+    @property
+    def head(self) -> str:
+        """The token's head: ``tmee``, ``l1`` (L1 alone) or ``l1+tmee``."""
+        if self.base == "mse":
+            return self.loss
+        return self.base if self.loss == "mse" else f"{self.base}+{self.loss}"
 
     @property
     def name(self) -> str:
-        """``tmee`` or ``tmee_alpha1_sigma0.5``: a label and a directory name."""
-        return "_".join([self.loss, *(f"{key}{_format(value)}" for key, value in self.settings)])
+        """``tmee``, ``tmee_alpha1_sigma0.5`` or ``l1+tmee``: a label and a directory name."""
+        # A field named after the base loss drops that prefix: ``huber_delta0.1``, not ``huber_huber_delta0.1``.
+        return "_".join([self.head, *(f"{key.removeprefix(self.base + '_')}{_format(value)}"
+                                      for key, value in self.settings)])
 
     @property
     def is_baseline(self) -> bool:
-        return self.loss == "mse"
+        return self.loss == "mse" and self.base == "mse"
 
     def overrides(self) -> dict:
-        return {"loss": self.loss, **dict(self.settings)}
+        return {"loss": self.loss, **({"base_loss": self.base} if self.base != "mse" else {}), **dict(self.settings)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,9 +188,13 @@ def parse_objectives(tokens: list[str]) -> tuple[Arm, ...]:
     """Arms from objective tokens (module docstring); ``|`` alternatives expand to their product."""
     arms = []
     for token in tokens:
-        loss, *assignments = token.split(":")
-        if loss not in LOSSES:
-            raise StudySpecError(f"unknown objective {loss!r} in {token!r}; choose from {', '.join(LOSSES)}")
+        head, *assignments = token.split(":")
+        if head not in HEADS:
+            raise StudySpecError(f"unknown objective {head!r} in {token!r}; choose from {', '.join(LOSSES)}, "
+                                 f"a base loss ({', '.join(BASE_LOSSES[1:])}) or base+loss (l1+tmee)")
+        base, _, loss = head.rpartition("+") if "+" in head else ("mse", "", head)
+        if loss in BASE_LOSSES[1:]:  # a base loss alone
+            base, loss = loss, "mse"
         choices = []
         for assignment in assignments:
             key, _, text = assignment.partition("=")
@@ -179,7 +202,7 @@ def parse_objectives(tokens: list[str]) -> tuple[Arm, ...]:
                 raise StudySpecError(f"{token!r}: expected field=value with a field among "
                                      f"{', '.join(_OBJECTIVE_FIELDS)}, got {assignment!r}")
             choices.append([(key, _parse_value(token, key, value)) for value in text.split("|")])
-        arms += [Arm(loss, tuple(combination)) for combination in itertools.product(*choices)]
+        arms += [Arm(loss, tuple(combination), base) for combination in itertools.product(*choices)]
     return tuple(arms)
 
 

@@ -98,9 +98,11 @@ class TrainConfig:
     ``denoiser_depth`` the number of DiT blocks of a generative head (12: the paper's BC-DP; the ``paper`` preset
     has 8).
 
-    Objective: ``objective`` (:class:`mee_jax.Objective`): ``loss`` ∈ {mse, tmee, cw_tmee, ew_tmee}, MSE +
+    Objective: ``objective`` (:class:`mee_jax.Objective`): ``loss`` ∈ {mse, tmee, cw_tmee, ew_tmee, variance}, MSE +
     ``alpha``·MEE after ``warmup_fraction`` of the steps, with bandwidths ``sigma``/``sigma_w``
-    (``adaptive_sigma_w``: Cw-TMEE's σ_w = √(N/1000)) and error ``granularity``.
+    (``adaptive_sigma_w``: Cw-TMEE's σ_w = √(N/1000)) and error ``granularity``. The study's controls:
+    ``base_loss`` (mse, l1, huber with ``huber_delta``) in place of MSE, and ``match_gradient_scale`` (MSE
+    weighted after the switch by the gradient-norm ratio the MEE term would have given).
 
     The defaults follow the paper; where the authors' code differs, a field picks the authors' variant
     (``granularity`` chunk/window, ``adaptive_sigma_w``, ``imbalance_tasks`` authors, ``action_noise``
@@ -472,14 +474,15 @@ def _paper_small_alpha(preset: TrainConfig, overrides: dict[str, Any]) -> dict[s
 def _flag_choices() -> dict[str, tuple[str, ...]]:
     """The flags that take one of a few names (so that ``--help`` lists them and a typo fails at parsing)."""
     from mee_jax.data.noise import ACTION_NOISE_DRAWS, ACTION_NOISES, IMAGE_NOISES
-    from mee_jax.losses import MEE_LOSSES
+    from mee_jax.losses import BASE_LOSSES, OBJECTIVE_LOSSES
 
     return {
         "suite": SUITES,
         "policy": POLICY_NAMES,
         "model_preset": PRESET_NAMES,
         "observation": OBSERVATION_MODES,
-        "loss": ("mse", *MEE_LOSSES),
+        "loss": OBJECTIVE_LOSSES,
+        "base_loss": BASE_LOSSES,
         "granularity": GRANULARITIES,
         "imbalance_tasks": IMBALANCE_TASKS,
         "lr_schedule": LR_SCHEDULES,

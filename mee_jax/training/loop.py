@@ -217,7 +217,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
     base_key = jax.random.key(config.seed)
     first_batch = next(data.loader.from_batch(0))
     state = init_state(policy, optimizer, base_key, {k: v[:1] for k, v in first_batch.items()},
-                       ema=config.ema_decay > 0)
+                       ema=config.ema_decay > 0, base_scale=config.objective.match_gradient_scale)
     meta = _checkpoint_meta(config, data, dataset_dir, total_steps)
     checkpoints = checkpoint.manager(run_dir, keep=config.keep_checkpoints)
     start_step = 0

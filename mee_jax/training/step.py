@@ -36,24 +36,27 @@ Metrics = dict[str, jax.Array]
 @flax.struct.dataclass
 class TrainState:
     """Step counter, parameters, optimizer state and, with ``--ema-decay``, an exponential moving average of
-    the parameters (a pytree; replicated over devices under pmap and shard_map)."""
+    the parameters, and for an objective with ``match_gradient_scale`` the base loss's weight ``base_scale``
+    (1 until the switch step measures it; a pytree, replicated over devices under pmap and shard_map)."""
 
     step: jax.Array
     params: flax.core.FrozenDict | dict
     opt_state: optax.OptState
     ema_params: flax.core.FrozenDict | dict | None = None
+    base_scale: jax.Array | None = None
 
     def checkpoint_tree(self) -> dict:
         """The state as the dict a checkpoint stores; without an average it is the tree of runs from before
         averages existed (``step``, ``params``, ``opt_state``), so old checkpoints restore into new states."""
         tree = {"step": self.step, "params": self.params, "opt_state": self.opt_state}
-        return tree if self.ema_params is None else tree | {"ema_params": self.ema_params}
+        tree = tree if self.ema_params is None else tree | {"ema_params": self.ema_params}
+        return tree if self.base_scale is None else tree | {"base_scale": self.base_scale}
 
     @classmethod
     def from_checkpoint_tree(cls, tree: dict) -> TrainState:
         """The state a :meth:`checkpoint_tree` describes."""
         return cls(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"],
-                          ema_params=tree.get("ema_params"))
+                          ema_params=tree.get("ema_params"), base_scale=tree.get("base_scale"))
 
 
 def ema_decay_at(decay: float, step: jax.Array) -> jax.Array:
@@ -123,12 +126,23 @@ def optimizer_for(config, total_steps: int | None = None) -> optax.GradientTrans
 
 
 def init_state(
-    policy: Policy, optimizer: optax.GradientTransformation, rng: jax.Array, batch: Batch, *, ema: bool = False
+    policy: Policy, optimizer: optax.GradientTransformation, rng: jax.Array, batch: Batch, *, ema: bool = False,
+    base_scale: bool = False,
 ) -> TrainState:
-    """Step 0: fresh parameters, their optimizer state and, with ``ema``, an average equal to them."""
+    """Step 0: fresh parameters, their optimizer state, with ``ema`` an average equal to them and with
+    ``base_scale`` (an objective with ``match_gradient_scale``) a base-loss weight of 1."""
     params = policy.init(rng, batch)
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params),
-                      ema_params=jax.tree.map(jnp.copy, params) if ema else None)
+                      ema_params=jax.tree.map(jnp.copy, params) if ema else None,
+                      base_scale=jnp.ones((), jnp.float32) if base_scale else None)
+
+
+def gradient_scale_ratio(grad_of: Callable[[Objective], optax.Updates], objective: Objective) -> jax.Array:
+    """r = ‖∇(base + α·MEE)‖ / ‖∇base‖ of a ``match_gradient_scale`` objective, the weight its base loss trains
+    with from the switch step on. ``grad_of(o)`` is the (device-summed) parameter gradient of objective ``o``
+    on the step's batch, evaluated as if at the switch step."""
+    reference, base = objective.gradient_scale_references()
+    return (optax.tree.norm(grad_of(reference)) / optax.tree.norm(grad_of(base))).astype(jnp.float32)
 
 
 def train_step_fn(
@@ -172,9 +186,27 @@ def train_step_fn(
             augment_rng = jax.random.fold_in(device_rng, AUGMENT_STREAM)
             batch = augment_observation(batch, augment_rng, augment_shift, color_jitter)
 
+        base_scale = state.base_scale
+        if objective.match_gradient_scale:
+            if base_scale is None:
+                raise ValueError("match_gradient_scale needs a state with a base scale (init_state(..., base_scale=True))")
+            switch = objective.switch_step(total_steps)
+
+            def grad_of(reference: Objective) -> optax.Updates:
+                def reference_loss(params):
+                    errors, mask = policy.errors(params, batch, device_rng)
+                    return reference(errors, mask, step=switch, total_steps=total_steps, axis_name=axis_name)[0]
+
+                return jax.lax.psum(jax.grad(reference_loss)(state.params), axis_name)
+
+            base_scale = jax.lax.cond(state.step == switch, lambda: gradient_scale_ratio(grad_of, objective),
+                                      lambda: base_scale)
+        scale_option = {} if base_scale is None else {"base_scale": base_scale}
+
         def loss_fn(params):
             errors, mask = policy.errors(params, batch, device_rng)
-            total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name)
+            total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name,
+                                     **scale_option)
             return total, (terms, errors, mask)
 
         (total, (terms, errors, mask)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -225,7 +257,8 @@ def train_step_fn(
                 is_logged_step, entropy, lambda _: jnp.float32(jnp.nan), None
             ),
         }
-        return TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema_params), metrics
+        return TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema_params,
+                          base_scale=base_scale), metrics
 
     return step
 
