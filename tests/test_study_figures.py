@@ -8,15 +8,16 @@ import pytest
 from PIL import Image
 
 from mee_jax.study.figures import (
-    _radar_axes,
     _seed_band,
     _sensitivity_matrix,
     pca_fit,
     pca_project,
     plot_error_distributions,
+    plot_forest,
+    plot_gradient_scales,
     plot_paired_seeds,
-    plot_radar,
     plot_sensitivity_grid,
+    plot_success_against_alpha,
     plot_training_curves,
     renyi_entropies,
 )
@@ -150,19 +151,14 @@ def test_training_curve_figure_is_written_with_missing_keys(tmp_path):
     assert_png(plot_training_curves({"mse": [[{"step": 0, "loss": 1.0}]]}, tmp_path / "empty.png"))
 
 
-def test_radar_axes_are_the_union_in_first_seen_order():
-    rates = {"a": {"spatial": 0.5, "object": 0.7}, "b": {"goal": 0.1, "object": 0.2, "long": 0.0}}
-    assert _radar_axes(rates) == ["spatial", "object", "goal", "long"]
-
-
-def test_radar_figure_is_written_with_four_and_with_two_axes(tmp_path):
-    four = {"mse": {"spatial": 0.6, "object": 0.55, "goal": 0.4, "long": 0.2},
-            "tmee": {"spatial": 0.7, "object": 0.68, "goal": 0.45}}  # "long" missing
-    assert_png(plot_radar(four, tmp_path / "radar.png", title="LIBERO"))
-    two = {"mse": {"100%": 0.6, "10%": 0.2}, "tmee": {"100%": 0.65, "10%": 0.35}}
-    assert_png(plot_radar(two, tmp_path / "bars.png", title="few-shot"))
-    with pytest.raises(ValueError, match=r"\[0, 1\]"):
-        plot_radar({"mse": {"a": 1.5, "b": 0.1, "c": 0.2}}, tmp_path / "bad.png")
+def test_forest_success_against_alpha_and_gradient_scale_figures_are_written(tmp_path):
+    differences = {"standard": {"tmee": (0.05, -0.02, 0.12), "variance": (-0.01, -0.08, 0.06)},
+                   "few_shot=0.2": {"tmee": (0.1, float("nan"), float("nan"))}}  # one seed: no interval
+    assert_png(plot_forest(differences, tmp_path / "forest.png", title="Δ"))
+    series = {"standard / tmee": {0.0: (0.4, 0.3, 0.5), 0.1: (0.45, 0.35, 0.55), 1.0: (0.3, 0.2, 0.4)}}
+    assert_png(plot_success_against_alpha(series, tmp_path / "alpha.png", title="α"))
+    assert_png(plot_gradient_scales({"standard / tmee_scale": {0: 2.1, 1: 2.6}}, tmp_path / "scale.png"))
+    assert_png(plot_forest({}, tmp_path / "empty.png"))
 
 
 def test_paired_seeds_figure_is_written_and_skips_unpaired_seeds(tmp_path):

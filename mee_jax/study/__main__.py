@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 
 from mee_jax.study.spec import (
@@ -47,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--eval-seed", type=int, default=None, help="initial-state seed (default: the fixed set)")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once, each in its own process (default 1)")
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished runs")
+    parser.add_argument("--primary", nargs="+", default=None, metavar="TREATMENT:REFERENCE",
+                        help="the plan's primary comparisons, arm names, Holm-corrected together by "
+                             "python -m mee_jax.study.tables (default: every objective against mse)")
     return parser
 
 
@@ -58,22 +62,44 @@ def main(argv: list[str] | None = None) -> None:
     compilation_cache = cache_dir() / "xla"
     platform.configure(compilation_cache=compilation_cache)
     from mee_jax.study.report import write_report
+    from mee_jax.study.results import check_primary
     from mee_jax.study.runner import run_study
 
     try:
         spec = StudySpec(base=base_config(args.preset, args.assignments), arms=parse_objectives(args.objectives),
                          regimes=parse_regimes(args.regimes), seeds=parse_seeds(args.seeds),
                          vary_data_seed=args.vary_data_seed)
+        primary = None if args.primary is None else [_comparison(text) for text in args.primary]
+        if primary is not None:
+            check_primary(spec, primary)
+        recorded = {"primary": primary, "command": _command(argv if argv is not None else sys.argv[1:])}
         if args.report_only:
-            study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed)
+            study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, **recorded)
         else:
             study = run_study(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, jobs=args.jobs,
-                              compilation_cache=compilation_cache)
+                              compilation_cache=compilation_cache, **recorded)
     except (StudySpecError, ValueError, OSError) as error:
         if os.environ.get("MEE_JAX_TRACEBACK"):
             raise
         sys.exit(f"mee_jax.study: error: {error}")
     print(f"{study['progress']}; report: {os.path.join(args.out, 'study.md')}")
+
+
+def _comparison(text: str) -> tuple[str, str]:
+    """``tmee:mse`` -> ("tmee", "mse")."""
+    treatment, colon, reference = text.partition(":")
+    if not colon or not treatment or not reference:
+        raise StudySpecError(f"--primary expects TREATMENT:REFERENCE arm names, got {text!r}")
+    return treatment, reference
+
+
+def _command(argv: list[str]) -> str:
+    """The study's command line as the results record it: ``--out``'s directory (a machine's path) as OUT."""
+    shown, hide_next = [], False
+    for word in argv:
+        shown.append("OUT" if hide_next else word if not word.startswith("--out=") else "--out=OUT")
+        hide_next = word == "--out"
+    return " ".join(["python -m mee_jax.study", *(shlex.quote(word) for word in shown)])
 
 
 if __name__ == "__main__":

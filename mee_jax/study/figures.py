@@ -1,11 +1,13 @@
-"""The paper's figures for a study of objectives: error distributions, training curves, a radar chart of success,
-a σ×α sensitivity grid.
+"""The figures of a study of objectives: error distributions, training curves, paired differences, success
+against α, gradient scales, a σ×α sensitivity grid.
 
 * :func:`plot_error_distributions` — held-out action errors of each arm in one shared PCA plane (the paper's
   Figure "PCA visualization of action error distributions"), with each arm's quadratic Rényi entropy, and the
   per-dimension marginals beneath.
 * :func:`plot_training_curves` — logged metrics against the training step, mean and min–max band over seeds.
-* :func:`plot_radar` — success rate per suite (or data regime) of each arm, as in the paper's few-shot radar plots.
+* :func:`plot_forest` — paired differences of success against the MSE arm per regime, with intervals.
+* :func:`plot_success_against_alpha` — success against the loss weight α, MSE at α = 0.
+* :func:`plot_gradient_scales` — the gradient-norm ratio each "MSE at T-MEE's scale" run measured, per seed.
 * :func:`plot_sensitivity_grid` — one number per (σ, α) as an annotated heat map (the hyperparameter sensitivity).
 
 Every plot function writes a PNG (dpi 120), closes its figure and returns the path. Matplotlib is imported only
@@ -25,7 +27,6 @@ from mee_jax.diagnostics import renyi_entropy
 
 _DPI = 120
 _BINS = 40
-_RADIAL_TICKS = (0.25, 0.5, 0.75, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -280,69 +281,101 @@ def plot_training_curves(
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Radar chart of success
+# Paired differences, success against α, gradient scales
 
 
-def _radar_axes(rates: dict[str, dict[str, float]]) -> list[str]:
-    """The union of the arms' axis labels, in the order first seen (arm by arm, label by label)."""
-    return list(dict.fromkeys(label for by_label in rates.values() for label in by_label))
-
-
-def _rate_matrix(rates: dict[str, dict[str, float]], axes: list[str]) -> np.ndarray:
-    """(arms, axes) success rates, NaN where an arm has no value; checked to lie in [0, 1]."""
-    matrix = np.array([[np.nan if (value := by_label.get(label)) is None else float(value) for label in axes]
-                       for by_label in rates.values()]).reshape(len(rates), len(axes))
-    finite = matrix[np.isfinite(matrix)]
-    if np.any((finite < 0) | (finite > 1)):
-        raise ValueError(f"success rates must lie in [0, 1], got {finite[(finite < 0) | (finite > 1)].tolist()}")
-    return matrix
-
-
-def plot_radar(rates: dict[str, dict[str, float]], out: str | pathlib.Path, *, title: str = "") -> pathlib.Path:
-    """Success rate per suite (or data regime) of each arm as one closed polygon on a radar chart.
-
-    The axes are the union of all arms' labels in first-seen order. An arm without a value on an axis gets NaN
-    there, which leaves a gap in its polygon (its other points are still marked, and its area is filled only
-    when complete). A radar needs at least three axes to enclose an area, so with one or two axes overall a
-    grouped bar chart of the same numbers is drawn instead.
+def plot_forest(
+    differences: dict[str, dict[str, tuple[float, float, float]]], out: str | pathlib.Path, *, title: str = ""
+) -> pathlib.Path:
+    """A forest plot: one panel per regime, one row per arm, its mean paired difference of success to the
+    reference (a dot) and the 95% interval (a bar), in percentage points, with the line of no difference.
+    An arm of one seed (NaN interval) is drawn as a hollow dot.
 
     Args:
-      rates: arm → axis label → success rate in [0, 1].
+      differences: regime → arm → (mean, low, high) as success-rate differences (fractions).
     """
     plt = _pyplot()
-    axes_labels = _radar_axes(rates)
-    if not axes_labels:
+    if not differences:
         return _no_data(out, title)
-    matrix = _rate_matrix(rates, axes_labels)  # (arms, K)
-    colours = [f"C{index % 10}" for index in range(len(rates))]
-    if len(axes_labels) < 3:
-        figure, axis = plt.subplots(figsize=(1.6 + 1.4 * len(axes_labels) * max(len(rates), 2), 3.6),
-                                    layout="constrained")
-        width = 0.8 / len(rates)
-        positions = np.arange(len(axes_labels))
-        for index, (arm, row) in enumerate(zip(rates, matrix)):
-            axis.bar(positions + (index - (len(rates) - 1) / 2) * width, row, width, label=arm, color=colours[index])
-        axis.set_xticks(positions, axes_labels)
-        axis.set(ylim=(0, 1), yticks=(0.0, *_RADIAL_TICKS), ylabel="success rate", title=title)
-        axis.grid(axis="y", alpha=0.3)
-        axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-        return _save(figure, out)
-
-    angles = np.linspace(0.0, 2.0 * math.pi, len(axes_labels), endpoint=False)  # (K,)
-    closed = np.append(angles, angles[0])  # (K + 1,)
-    figure, axis = plt.subplots(figsize=(6.2, 5.0), subplot_kw={"projection": "polar"}, layout="constrained")
-    for index, (arm, row) in enumerate(zip(rates, matrix)):
-        ring = np.append(row, row[0])  # (K + 1,)
-        axis.plot(closed, ring, marker="o", color=colours[index], label=arm)
-        if np.all(np.isfinite(row)):
-            axis.fill(closed, ring, color=colours[index], alpha=0.12)
-    axis.set_xticks(angles, axes_labels)
-    axis.set_ylim(0.0, 1.0)
-    axis.set_yticks(_RADIAL_TICKS, [f"{tick:.2f}" for tick in _RADIAL_TICKS], fontsize=7)
-    axis.set_rlabel_position(90.0 / len(axes_labels))
-    axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.08, 1.05))
+    arms = list(dict.fromkeys(arm for by_arm in differences.values() for arm in by_arm))
+    # Shared axes: the regimes' differences read on one scale.
+    figure, axes = plt.subplots(1, len(differences), figsize=(1.6 + 3.0 * len(differences), 0.9 + 0.45 * len(arms)),
+                                sharex=True, sharey=True, layout="constrained", squeeze=False)
+    rows = np.arange(len(arms))[::-1]  # the first arm on top
+    for axis, (regime, by_arm) in zip(axes[0], differences.items()):
+        for row, arm in zip(rows, arms):
+            if arm not in by_arm:
+                continue
+            mean, low, high = (100 * value for value in by_arm[arm])
+            if math.isfinite(low):
+                axis.plot([low, high], [row, row], color="C0", linewidth=2)
+                axis.plot(mean, row, "o", color="C0")
+            else:
+                axis.plot(mean, row, "o", markerfacecolor="none", color="C0")
+        axis.axvline(0.0, color="black", linewidth=0.8)
+        axis.set_title(regime, fontsize=9)
+        axis.set_xlabel("Δ success (points)")
+        axis.grid(axis="x", alpha=0.3)
+    axes[0][0].set_yticks(rows, arms)
+    axes[0][0].set_ylim(-0.6, len(arms) - 0.4)
     if title:
-        axis.set_title(title, pad=18)
+        figure.suptitle(title, fontsize=10)
+    return _save(figure, out)
+
+
+def plot_success_against_alpha(
+    series: dict[str, dict[float, tuple[float, float, float]]], out: str | pathlib.Path, *, title: str = ""
+) -> pathlib.Path:
+    """Success (mean, 95% interval) against the loss weight α, one line per series; α = 0 (the MSE arm) is drawn
+    at the left end of a symlog axis, so it sits beside α = 0.01 … 1.
+
+    Args:
+      series: name → α → (mean, low, high) success rates.
+    """
+    plt = _pyplot()
+    if not series:
+        return _no_data(out, title)
+    figure, axis = plt.subplots(figsize=(5.6, 3.6), layout="constrained")
+    for index, (name, points) in enumerate(series.items()):
+        alphas = sorted(points)
+        means = np.array([points[a][0] for a in alphas])
+        lows = np.array([points[a][1] for a in alphas])
+        highs = np.array([points[a][2] for a in alphas])
+        spread = np.where(np.isfinite(lows), [means - lows, highs - means], 0.0)
+        axis.errorbar(alphas, means, yerr=spread, marker="o", capsize=3, color=f"C{index % 10}", label=name)
+    positive = [a for points in series.values() for a in points if a > 0]
+    axis.set_xscale("symlog", linthresh=min(positive) if positive else 1.0)
+    axis.set(ylim=(0, 1), xlabel="α (0: MSE alone)", ylabel="success rate", title=title)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    return _save(figure, out)
+
+
+def plot_gradient_scales(
+    scales: dict[str, dict[int, float]], out: str | pathlib.Path, *, title: str = ""
+) -> pathlib.Path:
+    """The measured gradient-norm ratio r of each run, one column of points per group (seeds labelled), with the
+    line r = 1 (the regulariser would not have changed the gradient's norm).
+
+    Args:
+      scales: group name (regime / arm) → seed → r.
+    """
+    plt = _pyplot()
+    if not scales:
+        return _no_data(out, title)
+    figure, axis = plt.subplots(figsize=(1.8 + 1.3 * len(scales), 3.6), layout="constrained")
+    for column, (group, by_seed) in enumerate(scales.items()):
+        seeds = sorted(by_seed)
+        offsets = np.linspace(-0.15, 0.15, len(seeds)) if len(seeds) > 1 else np.zeros(1)
+        axis.plot(column + offsets, [by_seed[s] for s in seeds], "o", color="C1")
+        for offset, seed in zip(offsets, seeds):
+            axis.annotate(str(seed), (column + offset, by_seed[seed]), xytext=(4, 0), textcoords="offset points",
+                          fontsize=7, va="center")
+    axis.axhline(1.0, color="black", linewidth=0.8)
+    axis.set_xticks(range(len(scales)), list(scales), rotation=20, ha="right", fontsize=8)
+    axis.set_xlim(-0.6, len(scales) - 0.4)
+    axis.set(ylabel="r (one point per seed)", title=title)
+    axis.grid(axis="y", alpha=0.3)
     return _save(figure, out)
 
 

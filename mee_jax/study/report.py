@@ -307,12 +307,15 @@ def _figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) -> dict[str, s
                                          title=f"regime {regime.name}: mean over seeds, band = min-max")
             made[f"Held-out MSE, held-out error entropy (σ = {ENTROPY_SIGMA}), training MSE (and, for imbalance, Proposition 4's "
                  f"coupling ratio of the minority tasks to the majority), regime {regime.name}"] = name
-    rates = {arm.name: {regime: entry[arm.name]["success"]["clean"]["over_seeds"]["mean"]
-                        for regime, entry in study["regimes"].items() if arm.name in entry} for arm in spec.arms}
-    if sum(len(r) > 0 for r in rates.values()) and len(study["regimes"]) > 1:
-        figures.plot_radar({a: r for a, r in rates.items() if r}, out_dir / "success_radar.png",
-                           title="success over seeds, per regime")
-        made["Success per regime (mean over seeds)"] = "success_radar.png"
+    differences = {regime: {name: (entry["success"]["clean"]["vs_mse"]["mean"],
+                                   *entry["success"]["clean"]["vs_mse"]["ci95"])
+                            for name, entry in arms.items() if "vs_mse" in entry["success"]["clean"]}
+                   for regime, arms in study["regimes"].items()}
+    differences = {regime: by_arm for regime, by_arm in differences.items() if by_arm}
+    if differences:
+        figures.plot_forest(differences, out_dir / "forest.png",
+                            title="success − MSE's, paired by seed (points; mean and t 95% interval)")
+        made["Paired differences of success against MSE per regime (clean evaluation, t 95% intervals)"] = "forest.png"
     averaged = {f"{regime} / {name}": (entry["success"][RAW_PARAMS]["per_seed"], entry["success"]["clean"]["per_seed"])
                 for regime, arms in study["regimes"].items() for name, entry in arms.items()
                 if RAW_PARAMS in entry["success"]}
@@ -348,14 +351,21 @@ def _sensitivity_figures(study: dict, spec: StudySpec, out_dir: pathlib.Path) ->
     return made
 
 
-def write_report(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int, eval_seed: int | None) -> dict:
-    """Writes ``study.json``, the figures and ``study.md`` into ``out_dir``; returns the ``study.json`` content."""
+def write_report(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int, eval_seed: int | None,
+                 primary: list[tuple[str, str]] | None = None, command: str = "python -m mee_jax.study") -> dict:
+    """Writes ``study.json``, the compact ``results.json`` (:mod:`mee_jax.study.results`, with the ``primary``
+    comparisons, default every arm against MSE, and the ``command`` that ran the study), the figures and
+    ``study.md`` into ``out_dir``; returns the ``study.json`` content."""
+    from mee_jax.study import results
     from mee_jax.study.runner import _write_json
 
     out_dir = pathlib.Path(out_dir)
     study = summarise(spec, out_dir)
     study["trials"], study["eval_seed"] = trials, eval_seed
     _write_json(out_dir / "study.json", study)
+    primary = results.default_primary(spec) if primary is None else primary
+    _write_json(out_dir / results.RESULTS_FILE, results.compact_results(
+        spec, out_dir, trials=trials, eval_seed=eval_seed, primary=primary, command=command))
     made = _figures(study, spec, out_dir) if study["finished_runs"] else {}
     (out_dir / "study.md").write_text(_markdown(study, spec, trials, eval_seed, made))
     return study

@@ -57,10 +57,12 @@ def check_cell_config(cell: RunSpec, run_dir: pathlib.Path) -> None:
 def run_cell(cell: RunSpec, run_dir: pathlib.Path, *, trials: int, eval_seed: int | None) -> None:
     """Trains the cell's run unless finished (resuming it if it started), then evaluates what is missing."""
     from mee_jax.evaluation.report import evaluate_run
+    from mee_jax.study.results import record_provenance
     from mee_jax.training.loop import CONFIG_FILE, train
 
     check_cell_config(cell, run_dir)
     if not (run_dir / "summary.json").exists():
+        record_provenance(run_dir)
         train(cell.config, run_dir, resume=(run_dir / CONFIG_FILE).exists())
     for condition, name in eval_files(cell).items():
         if not (run_dir / name).exists():
@@ -96,9 +98,11 @@ def _release_compiled_programs() -> None:
 
 
 def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, eval_seed: int | None = None,
-              jobs: int = 1, compilation_cache: str | pathlib.Path | None = None) -> dict:
+              jobs: int = 1, compilation_cache: str | pathlib.Path | None = None,
+              primary: list[tuple[str, str]] | None = None, command: str = "python -m mee_jax.study") -> dict:
     """Runs every cell of ``spec`` not yet done under ``out_dir`` (``jobs`` at a time, each in its own process
-    when ``jobs > 1``), writing the report after each; returns the final ``study.json`` content."""
+    when ``jobs > 1``), writing the report (``primary`` and ``command`` as :func:`write_report` takes them)
+    after each; returns the final ``study.json`` content."""
     from mee_jax.study.report import write_report
 
     if trials < 1:
@@ -121,7 +125,7 @@ def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, 
     def finished(key: str, seconds: float, index: int) -> None:
         timings[key] = round(seconds, 1)
         _write_json(timings_path, timings)
-        report = write_report(spec, out_dir, trials=trials, eval_seed=eval_seed)
+        report = write_report(spec, out_dir, trials=trials, eval_seed=eval_seed, primary=primary, command=command)
         print(f"[{index}/{len(todo)}] {key} done in {seconds:.0f} s; {report['progress']}", flush=True)
 
     if jobs == 1:
@@ -144,4 +148,4 @@ def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, 
                        for cell in todo]
             for index, future in enumerate(concurrent.futures.as_completed(futures), 1):
                 finished(*future.result(), index)  # a failed cell raises here, after the report of those done
-    return write_report(spec, out_dir, trials=trials, eval_seed=eval_seed)
+    return write_report(spec, out_dir, trials=trials, eval_seed=eval_seed, primary=primary, command=command)

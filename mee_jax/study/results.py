@@ -1,0 +1,155 @@
+"""The compact, committable results of a study: one record per finished run, merged across files.
+
+A study writes ``OUT/results.json``; committed under ``docs/results/<study>/`` (as ``study.json``, or any
+``study*.json`` name), it is what :mod:`mee_jax.study.tables` turns into the published tables and figures. Files
+of the same study made on several machines (``bench/gpu_study.sh`` writes one per call) are merged run by run,
+so seeds accumulate. Schema :data:`SCHEMA`::
+
+    {"schema": "mee_jax.study.results/1",
+     "command": "python -m mee_jax.study ...",      # what produced the file
+     "suite": "spatial", "trials": 20, "eval_seed": null,
+     "base_config": {...},                          # TrainConfig.to_dict() every run starts from
+     "arms": ["mse", "tmee", ...], "regimes": ["standard", ...],
+     "primary": [["tmee", "mse"], ...],             # (treatment, reference) compared in every regime
+     "runs": [{"regime": "standard", "arm": "tmee", "seed": 0,
+               "commit": "1f2e3d4...",              # code that trained the run ("-dirty": uncommitted changes)
+               "config": {"loss": "tmee", "seed": 0, "data_seed": 0, ...},   # the run's changes to base_config
+               "task_successes": [3, 5, ...], "task_trials": [5, 5, ...],  # fixed initial states, per task
+               "held_out": {"val_mse": 0.012, "val_entropy": -3.1},
+               "gradient_scale": 2.4}]}             # r of match_gradient_scale runs, else null
+
+Nothing in it depends on wall time or on the machine's paths, so a resumed study writes the same file.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+
+from mee_jax.study.spec import RunSpec, StudySpec
+
+SCHEMA = "mee_jax.study.results/1"
+RESULTS_FILE = "results.json"
+PROVENANCE_FILE = "provenance.json"
+# The keys a merged file must agree on with the others (the runs may differ).
+_SHARED_KEYS = ("suite", "trials", "eval_seed", "base_config")
+
+
+def code_commit() -> str:
+    """The commit of the checkout this package runs from, with ``-dirty`` if tracked files changed; "unknown"
+    outside a git checkout."""
+    root = pathlib.Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              check=True, timeout=30).stdout.strip()
+        changed = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                                 capture_output=True, text=True, check=True, timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("-dirty" if changed else "")
+
+
+def record_provenance(run_dir: pathlib.Path) -> None:
+    """Writes the run's :data:`PROVENANCE_FILE` (the commit that trains it) when its training starts; a resumed
+    run keeps the commit it started with."""
+    path = run_dir / PROVENANCE_FILE
+    if not path.exists():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"commit": code_commit()}) + "\n")
+
+
+def run_record(cell: RunSpec, run_dir: pathlib.Path, base_config: dict) -> dict | None:
+    """The compact record of a finished cell (None while it is not finished)."""
+    summary_path, eval_path = run_dir / "summary.json", run_dir / "eval.json"
+    if not summary_path.exists() or not eval_path.exists():
+        return None
+    final = json.loads(summary_path.read_text())["final"]
+    tasks = json.loads(eval_path.read_text())["suites"][cell.config.suite]["tasks"]
+    provenance = run_dir / PROVENANCE_FILE
+    flat = cell.config.to_dict()
+    return {
+        "regime": cell.regime.name,
+        "arm": cell.arm.name,
+        "seed": cell.seed,
+        "commit": json.loads(provenance.read_text())["commit"] if provenance.exists() else "unknown",
+        "config": _changes(base_config, flat),
+        "task_successes": [task["successes"] for task in tasks],
+        "task_trials": [task["trials"] for task in tasks],
+        "held_out": {key: final[key] for key in ("val_mse", "val_entropy") if key in final},
+        "gradient_scale": final.get("base_scale"),
+    }
+
+
+def _changes(base: dict, config: dict) -> dict:
+    """The fields of ``config`` (a nested TrainConfig dict) that differ from ``base``, flattened one level."""
+    changes = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            changes |= {field: v for field, v in value.items() if base.get(key, {}).get(field) != v}
+        elif base.get(key) != value:
+            changes[key] = value
+    return changes
+
+
+def compact_results(spec: StudySpec, out_dir: pathlib.Path, *, trials: int, eval_seed: int | None,
+                    primary: list[tuple[str, str]], command: str) -> dict:
+    """The :data:`SCHEMA` content of a study's finished cells."""
+    from mee_jax.study.runner import RUNS_DIR
+
+    base = spec.base.to_dict()
+    runs = [record for cell in spec.runs()
+            if (record := run_record(cell, out_dir / RUNS_DIR / cell.key, base)) is not None]
+    return {"schema": SCHEMA, "command": command, "suite": spec.base.suite, "trials": trials,
+            "eval_seed": eval_seed, "base_config": base, "arms": [arm.name for arm in spec.arms],
+            "regimes": [regime.name for regime in spec.regimes], "primary": [list(pair) for pair in primary],
+            "runs": runs}
+
+
+def default_primary(spec: StudySpec) -> list[tuple[str, str]]:
+    """Every arm against the MSE arm (none without one)."""
+    baseline = spec.baseline
+    return [] if baseline is None else [(arm.name, baseline.name) for arm in spec.arms if arm != baseline]
+
+
+def check_primary(spec: StudySpec, primary: list[tuple[str, str]]) -> None:
+    """Refuses a primary comparison naming an arm the study does not have."""
+    names = [arm.name for arm in spec.arms]
+    for treatment, reference in primary:
+        for name in (treatment, reference):
+            if name not in names:
+                raise ValueError(f"--primary {treatment}:{reference}: no objective named {name!r} "
+                                 f"(the study's: {', '.join(names)})")
+
+
+def merge_results(files: list[pathlib.Path]) -> dict:
+    """One results dict of several :data:`SCHEMA` files of the same study: their runs, each (regime, arm, seed)
+    once. A run present in two files must be the same record; the files must agree on the suite, trials,
+    evaluation seed and base config, and the first file's primary comparisons are kept (the others must
+    match it)."""
+    if not files:
+        raise ValueError("no results files to merge")
+    merged, seen = None, {}
+    for path in files:
+        content = json.loads(path.read_text())
+        if content.get("schema") != SCHEMA:
+            raise ValueError(f"{path}: schema {content.get('schema')!r}, expected {SCHEMA!r}")
+        if merged is None:
+            merged = {**content, "runs": [], "sources": []}
+        for key in (*_SHARED_KEYS, "primary"):
+            if content[key] != merged[key]:
+                raise ValueError(f"{path}: {key} differs from that of {files[0]}; results of different studies "
+                                 "cannot be merged")
+        merged["arms"] += [arm for arm in content["arms"] if arm not in merged["arms"]]
+        merged["regimes"] += [regime for regime in content["regimes"] if regime not in merged["regimes"]]
+        merged["sources"].append({"file": path.name, "command": content["command"]})
+        for run in content["runs"]:
+            key = (run["regime"], run["arm"], run["seed"])
+            if key in seen:
+                if seen[key] != run:
+                    raise ValueError(f"{path}: run {'/'.join(map(str, key))} differs from the one in another file")
+                continue
+            seen[key] = run
+            merged["runs"].append(run)
+    merged.pop("command")
+    return merged

@@ -1,0 +1,78 @@
+"""python -m mee_jax.study.tables: the committed fixture's tables regenerate exactly, their numbers match
+hand and SciPy computations, and results files merge run by run (refusing conflicts)."""
+
+import json
+import pathlib
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+from scipy import stats
+
+from mee_jax.study import tables
+from mee_jax.study.results import merge_results
+from mee_jax.study.statistics import holm, paired_t_power, sign_test
+
+FIXTURE = pathlib.Path(__file__).parent / "data" / "study_tables"
+
+
+def test_tables_regenerate_the_committed_markdown_and_figures(tmp_path):
+    directory = tmp_path / "study"
+    shutil.copytree(FIXTURE, directory)
+    tables.main([str(directory)])
+    assert (directory / "tables.md").read_text() == (FIXTURE / "tables.md").read_text()
+    for name in ("forest.png", "gradient_scale.png"):
+        with Image.open(directory / name) as image:
+            assert image.format == "PNG" and image.width > 100
+    tables.main([str(directory), "--check"])  # what was just written passes the check
+    (directory / "tables.md").write_text((directory / "tables.md").read_text().replace("+16.7", "+18.0"))
+    with pytest.raises(SystemExit, match="is not what the results give"):
+        tables.main([str(directory), "--check"])
+
+
+def test_fixture_numbers_match_hand_and_scipy():
+    """standard: MSE solves 3, 4, 2 of 8 for seeds 0-2, T-MEE 5, 5, 3, the scale control 4, 3, 4."""
+    analysis = tables.analyse(merge_results(tables.results_files(FIXTURE)))
+    primary = {(c["regime"], c["treatment"], c["reference"]): c for c in analysis["primary"]}
+    tmee_vs_mse = primary[("standard", "tmee", "mse")]
+    np.testing.assert_allclose(tmee_vs_mse["differences"], [2 / 8, 1 / 8, 1 / 8])
+    np.testing.assert_allclose(tmee_vs_mse["mean"], 1 / 6)
+    np.testing.assert_allclose(tmee_vs_mse["p"], stats.ttest_rel([5, 5, 3], [3, 4, 2]).pvalue)
+    assert tmee_vs_mse["sign"] == {"positive": 3, "negative": 0, "ties": 0, "p": 0.25}  # 2 · (1/2)³
+    # Holm over the 4 primary comparisons (2 regimes × 2 pairs): the smallest p times 4, ...
+    raw = sorted(c["p"] for c in analysis["primary"])
+    expected = np.maximum.accumulate([min(1.0, (4 - k) * p) for k, p in enumerate(raw)])
+    np.testing.assert_allclose(sorted(c["p_holm"] for c in analysis["primary"]), expected)
+    scales = analysis["arms"][("few_shot=0.2", "tmee_match_gradient_scaleTrue")]["gradient_scales"]
+    assert sorted(scales) == [2.0, 2.5, 3.0]
+    # The control against MSE is not primary here: listed as secondary, without Holm.
+    assert [(c["regime"], c["treatment"]) for c in analysis["secondary"]] == [
+        ("standard", "tmee_match_gradient_scaleTrue"), ("few_shot=0.2", "tmee_match_gradient_scaleTrue")]
+
+
+def test_holm_sign_test_and_power_by_hand():
+    np.testing.assert_allclose(holm([0.01, 0.04, 0.03, 0.005]), [0.03, 0.06, 0.06, 0.02])
+    assert np.isnan(holm([0.01, float("nan")])[1]) and holm([0.01, float("nan")])[0] == 0.01
+    assert sign_test([1, 2, -1, 0, 3, 4]) == {"positive": 4, "negative": 1, "ties": 1, "p": 0.375}  # 2·6/32
+    assert sign_test([0, 0])["p"] == 1.0
+    # G*Power's paired t-test: d_z = 1, n = 10, two-sided 0.05 -> power 0.8031.
+    np.testing.assert_allclose(paired_t_power(0.1, 0.1, 10), 0.8031, atol=1e-4)
+
+
+def test_merging_refuses_conflicting_runs_and_other_studies(tmp_path):
+    first = json.loads((FIXTURE / "study.json").read_text())
+    changed = json.loads(json.dumps(first))
+    changed["runs"][0]["task_successes"] = [0, 0]
+    (tmp_path / "study.json").write_text(json.dumps(first))
+    (tmp_path / "study_b.json").write_text(json.dumps(changed))
+    with pytest.raises(ValueError, match="run standard/mse/0 differs from the one in another file"):
+        merge_results(tables.results_files(tmp_path))
+    other = {**first, "trials": 50}
+    (tmp_path / "study_b.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="trials differs"):
+        merge_results(tables.results_files(tmp_path))
+    (tmp_path / "study_b.json").write_text(json.dumps(first))  # the same runs twice: counted once
+    assert len(merge_results(tables.results_files(tmp_path))["runs"]) == len(first["runs"])
+    with pytest.raises(FileNotFoundError, match="no study"):
+        tables.results_files(tmp_path / "missing")
