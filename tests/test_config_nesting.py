@@ -45,7 +45,8 @@ def test_a_flat_config_json_of_an_existing_run_loads(tmp_path):
     # Fields added since that run take their defaults.
     added_since = {"imbalance_majority_demos": 40, "imbalance_majority_tasks": 5, "dataset_layout": "mee_jax",
                    "data_source": "memory", "data_cache_episodes": 32,
-                   "ema_decay": PRESETS["demo"].ema_decay}
+                   "ema_decay": PRESETS["demo"].ema_decay,
+                   "base_loss": "mse", "huber_delta": 1.0, "match_gradient_scale": False}
     assert PRESETS["demo"].flags() == json.loads(FLAT_DEMO_CONFIG) | added_since
     # What is written now is nested, and reads back.
     PRESETS["demo"].save(path)

@@ -37,6 +37,27 @@ def test_objective_tokens_expand_alternatives_to_their_product():
     assert arms[0].is_baseline and not arms[1].is_baseline
 
 
+def test_control_arm_tokens_set_the_base_loss_and_the_gradient_scale():
+    arms = parse_objectives(["l1", "huber:huber_delta=0.1", "l1+tmee:alpha=1", "variance",
+                             "tmee:match_gradient_scale=true"])
+    assert [arm.name for arm in arms] == ["l1", "huber_delta0.1", "l1+tmee_alpha1", "variance",
+                                          "tmee_match_gradient_scaleTrue"]
+    spec = StudySpec(base=PRESETS["demo"], arms=arms, regimes=parse_regimes(["standard"]), seeds=(0,))
+    objectives = {cell.arm.name: cell.config.objective for cell in spec.runs()}
+    assert (objectives["l1"].base_loss, objectives["l1"].loss) == ("l1", "mse")
+    assert (objectives["huber_delta0.1"].base_loss, objectives["huber_delta0.1"].huber_delta) == ("huber", 0.1)
+    assert (objectives["l1+tmee_alpha1"].base_loss, objectives["l1+tmee_alpha1"].loss) == ("l1", "tmee")
+    assert objectives["l1+tmee_alpha1"].alpha == 1.0 and objectives["variance"].loss == "variance"
+    assert objectives["tmee_match_gradient_scaleTrue"].match_gradient_scale
+    assert not any(arm.is_baseline for arm in arms)  # L1 alone is not the MSE baseline
+    for token, named in (("mse+tmee", "mse\\+tmee"), ("l1+huber", "l1\\+huber"), ("huber:delta=1", "delta=1")):
+        with pytest.raises(StudySpecError, match=named):
+            parse_objectives([token])
+    with pytest.raises(StudySpecError, match="match_gradient_scale needs a regulariser"):
+        StudySpec(base=PRESETS["demo"], arms=parse_objectives(["l1:match_gradient_scale=true"]),
+                  regimes=parse_regimes(["standard"]), seeds=(0,))
+
+
 def test_regime_tokens_set_the_config_fields_of_every_cell():
     regimes = parse_regimes(["standard", "few_shot=0.2+action_noise=cauchy", "imbalance=10", "image_noise=gaussian"])
     spec = StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "tmee"]), regimes=regimes, seeds=(0, 3))
