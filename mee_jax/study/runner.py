@@ -97,6 +97,15 @@ def _release_compiled_programs() -> None:
     gc.collect()
 
 
+def _build_datasets(cells: list[RunSpec]) -> None:
+    """Builds the cached dataset of every cell in this process (the first cell of a dataset builds it, the
+    others find it)."""
+    from mee_jax.training.loop import dataset_dir_for
+
+    for cell in cells:
+        dataset_dir_for(cell.config)
+
+
 def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, eval_seed: int | None = None,
               jobs: int = 1, compilation_cache: str | pathlib.Path | None = None,
               primary: list[tuple[str, str]] | None = None, command: str = "python -m mee_jax.study") -> dict:
@@ -141,6 +150,7 @@ def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, 
         # its memory. Both are ignored on a CPU, and must be set before this process's first JAX operation.
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
         os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / (jobs + 1):.2f}")
+        _build_datasets(todo)  # here, once: processes building the same dataset side by side would collide
         context = multiprocessing.get_context("spawn")
         cache = None if compilation_cache is None else str(compilation_cache)
         with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context, max_tasks_per_child=1) as pool:
