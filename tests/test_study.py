@@ -276,3 +276,31 @@ def test_protocol_options_are_study_tokens():
     assert regime.overrides() == {"action_noise": "cauchy", "action_noise_draw": "per_batch"}
     with pytest.raises(StudySpecError, match="action_noise_draw"):
         parse_regimes(["action_noise=cauchy+action_noise_draw=always"])
+
+
+def test_compact_results_of_hand_made_cells(tmp_path):
+    from mee_jax.study.results import SCHEMA, compact_results, default_primary
+
+    arms = parse_objectives(["mse", "tmee:match_gradient_scale=true"])
+    base = dataclasses.replace(PRESETS["demo"], ema_decay=0.0)
+    spec = StudySpec(base=base, arms=arms, regimes=parse_regimes(["few_shot=0.2"]), seeds=(0, 1), vary_data_seed=True)
+    for (arm, seed), successes in {("mse", 0): [1, 2], ("mse", 1): [0, 3],
+                                   ("tmee_match_gradient_scaleTrue", 0): [2, 2]}.items():
+        run_dir = tmp_path / "runs" / "few_shot=0.2" / arm / f"seed{seed}"
+        scale = {"base_scale": 2.5} if arm != "mse" else {}
+        _fake_cell(run_dir, successes, 5, final={"val_mse": 0.02, "val_entropy": -3.5, "loss": 1.0, **scale})
+        (run_dir / "provenance.json").write_text(json.dumps({"commit": f"commit-of-seed{seed}"}))
+    primary = default_primary(spec)
+    assert primary == [("tmee_match_gradient_scaleTrue", "mse")]
+    results = compact_results(spec, tmp_path, trials=5, eval_seed=None, primary=primary, command="python -m x")
+    assert results["schema"] == SCHEMA and len(results["runs"]) == 3  # seed 1 of the control has not finished
+    control = next(run for run in results["runs"] if run["arm"] != "mse")
+    # The flags that differ from the base config (seed 0 and data seed 0 are the base's).
+    assert control["config"] == {"match_gradient_scale": True, "few_shot_fraction": 0.2, "eval_trials": 0}
+    assert control["task_successes"] == [2, 2] and control["task_trials"] == [5, 5]
+    assert control["held_out"] == {"val_mse": 0.02, "val_entropy": -3.5}  # training metrics left out
+    assert control["gradient_scale"] == 2.5 and control["commit"] == "commit-of-seed0"
+    mse_seed1 = next(run for run in results["runs"] if run["arm"] == "mse" and run["seed"] == 1)
+    assert mse_seed1["gradient_scale"] is None
+    assert (mse_seed1["config"]["loss"], mse_seed1["config"]["seed"], mse_seed1["config"]["data_seed"]) == ("mse", 1, 1)
+    json.dumps(results, allow_nan=False)  # plain JSON

@@ -22,7 +22,7 @@ def test_tables_regenerate_the_committed_markdown_and_figures(tmp_path):
     shutil.copytree(FIXTURE, directory)
     tables.main([str(directory)])
     assert (directory / "tables.md").read_text() == (FIXTURE / "tables.md").read_text()
-    for name in ("forest.png", "gradient_scale.png"):
+    for name in ("forest.png", "success_vs_alpha.png", "gradient_scale.png"):
         with Image.open(directory / name) as image:
             assert image.format == "PNG" and image.width > 100
     tables.main([str(directory), "--check"])  # what was just written passes the check
@@ -46,9 +46,14 @@ def test_fixture_numbers_match_hand_and_scipy():
     np.testing.assert_allclose(sorted(c["p_holm"] for c in analysis["primary"]), expected)
     scales = analysis["arms"][("few_shot=0.2", "tmee_match_gradient_scaleTrue")]["gradient_scales"]
     assert sorted(scales) == [2.0, 2.5, 3.0]
-    # The control against MSE is not primary here: listed as secondary, without Holm.
+    # The control and α = 1 against MSE are not primary here: listed as secondary, without Holm.
     assert [(c["regime"], c["treatment"]) for c in analysis["secondary"]] == [
-        ("standard", "tmee_match_gradient_scaleTrue"), ("few_shot=0.2", "tmee_match_gradient_scaleTrue")]
+        (regime, arm) for regime in ("standard", "few_shot=0.2") for arm in ("tmee_match_gradient_scaleTrue",
+                                                                             "tmee_alpha1")]
+    # Success against α: T-MEE at 0.1 and 1 with MSE at 0; standard T-MEE α = 1 solves 2, 3, 4 of 8.
+    by_alpha = tables._success_by_alpha(merge_results(tables.results_files(FIXTURE)), analysis)
+    assert sorted(by_alpha["standard / tmee"]) == [0.0, 0.1, 1.0]
+    np.testing.assert_allclose(by_alpha["standard / tmee"][1.0][0], 3 / 8)
 
 
 def test_holm_sign_test_and_power_by_hand():

@@ -13,7 +13,7 @@ so seeds accumulate. Schema :data:`SCHEMA`::
      "primary": [["tmee", "mse"], ...],             # (treatment, reference) compared in every regime
      "runs": [{"regime": "standard", "arm": "tmee", "seed": 0,
                "commit": "1f2e3d4...",              # code that trained the run ("-dirty": uncommitted changes)
-               "config": {"loss": "tmee", "seed": 0, "data_seed": 0, ...},   # the run's changes to base_config
+               "config": {"loss": "tmee", "seed": 3, "data_seed": 3, ...},   # its flags that differ from base_config
                "task_successes": [3, 5, ...], "task_trials": [5, 5, ...],  # fixed initial states, per task
                "held_out": {"val_mse": 0.012, "val_entropy": -3.1},
                "gradient_scale": 2.4}]}             # r of match_gradient_scale runs, else null
@@ -28,6 +28,7 @@ import pathlib
 import subprocess
 
 from mee_jax.study.spec import RunSpec, StudySpec
+from mee_jax.training.config import TrainConfig
 
 SCHEMA = "mee_jax.study.results/1"
 RESULTS_FILE = "results.json"
@@ -59,7 +60,7 @@ def record_provenance(run_dir: pathlib.Path) -> None:
         path.write_text(json.dumps({"commit": code_commit()}) + "\n")
 
 
-def run_record(cell: RunSpec, run_dir: pathlib.Path, base_config: dict) -> dict | None:
+def run_record(cell: RunSpec, run_dir: pathlib.Path, base: TrainConfig) -> dict | None:
     """The compact record of a finished cell (None while it is not finished)."""
     summary_path, eval_path = run_dir / "summary.json", run_dir / "eval.json"
     if not summary_path.exists() or not eval_path.exists():
@@ -67,13 +68,12 @@ def run_record(cell: RunSpec, run_dir: pathlib.Path, base_config: dict) -> dict 
     final = json.loads(summary_path.read_text())["final"]
     tasks = json.loads(eval_path.read_text())["suites"][cell.config.suite]["tasks"]
     provenance = run_dir / PROVENANCE_FILE
-    flat = cell.config.to_dict()
     return {
         "regime": cell.regime.name,
         "arm": cell.arm.name,
         "seed": cell.seed,
         "commit": json.loads(provenance.read_text())["commit"] if provenance.exists() else "unknown",
-        "config": _changes(base_config, flat),
+        "config": {flag: value for flag, (value, _) in cell.config.differences(base).items()},
         "task_successes": [task["successes"] for task in tasks],
         "task_trials": [task["trials"] for task in tasks],
         "held_out": {key: final[key] for key in ("val_mse", "val_entropy") if key in final},
@@ -81,27 +81,15 @@ def run_record(cell: RunSpec, run_dir: pathlib.Path, base_config: dict) -> dict 
     }
 
 
-def _changes(base: dict, config: dict) -> dict:
-    """The fields of ``config`` (a nested TrainConfig dict) that differ from ``base``, flattened one level."""
-    changes = {}
-    for key, value in config.items():
-        if isinstance(value, dict):
-            changes |= {field: v for field, v in value.items() if base.get(key, {}).get(field) != v}
-        elif base.get(key) != value:
-            changes[key] = value
-    return changes
-
-
 def compact_results(spec: StudySpec, out_dir: pathlib.Path, *, trials: int, eval_seed: int | None,
                     primary: list[tuple[str, str]], command: str) -> dict:
     """The :data:`SCHEMA` content of a study's finished cells."""
     from mee_jax.study.runner import RUNS_DIR
 
-    base = spec.base.to_dict()
     runs = [record for cell in spec.runs()
-            if (record := run_record(cell, out_dir / RUNS_DIR / cell.key, base)) is not None]
+            if (record := run_record(cell, out_dir / RUNS_DIR / cell.key, spec.base)) is not None]
     return {"schema": SCHEMA, "command": command, "suite": spec.base.suite, "trials": trials,
-            "eval_seed": eval_seed, "base_config": base, "arms": [arm.name for arm in spec.arms],
+            "eval_seed": eval_seed, "base_config": spec.base.to_dict(), "arms": [arm.name for arm in spec.arms],
             "regimes": [regime.name for regime in spec.regimes], "primary": [list(pair) for pair in primary],
             "runs": runs}
 

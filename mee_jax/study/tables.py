@@ -245,10 +245,13 @@ def _success_by_alpha(results: dict, analysis: dict) -> dict[str, dict[float, tu
     series: dict[str, dict[float, tuple[float, float, float]]] = {}
     for (regime, arm), summary in analysis["arms"].items():
         run = next(r for r in results["runs"] if r["regime"] == regime and r["arm"] == arm)
-        config = {k: v for k, v in run["config"].items() if k not in ("seed", "data_seed")}
+        # What the arm changes beyond its regime and seed: its flags that the MSE arm's run of that seed lacks.
+        reference = next((r["config"] for r in results["runs"]
+                          if r["regime"] == regime and r["arm"] == "mse" and r["seed"] == run["seed"]), {})
+        config = {k: v for k, v in run["config"].items() if k == "loss" or reference.get(k) != v}
         loss = config.pop("loss", results["base_config"]["objective"]["loss"])
         alpha = config.pop("alpha", base_alpha)
-        if loss == "mse" or config:  # only arms that differ from the base in the loss and α alone
+        if loss == "mse" or config:  # only arms that differ from MSE in the loss and α alone
             continue
         mean, (low, high) = summary["success"]["mean"], summary["success"]["ci95"]
         series.setdefault(f"{regime} / {loss}", {})[alpha] = (mean, low, high)
