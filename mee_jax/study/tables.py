@@ -19,6 +19,8 @@ import math
 import pathlib
 import sys
 
+import numpy as np
+
 from mee_jax.study.results import merge_results
 from mee_jax.study.statistics import holm, paired_t_power, paired_t_pvalue, sign_test, t_interval
 
@@ -176,6 +178,10 @@ def markdown(results: dict, analysis: dict, figures: list[tuple[str, str]]) -> s
     ]
     lines += (_comparison_rows(analysis["primary"], corrected=True) if analysis["primary"]
               else ["No primary comparison has a shared seed yet."])
+    powers = [c["power"] for c in analysis["primary"] if not math.isnan(c["power"])]
+    if powers:
+        lines += ["", (f"Median power for a 10-point difference over the primary comparisons: "
+                      f"{float(np.median(powers)):.2f} (the plan's stopping rule adds seeds once below 0.8).")]
     lines += ["", "## Success per arm", "",
               ("| regime | arm | seeds | episodes | success over seeds | 95% CI | held-out MSE | held-out H₂ (σ=0.5) | "
                "gradient scale r (min–max) |"), "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
