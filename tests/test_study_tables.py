@@ -17,18 +17,25 @@ from mee_jax.study.statistics import holm, paired_t_power, sign_test
 FIXTURE = pathlib.Path(__file__).parent / "data" / "study_tables"
 
 
-def test_tables_regenerate_the_committed_markdown_and_figures(tmp_path):
+def test_tables_regenerate_the_committed_markdown(tmp_path):
     directory = tmp_path / "study"
     shutil.copytree(FIXTURE, directory)
+    tables.main([str(directory), "--check"])  # the committed tables are what the committed results give
+    (directory / "tables.md").write_text((directory / "tables.md").read_text().replace("+16.7", "+18.0"))
+    with pytest.raises(SystemExit, match="is not what the results give"):
+        tables.main([str(directory), "--check"])
+
+
+@pytest.mark.slow
+def test_tables_write_the_markdown_and_the_figures(tmp_path):
+    directory = tmp_path / "study"
+    shutil.copytree(FIXTURE, directory)
+    (directory / "tables.md").unlink()
     tables.main([str(directory)])
     assert (directory / "tables.md").read_text() == (FIXTURE / "tables.md").read_text()
     for name in ("forest.png", "success_vs_alpha.png", "gradient_scale.png"):
         with Image.open(directory / name) as image:
             assert image.format == "PNG" and image.width > 100
-    tables.main([str(directory), "--check"])  # what was just written passes the check
-    (directory / "tables.md").write_text((directory / "tables.md").read_text().replace("+16.7", "+18.0"))
-    with pytest.raises(SystemExit, match="is not what the results give"):
-        tables.main([str(directory), "--check"])
 
 
 def test_fixture_numbers_match_hand_and_scipy():

@@ -213,34 +213,41 @@ def markdown(results: dict, analysis: dict, figures: list[tuple[str, str]]) -> s
     return "\n".join(lines).rstrip() + "\n"
 
 
-def draw_figures(results: dict, analysis: dict, directory: pathlib.Path) -> list[tuple[str, str]]:
-    """The forest plot of paired differences, success against α and the gradient scales; (caption, file)."""
-    from mee_jax.study import figures
-
-    made = []
-    against_mse = {}
+def figure_plan(results: dict, analysis: dict) -> list[tuple[str, str, str, dict, str]]:
+    """The figures the results allow, without drawing them: (caption, file name, plot function of
+    :mod:`mee_jax.study.figures`, its data, its title) for the forest plot of paired differences against MSE,
+    success against α and the gradient scales."""
+    plan = []
+    against_mse: dict[str, dict[str, tuple[float, float, float]]] = {}
     for comparison in analysis["primary"] + analysis["secondary"]:
         if comparison["reference"] == "mse":
             low, high = comparison["ci95"]
             against_mse.setdefault(comparison["regime"], {})[comparison["treatment"]] = (comparison["mean"], low, high)
     if against_mse:
-        figures.plot_forest(against_mse, directory / "forest.png",
-                            title="success − MSE's, paired by seed (points; mean and t 95% interval)")
-        made.append(("Paired differences of success against MSE per regime (t 95% intervals)", "forest.png"))
+        plan.append(("Paired differences of success against MSE per regime (t 95% intervals)", "forest.png",
+                     "plot_forest", against_mse, "success − MSE's, paired by seed (points; mean and t 95% interval)"))
     by_alpha = _success_by_alpha(results, analysis)
     if by_alpha:
-        figures.plot_success_against_alpha(by_alpha, directory / "success_vs_alpha.png",
-                                           title="success against α (mean over seeds, t 95% interval)")
-        made.append(("Success against the regulariser's weight α (MSE at α = 0)", "success_vs_alpha.png"))
-    scales = {f"{run['regime']} / {run['arm']}": {} for run in results["runs"] if run["gradient_scale"] is not None}
+        plan.append(("Success against the regulariser's weight α (MSE at α = 0)", "success_vs_alpha.png",
+                     "plot_success_against_alpha", by_alpha, "success against α (mean over seeds, t 95% interval)"))
+    scales: dict[str, dict[int, float]] = {}
     for run in results["runs"]:
         if run["gradient_scale"] is not None:
-            scales[f"{run['regime']} / {run['arm']}"][run["seed"]] = run["gradient_scale"]
+            scales.setdefault(f"{run['regime']} / {run['arm']}", {})[run["seed"]] = run["gradient_scale"]
     if scales:
-        figures.plot_gradient_scales(scales, directory / "gradient_scale.png",
-                                     title="r = ‖∇(MSE + α·T-MEE)‖ / ‖∇MSE‖ at the switch step, per seed")
-        made.append(("Gradient-norm ratio r at the switch step of each MSE-at-T-MEE's-scale run",
-                     "gradient_scale.png"))
+        plan.append(("Gradient-norm ratio r at the switch step of each MSE-at-T-MEE's-scale run", "gradient_scale.png",
+                     "plot_gradient_scales", scales, "r = ‖∇(MSE + α·T-MEE)‖ / ‖∇MSE‖ at the switch step, per seed"))
+    return plan
+
+
+def draw_figures(results: dict, analysis: dict, directory: pathlib.Path) -> list[tuple[str, str]]:
+    """Draws the figures of :func:`figure_plan` into ``directory``; returns their (caption, file name)."""
+    from mee_jax.study import figures
+
+    made = []
+    for caption, name, function, data, title in figure_plan(results, analysis):
+        getattr(figures, function)(data, directory / name, title=title)
+        made.append((caption, name))
     return made
 
 
@@ -289,21 +296,13 @@ def main(argv: list[str] | None = None) -> None:
     analysis = analyse(results)
     target = args.directory / TABLES_FILE
     if args.check:
-        captions = [] if args.no_figures else _figure_list(results, analysis)
+        captions = [] if args.no_figures else [(plan[0], plan[1]) for plan in figure_plan(results, analysis)]
         if not target.exists() or target.read_text() != markdown(results, analysis, captions):
             sys.exit(f"mee_jax.study.tables: {target} is not what the results give; regenerate it")
         return
     made = [] if args.no_figures else draw_figures(results, analysis, args.directory)
     target.write_text(markdown(results, analysis, made))
     print(f"{target}: {len(results['runs'])} runs, {len(analysis['primary'])} primary comparisons")
-
-
-def _figure_list(results: dict, analysis: dict) -> list[tuple[str, str]]:
-    """The figures :func:`draw_figures` would link, without drawing them."""
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as scratch:
-        return draw_figures(results, analysis, pathlib.Path(scratch))
 
 
 if __name__ == "__main__":
