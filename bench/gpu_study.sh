@@ -16,7 +16,7 @@
 # TRIALS [50], SEEDS_PER_CALL [1], JOBS [4 processes on the card], REGIMES [standard],
 # ARMS [mse tmee variance tmee:match_gradient_scale=true], PRIMARY [tmee:mse tmee:variance
 # tmee:tmee_match_gradient_scaleTrue], EXTRA_SETS [more --set FIELD=VALUE words], PYTHON [python3].
-# Without nvidia-smi and .whl/ (a CPU) it runs with the current Python environment: a dry run, e.g.
+# Without nvidia-smi (a CPU) it runs with the current Python environment: a dry run, e.g.
 #   OUT=/some/dir PRESET=demo STEPS=20 DEMOS=10 TRIALS=1 JOBS=1 bash bench/gpu_study.sh 900
 set -u
 out=${OUT_DIR:-${OUT:?set OUT or OUT_DIR}}
@@ -26,7 +26,7 @@ case $budget$first_seed in *[!0-9]*) echo "BUDGET_S and FIRST_SEED must be whole
 end=$(( $(date +%s) + budget ))
 mkdir -p "$out"
 py=${PYTHON:-python3}
-if ls .whl/*.whl > /dev/null 2>&1; then
+if command -v nvidia-smi > /dev/null && ls .whl/*.whl > /dev/null 2>&1; then
   if [ ! -d /tmp/site/mee_jax_ok ]; then
     "$py" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl \
       || exit 1
