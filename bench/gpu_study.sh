@@ -42,7 +42,7 @@ card=${card:-"none (CPU dry run)"}
 echo "card: $card; jax $("$py" -c 'import jax; print(jax.__version__)')"
 
 last_seed=$(( first_seed + ${SEEDS_PER_CALL:-1} - 1 ))
-seeds=$(seq -s, "$first_seed" "$last_seed")
+seeds=$first_seed-$last_seed
 # shellcheck disable=SC2206  # word lists on purpose
 arms=(${ARMS:-mse tmee variance tmee:match_gradient_scale=true})
 # shellcheck disable=SC2206

@@ -95,6 +95,9 @@ def test_a_value_out_of_range_is_refused_for_the_whole_study_up_front():
         StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "mse"]), regimes=parse_regimes(["standard"]),
                   seeds=(0,))
     assert parse_seeds("3") == (0, 1, 2) and parse_seeds("2,7") == (2, 7)
+    assert parse_seeds("10-12") == (10, 11, 12) and parse_seeds("4-4") == (4,)
+    with pytest.raises(StudySpecError, match="must not end before it starts"):
+        parse_seeds("5-4")
     with pytest.raises(StudySpecError):
         parse_seeds("0")
     assert base_config("demo", ["steps=77", "learning_rate=0.01"]).steps == 77

@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--regimes", nargs="+", default=["standard"],
                         help="regime tokens: standard, few_shot=R, imbalance=M, action_noise=cauchy|impulse, "
                              "image_noise=gaussian|salt_and_pepper|motion_blur, joined with + (default standard)")
-    parser.add_argument("--seeds", default="3", help="a count (0..N-1) or a comma-separated list (default 3)")
+    parser.add_argument("--seeds", default="3", help="a count (0..N-1), a comma-separated list or a range A-B (default 3)")
     parser.add_argument("--vary-data-seed", action="store_true",
                         help="draw the regime's data (few-shot picks, noise) with each run's seed, not data seed 0")
     parser.add_argument("--trials", type=int, default=50, help="evaluation initial states per task (default 50)")

@@ -226,13 +226,18 @@ def parse_regimes(tokens: list[str]) -> tuple[Regime, ...]:
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:
-    """``5`` -> seeds 0..4; ``0,3,7`` -> those seeds."""
+    """``5`` -> seeds 0..4; ``0,3,7`` -> those seeds; ``10-14`` -> seeds 10..14 (``3-3``: seed 3 alone)."""
     try:
         if "," in text:
             return tuple(int(part) for part in text.split(","))
-        count = int(text)
+        first, last = (int(part) for part in text.split("-")) if "-" in text else (None, None)
+        count = int(text) if first is None else None
     except ValueError:
-        raise StudySpecError(f"seeds: expected a count or a comma-separated list, got {text!r}") from None
+        raise StudySpecError(f"seeds: expected a count, a comma-separated list or a range A-B, got {text!r}") from None
+    if first is not None:
+        if last < first:
+            raise StudySpecError(f"seeds: a range must not end before it starts, got {text!r}")
+        return tuple(range(first, last + 1))
     if count < 1:
         raise StudySpecError(f"seeds: a count must be >= 1, got {count}")
     return tuple(range(count))
