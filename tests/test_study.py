@@ -37,6 +37,27 @@ def test_objective_tokens_expand_alternatives_to_their_product():
     assert arms[0].is_baseline and not arms[1].is_baseline
 
 
+def test_control_arm_tokens_set_the_base_loss_and_the_gradient_scale():
+    arms = parse_objectives(["l1", "huber:huber_delta=0.1", "l1+tmee:alpha=1", "variance",
+                             "tmee:match_gradient_scale=true"])
+    assert [arm.name for arm in arms] == ["l1", "huber_delta0.1", "l1+tmee_alpha1", "variance",
+                                          "tmee_match_gradient_scaleTrue"]
+    spec = StudySpec(base=PRESETS["demo"], arms=arms, regimes=parse_regimes(["standard"]), seeds=(0,))
+    objectives = {cell.arm.name: cell.config.objective for cell in spec.runs()}
+    assert (objectives["l1"].base_loss, objectives["l1"].loss) == ("l1", "mse")
+    assert (objectives["huber_delta0.1"].base_loss, objectives["huber_delta0.1"].huber_delta) == ("huber", 0.1)
+    assert (objectives["l1+tmee_alpha1"].base_loss, objectives["l1+tmee_alpha1"].loss) == ("l1", "tmee")
+    assert objectives["l1+tmee_alpha1"].alpha == 1.0 and objectives["variance"].loss == "variance"
+    assert objectives["tmee_match_gradient_scaleTrue"].match_gradient_scale
+    assert not any(arm.is_baseline for arm in arms)  # L1 alone is not the MSE baseline
+    for token, named in (("mse+tmee", "mse\\+tmee"), ("l1+huber", "l1\\+huber"), ("huber:delta=1", "delta=1")):
+        with pytest.raises(StudySpecError, match=named):
+            parse_objectives([token])
+    with pytest.raises(StudySpecError, match="match_gradient_scale needs a regulariser"):
+        StudySpec(base=PRESETS["demo"], arms=parse_objectives(["l1:match_gradient_scale=true"]),
+                  regimes=parse_regimes(["standard"]), seeds=(0,))
+
+
 def test_regime_tokens_set_the_config_fields_of_every_cell():
     regimes = parse_regimes(["standard", "few_shot=0.2+action_noise=cauchy", "imbalance=10", "image_noise=gaussian"])
     base = dataclasses.replace(PRESETS["demo"], observation="rgb")  # image noise needs camera images
@@ -75,6 +96,9 @@ def test_a_value_out_of_range_is_refused_for_the_whole_study_up_front():
         StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "mse"]), regimes=parse_regimes(["standard"]),
                   seeds=(0,))
     assert parse_seeds("3") == (0, 1, 2) and parse_seeds("2,7") == (2, 7)
+    assert parse_seeds("10-12") == (10, 11, 12) and parse_seeds("4-4") == (4,)
+    with pytest.raises(StudySpecError, match="must not end before it starts"):
+        parse_seeds("5-4")
     with pytest.raises(StudySpecError):
         parse_seeds("0")
     assert base_config("demo", ["steps=77", "learning_rate=0.01"]).steps == 77
@@ -278,3 +302,31 @@ def test_cells_are_packed_into_populations_of_one_kind_with_mse():
     epochs = StudySpec(base=dataclasses.replace(PRESETS["demo"], steps=None), arms=spec.arms, regimes=regimes,
                        seeds=(0,))
     assert all(len(group) == 1 for group in pack_cells(epochs.runs(), population_size=8))
+
+
+def test_compact_results_of_hand_made_cells(tmp_path):
+    from mee_jax.study.results import SCHEMA, compact_results, default_primary
+
+    arms = parse_objectives(["mse", "tmee:match_gradient_scale=true"])
+    base = dataclasses.replace(PRESETS["demo"], ema_decay=0.0)
+    spec = StudySpec(base=base, arms=arms, regimes=parse_regimes(["few_shot=0.2"]), seeds=(0, 1), vary_data_seed=True)
+    for (arm, seed), successes in {("mse", 0): [1, 2], ("mse", 1): [0, 3],
+                                   ("tmee_match_gradient_scaleTrue", 0): [2, 2]}.items():
+        run_dir = tmp_path / "runs" / "few_shot=0.2" / arm / f"seed{seed}"
+        scale = {"base_scale": 2.5} if arm != "mse" else {}
+        _fake_cell(run_dir, successes, 5, final={"val_mse": 0.02, "val_entropy": -3.5, "loss": 1.0, **scale})
+        (run_dir / "provenance.json").write_text(json.dumps({"commit": f"commit-of-seed{seed}"}))
+    primary = default_primary(spec)
+    assert primary == [("tmee_match_gradient_scaleTrue", "mse")]
+    results = compact_results(spec, tmp_path, trials=5, eval_seed=None, primary=primary, command="python -m x")
+    assert results["schema"] == SCHEMA and len(results["runs"]) == 3  # seed 1 of the control has not finished
+    control = next(run for run in results["runs"] if run["arm"] != "mse")
+    # The flags that differ from the base config (seed 0 and data seed 0 are the base's).
+    assert control["config"] == {"match_gradient_scale": True, "few_shot_fraction": 0.2, "eval_trials": 0}
+    assert control["task_successes"] == [2, 2] and control["task_trials"] == [5, 5]
+    assert control["held_out"] == {"val_mse": 0.02, "val_entropy": -3.5}  # training metrics left out
+    assert control["gradient_scale"] == 2.5 and control["commit"] == "commit-of-seed0"
+    mse_seed1 = next(run for run in results["runs"] if run["arm"] == "mse" and run["seed"] == 1)
+    assert mse_seed1["gradient_scale"] is None
+    assert (mse_seed1["config"]["loss"], mse_seed1["config"]["seed"], mse_seed1["config"]["data_seed"]) == ("mse", 1, 1)
+    json.dumps(results, allow_nan=False)  # plain JSON

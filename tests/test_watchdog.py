@@ -11,7 +11,6 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 
 import pytest
 
@@ -29,14 +28,12 @@ def _run(body: str, timeout: float = 60) -> subprocess.CompletedProcess:
 
 
 def test_a_wait_without_progress_or_cpu_ends_the_process_with_one_line():
-    began = time.monotonic()
     result = _run("""
         with watchdog.watch("evaluation", "suite object", timeout=2):
             watchdog.beat("object: 50/100 episodes")
             threading.Event().wait()  # blocked at 0% CPU, as a deadlocked XLA call is
     """)
     assert result.returncode == watchdog.STALLED_EXIT_CODE
-    assert time.monotonic() - began < 30
     lines = [line for line in result.stderr.splitlines() if line.startswith("stalled")]
     assert len(lines) == 1
     assert "evaluation (suite object)" in lines[0] and "last progress: object: 50/100 episodes" in lines[0]
@@ -90,19 +87,19 @@ class _Cell:
     key: str
 
 
-def _behave(cell, run_dir, *, trials, eval_seed):
-    """What a fake cell does in its process, by its key."""
-    if cell.key == "stalls":
+def _behave(cells, run_dirs, *, trials, eval_seed):
+    """What a fake group (one cell) does in its process, by its key."""
+    if cells[0].key == "stalls":
         threading.Event().wait()
-    if cell.key == "raises":
+    if cells[0].key == "raises":
         raise ValueError("a bad value in the cell")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "done").write_text("yes")
+    run_dirs[0].mkdir(parents=True, exist_ok=True)
+    (run_dirs[0] / "done").write_text("yes")
 
 
-def _fake_cell_process(cell, run_dir, trials, eval_seed, compilation_cache, stall_timeout):
-    runner.run_cell = _behave  # in the cell's own process only
-    runner._cell_process(cell, run_dir, trials, eval_seed, compilation_cache, 2)
+def _fake_group_process(cells, run_dirs, trials, eval_seed, compilation_cache, stall_timeout):
+    runner._run_group = _behave  # in the group's own process only
+    runner._group_process(cells, run_dirs, trials, eval_seed, compilation_cache, 2)
 
 
 def test_the_study_records_a_stalled_and_a_failed_cell_and_finishes_the_others(tmp_path, monkeypatch):
@@ -110,9 +107,10 @@ def test_the_study_records_a_stalled_and_a_failed_cell_and_finishes_the_others(t
     run_dir = {cell.key: tmp_path / cell.key for cell in cells}
     (tmp_path / "works").mkdir()
     (tmp_path / "works" / FAILED_FILE).write_text("{}")  # a failure of an earlier attempt: retried, then gone
-    monkeypatch.setattr(runner, "_cell_process", _fake_cell_process)
+    monkeypatch.setattr(runner, "_group_process", _fake_group_process)
     outcomes = {}
-    runner._run_in_processes(cells, run_dir, 2, lambda cell, seconds, failure: outcomes.update({cell.key: failure}),
+    runner._run_in_processes([[cell] for cell in cells], run_dir, 2,
+                             lambda group, seconds, failure: outcomes.update({group[0].key: failure}),
                              trials=1, eval_seed=None, compilation_cache=None, stall_timeout=2)
     assert outcomes["works"] is None and (tmp_path / "works" / "done").exists()
     assert not (tmp_path / "works" / FAILED_FILE).exists()

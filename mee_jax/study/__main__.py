@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 
 from mee_jax import watchdog
@@ -41,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--regimes", nargs="+", default=["standard"],
                         help="regime tokens: standard, few_shot=R, imbalance=M, action_noise=cauchy|impulse, "
                              "image_noise=gaussian|salt_and_pepper|motion_blur, joined with + (default standard)")
-    parser.add_argument("--seeds", default="3", help="a count (0..N-1) or a comma-separated list (default 3)")
+    parser.add_argument("--seeds", default="3", help="a count (0..N-1), a comma-separated list or a range A-B (default 3)")
     parser.add_argument("--vary-data-seed", action="store_true",
                         help="draw the regime's data (few-shot picks, noise) with each run's seed, not data seed 0")
     parser.add_argument("--trials", type=int, default=50, help="evaluation initial states per task (default 50)")
@@ -52,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "dataset and loss kind; MSE joins any kind); 1: every run alone (default 16)")
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished runs")
     watchdog.add_timeout_flag(parser)
+    parser.add_argument("--primary", nargs="+", default=None, metavar="TREATMENT:REFERENCE",
+                        help="the plan's primary comparisons, arm names, Holm-corrected together by "
+                             "python -m mee_jax.study.tables (default: every objective against mse)")
     return parser
 
 
@@ -62,23 +66,29 @@ def main(argv: list[str] | None = None) -> None:
 
     compilation_cache = cache_dir() / "xla"
     platform.configure(compilation_cache=compilation_cache)
+    from mee_jax.study.files import RUNS_DIR
     from mee_jax.study.report import write_report
-    from mee_jax.study.runner import RUNS_DIR, run_study
+    from mee_jax.study.results import check_primary
+    from mee_jax.study.runner import run_study
 
     try:
         spec = StudySpec(base=base_config(args.preset, args.assignments), arms=parse_objectives(args.objectives),
                          regimes=parse_regimes(args.regimes), seeds=parse_seeds(args.seeds),
                          vary_data_seed=args.vary_data_seed)
+        primary = None if args.primary is None else [_comparison(text) for text in args.primary]
+        if primary is not None:
+            check_primary(spec, primary)
+        recorded = {"primary": primary, "command": _command(argv if argv is not None else sys.argv[1:])}
         if args.report_only:
             runs = os.path.join(args.out, RUNS_DIR)
             if not os.path.isdir(runs):  # before a report file is written there
                 raise StudySpecError(f"--report-only: {args.out} holds no study (no {runs}/): run the study "
                                      "there first, or pass the --out of one")
-            study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed)
+            study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, **recorded)
         else:
             study = run_study(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, jobs=args.jobs,
                               compilation_cache=compilation_cache, population_size=args.population_size,
-                              stall_timeout=args.stall_timeout)
+                              stall_timeout=args.stall_timeout, **recorded)
     except (StudySpecError, ValueError, OSError) as error:
         if os.environ.get("MEE_JAX_TRACEBACK"):
             raise
@@ -87,6 +97,23 @@ def main(argv: list[str] | None = None) -> None:
     if study["failed"]:
         sys.exit(f"mee_jax.study: {len(study['failed'])} run(s) failed (listed in the report); the same command "
                  "retries them")
+
+
+def _comparison(text: str) -> tuple[str, str]:
+    """``tmee:mse`` -> ("tmee", "mse")."""
+    treatment, colon, reference = text.partition(":")
+    if not colon or not treatment or not reference:
+        raise StudySpecError(f"--primary expects TREATMENT:REFERENCE arm names, got {text!r}")
+    return treatment, reference
+
+
+def _command(argv: list[str]) -> str:
+    """The study's command line as the results record it: ``--out``'s directory (a machine's path) as OUT."""
+    shown, hide_next = [], False
+    for word in argv:
+        shown.append("OUT" if hide_next else word if not word.startswith("--out=") else "--out=OUT")
+        hide_next = word == "--out"
+    return " ".join(["python -m mee_jax.study", *(shlex.quote(word) for word in shown)])
 
 
 if __name__ == "__main__":

@@ -56,10 +56,12 @@ def check_cell_config(cell: RunSpec, run_dir: pathlib.Path) -> None:
 def run_cell(cell: RunSpec, run_dir: pathlib.Path, *, trials: int, eval_seed: int | None) -> None:
     """Trains the cell's run unless finished (resuming it if it started), then evaluates what is missing."""
     from mee_jax.evaluation.report import evaluate_run
+    from mee_jax.study.results import record_provenance
     from mee_jax.training.loop import CONFIG_FILE, train
 
     check_cell_config(cell, run_dir)
     if not (run_dir / "summary.json").exists():
+        record_provenance(run_dir)
         train(cell.config, run_dir, resume=(run_dir / CONFIG_FILE).exists())
     for condition, name in eval_files(cell).items():
         if not (run_dir / name).exists():
@@ -196,13 +198,23 @@ def _run_in_processes(groups: list[list[RunSpec]], run_dir: dict[str, pathlib.Pa
             finished(group, time.perf_counter() - began, failure)
 
 
+def _build_datasets(cells: list[RunSpec]) -> None:
+    """Builds the cached dataset of every cell in this process (the first cell of a dataset builds it, the
+    others find it)."""
+    from mee_jax.training.loop import dataset_dir_for
+
+    for cell in cells:
+        dataset_dir_for(cell.config)
+
+
 def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, eval_seed: int | None = None,
               jobs: int = 1, compilation_cache: str | pathlib.Path | None = None, population_size: int = 16,
-              stall_timeout: float = watchdog.DEFAULT_TIMEOUT_S) -> dict:
+              stall_timeout: float = watchdog.DEFAULT_TIMEOUT_S, primary: list[tuple[str, str]] | None = None,
+              command: str = "python -m mee_jax.study") -> dict:
     """Runs every cell of ``spec`` not yet done under ``out_dir``, packed into populations of at most
     ``population_size`` cells (:func:`pack_cells`; 1: every cell alone), ``jobs`` groups at a time, each in its
-    own process; writes the report after each group; returns the final ``study.json`` content (failed cells
-    under ``failed``)."""
+    own process; writes the report (``primary`` and ``command`` as :func:`write_report` takes them) after each
+    group; returns the final ``study.json`` content (failed cells under ``failed``)."""
     from mee_jax.study.report import write_report
 
     if trials < 1:
@@ -234,7 +246,7 @@ def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, 
         if failure is None:
             timings[name] = round(seconds, 1)
             write_json(timings_path, timings)
-        report = write_report(spec, out_dir, trials=trials, eval_seed=eval_seed)
+        report = write_report(spec, out_dir, trials=trials, eval_seed=eval_seed, primary=primary, command=command)
         outcome = "done" if failure is None else f"FAILED ({failure['message']})"
         print(f"[{index}/{len(groups)}] {name} {outcome} in {seconds:.0f} s; {report['progress']}", flush=True)
 
@@ -243,7 +255,10 @@ def run_study(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int = 5, 
     # memory. Both are ignored on a CPU, and must be set before this process's first JAX operation.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / (jobs + 1):.2f}")
+    if jobs > 1 and todo:  # here, once: processes building the same dataset side by side would collide
+        with watchdog.watch("dataset building", "the study's datasets", timeout=stall_timeout):
+            _build_datasets(todo)
     _run_in_processes(groups, run_dir, jobs, finished, trials=trials, eval_seed=eval_seed,
                       compilation_cache=None if compilation_cache is None else str(compilation_cache),
                       stall_timeout=stall_timeout)
-    return write_report(spec, out_dir, trials=trials, eval_seed=eval_seed)
+    return write_report(spec, out_dir, trials=trials, eval_seed=eval_seed, primary=primary, command=command)
