@@ -213,7 +213,7 @@ def train_step_fn(
             errors, mask = policy.errors(params, batch, device_rng)
             total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name,
                                      weights=weights, **scale_option)
-            if policy.base_loss == "l1":
+            if getattr(policy, "base_loss", "mse") == "l1":  # a policy that names no base loss trains the objective's
                 total, terms = with_l1_base(terms, errors, mask, axis_name)
             return total, (terms, errors, mask)
 
