@@ -16,16 +16,21 @@ listed as failed in the report, and the study goes on with the others; running i
 
 from __future__ import annotations
 
+import ctypes
 import json
 import multiprocessing
 import multiprocessing.connection
 import os
 import pathlib
+import signal
+import sys
 import time
 
 from mee_jax import watchdog
 from mee_jax.study.files import FAILED_FILE, RUNS_DIR, read_failure, write_json
 from mee_jax.study.spec import RAW_PARAMS, RunSpec, StudySpec, StudySpecError
+
+_PR_SET_PDEATHSIG = 1  # prctl(2)
 
 
 def eval_files(cell: RunSpec) -> dict[str, str]:
@@ -153,12 +158,23 @@ def _record_failure(run_dirs: list[pathlib.Path], message: str, exit_code: int |
         write_json(run_dir / FAILED_FILE, {"message": message, "exit_code": exit_code})
 
 
+def _end_with_the_study() -> None:
+    """Makes this group process end when the study's process does, SIGKILL included (Linux's parent-death
+    signal), so that a study started again never races an orphan still training the same run directories."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() == 1:  # the study ended before the signal was set
+        os._exit(1)
+
+
 def _group_process(cells: list[RunSpec], run_dirs: list[pathlib.Path], trials: int, eval_seed: int | None,
                    compilation_cache: str | None, stall_timeout: float) -> None:
     """`_run_group` in this (fresh) process under a watchdog: XLA's settings first, before JAX starts. A failure
     or a stall is written to every cell's ``failed.json`` before the process ends."""
     from envs import platform
 
+    _end_with_the_study()
     platform.configure(compilation_cache=compilation_cache)
     try:
         with watchdog.watch("study", _group_name(cells), timeout=stall_timeout, on_stall=lambda message:
