@@ -315,7 +315,8 @@ def train_population(
             if active[index] and at_step > (manager.latest_step() or 0):
                 checkpoint.save(manager, at_step, member_state(host, index), meta)
 
-    previous_handlers = {sig: signal.signal(sig, single._raise_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = single._StopFlag()
+    previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     progress = tqdm.tqdm(total=total_steps, initial=start_step, desc=f"train x{len(configs)}", unit="step",
                          dynamic_ncols=True)
     step, logged = start_step, [{} for _ in configs]
@@ -332,6 +333,10 @@ def train_population(
 
     try:
         while step < total_steps:
+            if stop.signal_name is not None:
+                progress.write(f"{stop.signal_name}: saving every member's checkpoint at step {step} before exiting")
+                save_all(step)
+                raise SystemExit(130)
             batch = jax.device_put(stack_members([next(stream) for stream in streams]), batch_sharding)
             state, metrics = train_step(state, batch, step_keys(stacked_keys, step), varying_weights,
                                         sharding.replicate(active, mesh))
@@ -368,10 +373,6 @@ def train_population(
             if step % first.checkpoint_every == 0 or step == total_steps:
                 check_finite(*unchecked)
                 save_all(step)
-    except single._StopRequested as stop:
-        progress.write(f"{stop}: saving every member's checkpoint at step {step} before exiting")
-        save_all(step)
-        raise SystemExit(130) from None
     finally:
         progress.close()
         for writer in writers:
