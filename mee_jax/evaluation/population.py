@@ -50,7 +50,9 @@ class PopulationPolicy:
     def step(self, carry: dict, state, rng: jax.Array) -> tuple[dict, jax.Array]:
         """One control step of every member on its environments; the same ``rng`` for every member, so that a
         member's draws (policy noise, image corruption) are those it makes alone."""
-        by_member = jax.tree.map(lambda leaf: leaf.reshape(self.members, -1, *leaf.shape[1:]), state)
+        # Explicit sizes: -1 cannot be inferred for a leaf with a zero-size axis (an unrendered camera).
+        by_member = jax.tree.map(
+            lambda leaf: leaf.reshape(self.members, leaf.shape[0] // self.members, *leaf.shape[1:]), state)
         carry, actions = jax.vmap(self.member.step, in_axes=(0, 0, None))(carry, by_member, rng)
         return carry, actions.reshape(-1, actions.shape[-1])
 
