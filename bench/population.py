@@ -124,7 +124,8 @@ def bench_evaluation(args, work: pathlib.Path, env: dict) -> dict:
     script = (
         "import json, sys, time; from envs import platform; platform.configure(); t = time.perf_counter(); "
         "from mee_jax.evaluation.population import evaluate_population; "
-        f"reports = evaluate_population({[str(m) for m in members]!r}, suites=['spatial'], trials={args.eval_trials}); "
+        f"reports = evaluate_population({[str(m) for m in members]!r}, suites=['spatial'], trials={args.eval_trials}, "
+        f"physics={args.physics!r}); "
         "json.dump({'seconds': time.perf_counter() - t, 'reports': reports}, open(sys.argv[1], 'w'))"
     )
     result_path = work / "population_eval.json"
@@ -132,12 +133,14 @@ def bench_evaluation(args, work: pathlib.Path, env: dict) -> dict:
     population = json.loads(result_path.read_text())
     expert_script = (
         "import json, sys, time; from envs import platform; platform.configure(); t = time.perf_counter(); "
-        "import jax, jax.numpy as jnp, envs; from envs import evaluate, experts; "
-        "from envs.rollout import rollout, spread_over_devices; "
+        "import jax, jax.numpy as jnp, envs; from envs import evaluate, experts, physics; "
+        "from envs.rollout import spread_over_devices; "
+        f"engine = physics.resolve({args.physics!r}); "
         "env = envs.make('spatial', image_size=32, render=False); "
-        f"states = evaluate.initial_state_batch(env, {args.eval_trials}); "
+        f"states = evaluate.initial_state_batch(env, {args.eval_trials}, physics=engine); "
         f"states = jax.tree.map(lambda x: jnp.concatenate([x] * {len(members)}), states); "
-        "result = rollout(env, experts.expert_policy(env), spread_over_devices(states), env.max_steps, "
+        "states = spread_over_devices(states) if engine == 'mjx' else states; "
+        "result = physics.rollout_function(engine)(env, experts.expert_policy(env), states, env.max_steps, "
         "jax.random.PRNGKey(0)); "
         "json.dump({'seconds': time.perf_counter() - t, 'success': float(result.success.mean())}, "
         "open(sys.argv[1], 'w'))"
@@ -149,12 +152,15 @@ def bench_evaluation(args, work: pathlib.Path, env: dict) -> dict:
     from mee_jax.evaluation.report import evaluate_run
 
     for index, member in enumerate(members[: args.eval_alone]):
-        alone = evaluate_run(member, suites=["spatial"], trials=args.eval_trials)
+        alone = evaluate_run(member, suites=["spatial"], trials=args.eval_trials, physics=args.physics)
         together = population["reports"][index]["suites"]["spatial"]["tasks"]
         for task_alone, task_together in zip(alone["suites"]["spatial"]["tasks"], together):
             flips += abs(task_alone["successes"] - task_together["successes"])
             episodes += task_alone["trials"]
-    return {"members": len(members), "trials": args.eval_trials, "population_wall_s": wall,
+    from envs.physics import resolve
+
+    return {"members": len(members), "trials": args.eval_trials, "physics": resolve(args.physics),
+            "population_wall_s": wall,
             "population_s": population["seconds"], "expert_wall_s": expert_wall, "expert_s": expert["seconds"],
             "success": [r["average"] for r in population["reports"]], "flips": flips, "flip_episodes": episodes}
 
@@ -192,8 +198,8 @@ def table(rows: list[dict], args, started_load: str, evaluation: dict | None) ->
         episodes = e["members"] * e["trials"] * 10
         lines += [
             "",
-            (f"Evaluation: {e['members']} members × 10 tasks × {e['trials']} trials = {episodes} Spatial episodes "
-             f"in one program: {e['population_wall_s']:.0f} s (process), {e['population_s']:.0f} s after the start; "
+            (f"Evaluation ({e['physics']} physics): {e['members']} members × 10 tasks × {e['trials']} trials = "
+             f"{episodes} Spatial episodes in one rollout: {e['population_wall_s']:.0f} s (process), {e['population_s']:.0f} s after the start; "
              f"the expert's rollout of the same {episodes} episodes: {e['expert_wall_s']:.0f} s "
              f"({e['expert_s']:.0f} s); ratio {e['population_wall_s'] / e['expert_wall_s']:.2f}. Members evaluated "
              f"alone as well: their per-task success counts differ by {e['flips']} episodes in all, of "
@@ -211,6 +217,8 @@ def main() -> None:
     parser.add_argument("--eval-members", type=int, default=0, help="evaluate this population's members (0: no)")
     parser.add_argument("--eval-trials", type=int, default=50)
     parser.add_argument("--eval-alone", type=int, default=2, help="members also evaluated alone, for the flips")
+    parser.add_argument("--physics", choices=("mjx", "c"), default=None,
+                        help="the evaluation's physics engine (default: c on a CPU, mjx on an accelerator)")
     parser.add_argument("--machine", default="2-core CPU, shared", help="what the figures were measured on")
     parser.add_argument("--out", default=None, help="write the markdown table here")
     args = parser.parse_args()

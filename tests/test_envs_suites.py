@@ -214,11 +214,12 @@ def _assert_expert_success(success, num_tasks):
 def test_spatial_expert_succeeds_in_an_evaluation_report(spatial, capsys):
     report = evaluate_suite(spatial, experts.expert_policy(spatial), trials=NUM_ENVS, tasks_per_batch=5,
                             physics="mjx")
-    # Progress after each batch of five tasks: the episodes done so far and their successes.
+    # Progress before the first batch, then after each batch of five tasks: the episodes done and their successes.
     lines = capsys.readouterr().err.splitlines()
     first = sum(task["successes"] for task in report["tasks"][:5])
     total = sum(task["successes"] for task in report["tasks"])
     assert [line.rsplit(",", 1)[0] for line in lines] == [
+        f"spatial: 0/{10 * NUM_ENVS} episodes",
         f"spatial: {5 * NUM_ENVS}/{10 * NUM_ENVS} episodes, {first} succeeded",
         f"spatial: {10 * NUM_ENVS}/{10 * NUM_ENVS} episodes, {total} succeeded"]
     json.dumps(report)  # JSON-able as eval.py writes it

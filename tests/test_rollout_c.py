@@ -101,6 +101,22 @@ def test_c_rollouts_are_deterministic_whatever_the_threads():
     assert not trajectory["action"][:, length.max():].any()
 
 
+def test_an_episode_under_c_does_not_depend_on_the_rest_of_the_batch():
+    """The same environments rolled out alone and as the first half of a batch twice as large (as a population's
+    member is) give the same episodes: each environment steps on its own MjData."""
+    env = envs.make("spatial", image_size=0)
+    states = initial_state_batch(env, 1, physics="c")
+    others = initial_state_batch(env, 1, seed=5, physics="c")
+    doubled = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), states, others)
+    policy = experts.expert_policy(env)
+    alone = rollout_c.rollout(env, policy, states, 80, jax.random.PRNGKey(0), record=True)
+    together = rollout_c.rollout(env, policy, doubled, 80, jax.random.PRNGKey(0), record=True)
+    n = env.num_tasks
+    np.testing.assert_array_equal(np.asarray(together.length)[:n], np.asarray(alone.length))
+    np.testing.assert_array_equal(together.trajectory["state"][:n], alone.trajectory["state"])
+    assert not np.array_equal(together.trajectory["state"][n:], alone.trajectory["state"])  # other layouts
+
+
 def test_an_evaluation_counts_the_episodes_with_non_finite_actions():
     """A policy that gives NaN actions in one environment of two: the environment executes no-ops, the episode
     counts as one with invalid actions, under both engines' result alike (`RolloutResult.invalid_actions`)."""

@@ -228,9 +228,10 @@ def _study_command(out: pathlib.Path, dataset: pathlib.Path) -> list[str]:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="with cells packed into a population, the resumed study's output has no 'resuming' "
-                          "line; not yet traced (the rest of the test is unverified since)", strict=False)
 def test_a_killed_study_resumes_to_the_same_study_json(tmp_path):
+    """The two arms train as one population; killed once both members hold a checkpoint (a population resumes at
+    the last step every member saved: with only one member's, it would start again from step 0), the study
+    started again resumes and ends with the uninterrupted study's study.json and losses."""
     dataset = _tiny_dataset(tmp_path / "data")
     environment = {**os.environ, "MEE_JAX_CACHE": str(tmp_path / "cache")}
     whole = subprocess.run(_study_command(tmp_path / "whole", dataset), check=False, cwd=REPO, env=environment,
@@ -240,17 +241,20 @@ def test_a_killed_study_resumes_to_the_same_study_json(tmp_path):
     killed_out = tmp_path / "killed"
     process = subprocess.Popen(_study_command(killed_out, dataset), cwd=REPO, env=environment,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    checkpoints = killed_out / "runs" / "standard" / "mse" / "seed0" / "checkpoints"
+    members = [killed_out / "runs" / "standard" / arm / "seed0" for arm in ("mse", "tmee")]
     deadline = time.monotonic() + 600
-    def saved() -> bool:  # a finished checkpoint: a directory named by its step (not orbax's temporary one)
-        return checkpoints.is_dir() and any(path.name.isdigit() for path in checkpoints.iterdir())
+
+    def saved() -> bool:  # every member has a finished checkpoint: a directory named by its step (not orbax's temporary one)
+        return all((member / "checkpoints").is_dir() and any(path.name.isdigit() for path in
+                                                              (member / "checkpoints").iterdir())
+                   for member in members)
 
     while not saved() and process.poll() is None:
         assert time.monotonic() < deadline, "the first run never wrote a checkpoint"
         time.sleep(0.05)
     process.send_signal(signal.SIGKILL)  # mid-run: after its first checkpoint, before its last
     process.wait()
-    assert not (checkpoints.parent / "summary.json").exists()
+    assert not any((member / "summary.json").exists() for member in members)
 
     resumed = subprocess.run(_study_command(killed_out, dataset), check=False, cwd=REPO, env=environment,
                              capture_output=True, text=True, timeout=900)

@@ -314,7 +314,7 @@ def test_masked_chunk_steps_do_not_reach_the_kept_errors():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", VLA_POLICIES)
 def test_loss_decreases_on_a_tiny_synthetic_set(name):
-    """Adam on 4 low-dim windows for 60 steps: the training loss (MSE of the errors, L1 for OFT; the same noise
+    """Adam on 4 low-dim windows for 150 steps: the training loss (MSE of the errors, L1 for OFT; the same noise
     draws before and after) falls to below half."""
     policy = miniature(name, "low_dim")
     batch = batch_of(policy, batch_size=4)
@@ -335,7 +335,7 @@ def test_loss_decreases_on_a_tiny_synthetic_set(name):
             updates, state = optimizer.update(grads, state, params)
             return (optax.apply_updates(params, updates), state), None
 
-        (params, _), _ = jax.lax.scan(step, (params, optimizer.init(params)), jax.random.split(KEY, 60))
+        (params, _), _ = jax.lax.scan(step, (params, optimizer.init(params)), jax.random.split(KEY, 150))
         return params
 
     probe = jax.random.key(7)

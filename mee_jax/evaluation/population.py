@@ -1,17 +1,17 @@
-"""Evaluating a population: every member × task × trial in one batched rollout, one compile for all members.
+"""Evaluating a population: every member × task × trial in one batched rollout, one compiled policy for all.
 
 The environments are laid out member-major (member m runs environments m·n … m·n + n − 1, n = tasks × trials,
 each member on the same fixed initial states in the order ``envs.evaluate`` uses), and
 :class:`PopulationPolicy` applies the members' shared :class:`~mee_jax.evaluation.policy.CheckpointPolicy`
 ``vmap``ped over the member axis, each member with its own parameters and observation history in the carry. It
-is an ordinary ``init``/``step`` policy of ``envs.rollout.rollout``, so any backend that takes that interface
-runs a population as it runs one policy.
+is an ordinary ``init``/``step`` policy, so both physics engines (`envs.physics`) run a population as they run
+one policy.
 
 Each member gets the report ``eval.py`` writes for it alone (:func:`mee_jax.evaluation.report.evaluate_run`'s
-JSON). Its actions are the ones it computes alone on the same states (``tests/test_evaluation_population.py``);
-its episodes are those of a batch laid out differently, which contact dynamics make differ now and then
-(docs/architecture.md: chaotic contact dynamics), so a member's successes in a population and alone are equal
-in distribution, not episode by episode.
+JSON). Its actions are the ones it computes alone on the same states (``tests/test_evaluation_population.py``).
+Under MuJoCo C physics every environment steps on its own ``MjData``, so a member's episodes are the ones it has
+alone. Under MJX they are those of a batch laid out differently, which contact dynamics make differ now and then
+(docs/architecture.md: chaotic contact dynamics): equal in distribution, not episode by episode.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mee_jax import watchdog
 from mee_jax.evaluation.policy import CheckpointPolicy
 from mee_jax.evaluation.report import EXECUTION_FIELDS, _suite_env_and_policy, add_intervals
 from mee_jax.training.run import TrainedRun, load_run
@@ -96,12 +97,16 @@ def evaluate_population(
     image_noise: str | None = None,
     rng_seed: int = 0,
     params: str = "deployed",
+    physics: str | None = None,
 ) -> list[dict]:
     """Each run's :func:`~mee_jax.evaluation.report.evaluate_run` report (latest checkpoints; same arguments),
-    all runs rolled out together: one rollout program per suite for the whole population."""
+    all runs rolled out together: one rollout per suite for the whole population, its policy one program.
+    ``physics``: the engine (`envs.physics`; default c on a CPU, where the members' physics runs on MuJoCo C's
+    threads, mjx on an accelerator, where it is part of the one compiled rollout)."""
     from envs import evaluate
+    from envs import physics as physics_engines
     from envs.core import EVALUATION_SEED
-    from envs.rollout import rollout, spread_over_devices
+    from envs.rollout import spread_over_devices
 
     run_dirs = [pathlib.Path(run_dir) for run_dir in run_dirs]
     if not run_dirs:
@@ -109,18 +114,24 @@ def evaluate_population(
     runs = [load_run(run_dir, params=params) for run_dir in run_dirs]
     _check_one_population(runs, run_dirs)
     stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *(run.params for run in runs))
+    physics = physics_engines.resolve(physics)
+    rollout = physics_engines.rollout_function(physics)
     reports: list[dict] = [{"suites": {}} for _ in runs]
     for name in suites:
         env, member_policy = _suite_env_and_policy(runs[0], name, image_noise)
         policy = PopulationPolicy(member_policy, len(runs))
-        states = evaluate.initial_state_batch(env, trials, EVALUATION_SEED if seed is None else seed)
+        states = evaluate.initial_state_batch(env, trials, EVALUATION_SEED if seed is None else seed, physics)
         states = jax.tree.map(lambda leaf: jnp.concatenate([leaf] * len(runs)), states)
+        states = spread_over_devices(states) if physics == "mjx" else states  # C runs its own threads
         per_member = env.num_tasks * trials
-        result = rollout(env, policy, spread_over_devices(states), env.max_steps, jax.random.PRNGKey(rng_seed),
+        watchdog.show_progress(f"{name}: {len(runs)} members x {per_member} episodes, {physics} physics, starting")
+        result = rollout(env, policy, states, env.max_steps, jax.random.PRNGKey(rng_seed),
                          policy_carry=policy.initial_carry(stacked, per_member))
-        for report, suite in zip(reports, member_reports(np.asarray(result.success), len(runs), env.num_tasks,
-                                                         trials, env.instructions)):
-            report["suites"][name] = suite
+        invalid = np.asarray(result.invalid_actions).reshape(len(runs), per_member) > 0
+        for report, suite, member_invalid in zip(
+                reports, member_reports(np.asarray(result.success), len(runs), env.num_tasks, trials,
+                                        env.instructions), invalid):
+            report["suites"][name] = {**suite, "physics": physics, "invalid_action_episodes": int(member_invalid.sum())}
     for report, run in zip(reports, runs):
         report["average"] = float(np.mean([suite["success_rate"] for suite in report["suites"].values()]))
         report.update(checkpoint_step=run.step, params=params)
