@@ -103,8 +103,9 @@ def test_c_rollouts_are_deterministic_whatever_the_threads():
 
 def test_an_episode_under_c_does_not_depend_on_the_rest_of_the_batch():
     """The same environments rolled out alone and as the first half of a batch twice as large (as a population's
-    member is) give the same episodes: each environment steps on its own MjData."""
-    env = envs.make("spatial", image_size=0)
+    member is) give the same episodes: each environment steps on its own MjData. Only the JAX side (the policy, the
+    observations) may round float32 differently for another batch size: 3e-8 at most over these 80 steps."""
+    env = envs.make("spatial", image_size=8, render=False)
     states = initial_state_batch(env, 1, physics="c")
     others = initial_state_batch(env, 1, seed=5, physics="c")
     doubled = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), states, others)
@@ -113,8 +114,8 @@ def test_an_episode_under_c_does_not_depend_on_the_rest_of_the_batch():
     together = rollout_c.rollout(env, policy, doubled, 80, jax.random.PRNGKey(0), record=True)
     n = env.num_tasks
     np.testing.assert_array_equal(np.asarray(together.length)[:n], np.asarray(alone.length))
-    np.testing.assert_array_equal(together.trajectory["state"][:n], alone.trajectory["state"])
-    assert not np.array_equal(together.trajectory["state"][n:], alone.trajectory["state"])  # other layouts
+    np.testing.assert_allclose(together.trajectory["state"][:n], alone.trajectory["state"], rtol=0, atol=1e-6)
+    assert np.abs(together.trajectory["state"][n:] - alone.trajectory["state"]).max() > 1e-2  # other layouts
 
 
 def test_an_evaluation_counts_the_episodes_with_non_finite_actions():

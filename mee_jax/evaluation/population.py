@@ -9,9 +9,10 @@ one policy.
 
 Each member gets the report ``eval.py`` writes for it alone (:func:`mee_jax.evaluation.report.evaluate_run`'s
 JSON). Its actions are the ones it computes alone on the same states (``tests/test_evaluation_population.py``).
-Under MuJoCo C physics every environment steps on its own ``MjData``, so a member's episodes are the ones it has
-alone. Under MJX they are those of a batch laid out differently, which contact dynamics make differ now and then
-(docs/architecture.md: chaotic contact dynamics): equal in distribution, not episode by episode.
+Under MuJoCo C physics every environment steps on its own ``MjData``: a member's physics is the one it has alone,
+and only the JAX side's float32 rounding may differ with the batch's size (``tests/test_rollout_c.py``), which
+contact chaos can amplify now and then. Under MJX the whole batch is one program, whose layout changes episodes
+more often (docs/architecture.md: chaotic contact dynamics): equal in distribution, not episode by episode.
 """
 
 from __future__ import annotations
