@@ -22,7 +22,7 @@ from flax import jax_utils
 from mee_jax.batch import synthetic_batch
 from mee_jax.models import POLICY_NAMES, make_policy
 from mee_jax.training.config import PRESETS
-from mee_jax.training.step import init_state, make_train_step, optimizer_and_schedule
+from mee_jax.training.step import StepOptions, init_state, make_train_step, optimizer_and_schedule
 
 SPATIAL_OBJECT_STATE_DIM = 29  # the low-dim observation of the Spatial suite (envs.Env.object_state_dim)
 NEVER = 10**9  # a step count the timed steps never reach: no entropy diagnostic, MEE past its warm-up
@@ -57,8 +57,8 @@ def bench(name: str, preset: str, batch_size: int, blocks: int, steps_per_block:
     runs = {}
     for loss in ("mse", "tmee"):
         config = dataclasses.replace(base, loss=loss)
-        step = make_train_step(policy, optimizer, config.objective, NEVER, learning_rate,
-                               entropy_every=NEVER, devices=jax.local_devices()[:1])
+        step = make_train_step(policy, optimizer, config.objective,
+                               StepOptions(NEVER, learning_rate, entropy_every=NEVER), devices=jax.local_devices()[:1])
         state = init_state(policy, optimizer, jax.random.key(0), {k: v[0, :1] for k, v in batch.items()})
         state = jax_utils.replicate(state, jax.local_devices()[:1])
         state = step(state, batch, key)[0]  # compile

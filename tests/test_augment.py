@@ -13,7 +13,7 @@ from mee_jax.data.loader import split_for_devices
 from mee_jax.losses import Objective
 from mee_jax.models import make_policy
 from mee_jax.training.augment import apply_color_factors, augment_observation, color_jitter, random_shift
-from mee_jax.training.step import init_state, make_train_step
+from mee_jax.training.step import StepOptions, init_state, make_train_step
 
 
 def random_images(seed: int, shape: tuple[int, ...]) -> np.ndarray:
@@ -123,8 +123,8 @@ def test_the_train_step_augments_only_when_asked():
     devices = jax.local_devices()[:1]
 
     def loss(**augment) -> float:
-        step = make_train_step(policy, optimizer, Objective(loss="mse"), 10, lambda s: 0.1, entropy_every=1,
-                               devices=devices, **augment)
+        options = StepOptions(10, lambda s: 0.1, entropy_every=1, **augment)
+        step = make_train_step(policy, optimizer, Objective(loss="mse"), options, devices=devices)
         replicated = jax_utils.replicate(state, devices)  # the step donates its state
         key = jax_utils.replicate(jax.random.key(1), devices)
         _, metrics = step(replicated, split_for_devices(batch, 1), key)

@@ -16,7 +16,7 @@ from mee_jax.models import example_batch
 from mee_jax.training import checkpoint
 from mee_jax.training.config import PRESETS, parse_args
 from mee_jax.training.run import load_run, policy_for
-from mee_jax.training.step import AXIS, init_state, optimizer_for, train_step_fn
+from mee_jax.training.step import AXIS, StepOptions, init_state, optimizer_for, train_step_fn
 
 _RNG = np.random.default_rng(0)
 STATS = compute_stats([_RNG.normal(size=(6, 8))], [_RNG.uniform(-1, 1, (6, 7))], [_RNG.normal(size=(6, 5))])
@@ -48,8 +48,8 @@ def _train(ema_decay: float):
     batches = [_random_batch(policy, seed) for seed in range(STEPS)]
     state = init_state(policy, optimizer, jax.random.key(0), batches[0], ema=ema_decay > 0)
     initial = jax.device_get(state.params)
-    step = train_step_fn(policy, optimizer, Objective(loss="mse"), STEPS, lambda s: 1e-2, entropy_every=STEPS,
-                         ema_decay=ema_decay)
+    options = StepOptions(STEPS, lambda s: 1e-2, entropy_every=STEPS, ema_decay=ema_decay)
+    step = train_step_fn(policy, optimizer, Objective(loss="mse"), options)
     step = jax.jit(jax.vmap(step, in_axes=(None, None, None), out_axes=(None, None), axis_name=AXIS,
                             axis_size=1))
     raw = []
@@ -82,8 +82,8 @@ def test_a_step_refuses_a_state_without_an_average_when_asked_to_keep_one():
     optimizer = optax.adam(1e-2)
     batch = _random_batch(policy, 0)
     state = init_state(policy, optimizer, jax.random.key(0), batch)  # no average
-    step = train_step_fn(policy, optimizer, Objective(loss="mse"), 2, lambda s: 1e-2, entropy_every=2,
-                         ema_decay=0.99)
+    step = train_step_fn(policy, optimizer, Objective(loss="mse"),
+                         StepOptions(2, lambda s: 1e-2, entropy_every=2, ema_decay=0.99))
     mapped = jax.vmap(step, in_axes=(None, None, None), out_axes=(None, None), axis_name=AXIS, axis_size=1)
     with pytest.raises(ValueError, match="ema_decay 0.99 needs a state with an average"):
         mapped(state, batch, jax.random.key(0))

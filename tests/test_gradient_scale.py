@@ -9,7 +9,7 @@ import numpy as np
 import optax
 
 from mee_jax.losses import Objective
-from mee_jax.training.step import TrainState, make_train_step
+from mee_jax.training.step import StepOptions, TrainState, make_train_step
 
 FEATURES, DIMS, BATCH = 3, 2, 6
 LEARNING_RATE = 0.1
@@ -43,8 +43,9 @@ def test_base_scale_is_the_gradient_norm_ratio_at_the_switch_and_scales_mse_afte
                for _ in range(2)]
     objective = Objective(loss="tmee", alpha=0.5, sigma=0.7, warmup_fraction=0.5, match_gradient_scale=True)
     total_steps = 4  # the switch is step 2
-    step = make_train_step(LinearPolicy(), optax.sgd(LEARNING_RATE), objective, total_steps,
-                           optax.constant_schedule(LEARNING_RATE), entropy_every=1, devices=jax.local_devices()[:1])
+    options = StepOptions(total_steps, optax.constant_schedule(LEARNING_RATE), entropy_every=1)
+    step = make_train_step(LinearPolicy(), optax.sgd(LEARNING_RATE), objective, options,
+                           devices=jax.local_devices()[:1])
 
     def device(tree):
         return jax.tree.map(lambda leaf: jnp.asarray(leaf, jnp.float32)[None], tree)

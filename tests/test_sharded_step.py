@@ -21,7 +21,13 @@ from mee_jax.data.loader import split_for_devices
 from mee_jax.losses import Objective
 from mee_jax.models import make_policy
 from mee_jax.training import sharding
-from mee_jax.training.step import init_state, make_sharded_train_step, make_train_step, train_step_fn
+from mee_jax.training.step import (
+    StepOptions,
+    init_state,
+    make_sharded_train_step,
+    make_train_step,
+    train_step_fn,
+)
 
 TERMS = ("loss", "mse", "mee", "grad_norm", "error_entropy", "coupling_ratio")
 
@@ -70,8 +76,7 @@ def test_pmap_shard_map_and_one_device_take_the_same_step(name):
     # mesh it already lives on may not copy it).
     state = jax.device_get(init_state(policy, optimizer, jax.random.key(0), batch))
     objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
-    args = (policy, optimizer, objective, 10, lambda s: 0.1, 1)
-    options = {"coupling_tasks": (0, 1)}
+    args = (policy, optimizer, objective, StepOptions(10, lambda s: 0.1, 1, coupling_tasks=(0, 1)))
     key = jax.random.key(1)
     one, two = jax.local_devices()[:1], jax.local_devices()[:2]
     assert len(two) == 2, "the conftest starts several host devices"
@@ -80,7 +85,7 @@ def test_pmap_shard_map_and_one_device_take_the_same_step(name):
         def place(state, batch, key):
             return (jax_utils.replicate(state, devices), split_for_devices(batch, len(devices)),
                     jax_utils.replicate(key, devices))
-        params, metrics = _two_steps(make_train_step(*args, **options, devices=devices), state, batch, key, place)
+        params, metrics = _two_steps(make_train_step(*args, devices=devices), state, batch, key, place)
         for term in TERMS:  # every device computed the same global statistics
             np.testing.assert_array_equal(metrics[term], np.full(len(devices), metrics[term][0]), err_msg=term)
         return jax.tree.map(lambda x: x[0], (params, metrics))
@@ -90,7 +95,7 @@ def test_pmap_shard_map_and_one_device_take_the_same_step(name):
 
         def place(state, batch, key):
             return sharding.replicate(state, mesh), sharding.shard_batch(batch, mesh), sharding.replicate(key, mesh)
-        return _two_steps(make_sharded_train_step(*args, **options, mesh=mesh), state, batch, key, place)
+        return _two_steps(make_sharded_train_step(*args, mesh=mesh), state, batch, key, place)
 
     reference_params, reference = pmapped(one)
     for label, (params, metrics) in {"pmap, 2 devices": pmapped(two), "shard_map, 2 devices": sharded(two),
@@ -109,7 +114,8 @@ def test_the_sharded_step_keeps_global_shapes_and_replicates_the_state():
     optimizer = optax.adam(1e-2)
     state = init_state(policy, optimizer, jax.random.key(0), batch)
     mesh = sharding.data_mesh(jax.local_devices()[:2])
-    step = make_sharded_train_step(policy, optimizer, Objective(loss="mse"), 5, lambda s: 1e-2, 1, mesh=mesh)
+    step = make_sharded_train_step(policy, optimizer, Objective(loss="mse"), StepOptions(5, lambda s: 1e-2, 1),
+                                   mesh=mesh)
     # Host arrays are placed by the program itself; the state is donated, so it is put on the mesh first.
     new_state, metrics = step(sharding.replicate(state, mesh), batch, jax.random.key(2))
     assert all(value.shape == () for value in metrics.values())

@@ -26,7 +26,7 @@ from mee_jax.training import checkpoint
 from mee_jax.training.config import PRESETS, TrainConfig, parse_args
 from mee_jax.training.loop import NonFiniteTrainingError, train
 from mee_jax.training.metrics import plot_curves, read_metrics
-from mee_jax.training.step import AXIS, init_state, make_train_step, optimizer_for, train_step_fn
+from mee_jax.training.step import AXIS, StepOptions, init_state, make_train_step, optimizer_for, train_step_fn
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,8 @@ def test_one_device_and_four_devices_take_the_same_step():
     objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
     results = []
     for devices in (jax.local_devices()[:1], jax.local_devices()[:4]):
-        step = make_train_step(policy, optimizer, objective, 10, lambda s: 1e-3, entropy_every=1, devices=devices)
+        step = make_train_step(policy, optimizer, objective, StepOptions(10, lambda s: 1e-3, entropy_every=1),
+                               devices=devices)
         replicated = jax_utils.replicate(state, devices)
         key = jax_utils.replicate(jax.random.key(1), devices)
         for _ in range(2):
@@ -166,7 +167,7 @@ def test_window_granularity_gives_one_sample_per_window_of_every_policy(name):
     # The train step (loss, gradient, entropy diagnostic) traces with it.
     objective = Objective(loss="cw_tmee", granularity="window", adaptive_sigma_w=True, warmup_fraction=0.0)
     optimizer = optax.adamw(1e-3)
-    step = train_step_fn(policy, optimizer, objective, 10, optax.constant_schedule(1e-3), 1)
+    step = train_step_fn(policy, optimizer, objective, StepOptions(10, optax.constant_schedule(1e-3), 1))
     state = jax.eval_shape(lambda r, b: init_state(policy, optimizer, r, b), jax.random.key(0), batch)
     key = jax.eval_shape(lambda: jax.random.key(0))
     _, metrics = jax.eval_shape(jax.pmap(step, axis_name=AXIS), jax.tree.map(_per_device, state),
@@ -367,8 +368,8 @@ def test_train_step_logs_the_coupling_ratio_of_the_minority_to_the_majority_task
     state = init_state(policy, optimizer, jax.random.key(0), batch)
     objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
     devices = jax.local_devices()[:1]
-    step = make_train_step(policy, optimizer, objective, 10, lambda s: 0.0, entropy_every=1, devices=devices,
-                           coupling_tasks=(0, 1))
+    options = StepOptions(10, lambda s: 0.0, entropy_every=1, coupling_tasks=(0, 1))
+    step = make_train_step(policy, optimizer, objective, options, devices=devices)
     key = jax.random.key(1)
     _, metrics = step(jax_utils.replicate(state, devices), split_for_devices(batch, 1),
                       jax_utils.replicate(key, devices))

@@ -33,7 +33,13 @@ from mee_jax.training import checkpoint, sharding
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.metrics import MetricsWriter, plot_curves
 from mee_jax.training.run import policy_for
-from mee_jax.training.step import deployed_params, init_state, make_sharded_train_step, optimizer_and_schedule
+from mee_jax.training.step import (
+    StepOptions,
+    deployed_params,
+    init_state,
+    make_sharded_train_step,
+    optimizer_and_schedule,
+)
 from mee_jax.training.validation import Validator
 
 CONFIG_FILE = "config.json"
@@ -245,19 +251,9 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             return run_dir
         print(f"resuming {run_dir} at step {start_step}")
 
-    train_step = make_sharded_train_step(
-        policy,
-        optimizer,
-        config.objective,
-        total_steps,
-        learning_rate,
-        entropy_every=config.log_every,
-        augment_shift=config.augment_shift,
-        color_jitter=config.color_jitter,
-        coupling_tasks=tuple(data.regime_record.get("majority_tasks", ())),
-        ema_decay=config.ema_decay,
-        mesh=mesh,
-    )
+    options = StepOptions.for_run(config, total_steps, learning_rate,
+                                  coupling_tasks=tuple(data.regime_record.get("majority_tasks", ())))
+    train_step = make_sharded_train_step(policy, optimizer, config.objective, options, mesh=mesh)
     state = sharding.replicate(state, mesh)  # on the mesh before the first step, which donates it
     writer = MetricsWriter(run_dir, resume_step=start_step)
     stream = data.loader.from_batch(start_step)

@@ -50,6 +50,7 @@ from mee_jax.training.metrics import MetricsWriter, plot_curves
 from mee_jax.training.step import (
     Batch,
     Metrics,
+    StepOptions,
     TrainState,
     deployed_params,
     init_state,
@@ -138,29 +139,17 @@ def member_batch_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
 
 
 def make_sharded_population_step(
-    policy: Policy,
-    optimizer: optax.GradientTransformation,
-    objective: Objective,
-    total_steps: int,
-    learning_rate: optax.Schedule,
-    entropy_every: int,
-    shared_weights: dict,
-    *,
-    augment_shift: int = 0,
-    color_jitter: float = 0.0,
-    coupling_tasks: tuple[int, ...] = (),
-    ema_decay: float = 0.0,
-    mesh: jax.sharding.Mesh,
+    policy: Policy, optimizer: optax.GradientTransformation, objective: Objective, options: StepOptions,
+    shared_weights: dict, *, mesh: jax.sharding.Mesh,
 ) -> Callable[[TrainState, Batch, jax.Array, dict, jax.Array], tuple[TrainState, Metrics]]:
-    """:func:`population_step_fn` of :func:`train_step_fn` (same arguments as
-    :func:`mee_jax.training.step.make_sharded_train_step`) as one jitted ``shard_map`` program over ``mesh``:
-    the state, keys, weights and active flags replicated, the batches split along their windows, the state
-    donated. ``check_vma=False`` for the reason :func:`mee_jax.training.sharding.shard_step` gives."""
+    """:func:`population_step_fn` of :func:`train_step_fn` (the arguments of
+    :func:`mee_jax.training.step.make_sharded_train_step`, and the members' ``shared_weights``) as one jitted
+    ``shard_map`` program over ``mesh``: the state, keys, weights and active flags replicated, the batches split
+    along their windows, the state donated. ``check_vma=False`` for the reason
+    :func:`mee_jax.training.sharding.shard_step` gives."""
     (axis_name,) = mesh.axis_names
-    step = train_step_fn(policy, optimizer, objective, total_steps, learning_rate, entropy_every, axis_name,
-                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks,
-                         ema_decay=ema_decay)
-    population = population_step_fn(step, shared_weights, ema=ema_decay > 0)
+    step = train_step_fn(policy, optimizer, objective, options, axis_name)
+    population = population_step_fn(step, shared_weights, ema=options.ema_decay > 0)
     whole, split = PartitionSpec(), PartitionSpec(None, axis_name)
     mapped = jax.shard_map(population, mesh=mesh, in_specs=(whole, split, whole, whole, whole),
                            out_specs=(whole, whole), check_vma=False)
@@ -295,11 +284,9 @@ def train_population(
             return run_dirs
         print(f"resuming the population of {len(configs)} at step {start_step}")
     shared_weights, varying_weights = member_weights(configs, total_steps)
-    train_step = make_sharded_population_step(
-        policy, optimizer, objective, total_steps, learning_rate, entropy_every=first.log_every,
-        shared_weights=shared_weights, augment_shift=first.augment_shift, color_jitter=first.color_jitter,
-        coupling_tasks=tuple(datas[0].regime_record.get("majority_tasks", ())), ema_decay=first.ema_decay,
-        mesh=mesh)
+    options = StepOptions.for_run(first, total_steps, learning_rate,
+                                  coupling_tasks=tuple(datas[0].regime_record.get("majority_tasks", ())))
+    train_step = make_sharded_population_step(policy, optimizer, objective, options, shared_weights, mesh=mesh)
     state = sharding.replicate(_stack_states(states, start_step), mesh)
     varying_weights = sharding.replicate(varying_weights, mesh)
     step_keys = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)), out_shardings=sharding.replicated(mesh))

@@ -13,6 +13,7 @@ therefore take the same step on the same global batch (up to float reassociation
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 
 import flax
@@ -24,6 +25,7 @@ from mee_jax import _collectives, diagnostics
 from mee_jax.losses import Objective, ObjectiveWeights, error_samples
 from mee_jax.models import Policy
 from mee_jax.training.augment import augment_observation
+from mee_jax.training.config import TrainConfig
 from mee_jax.training.sharding import AXIS, shard_step
 
 # Folded into a device's key for the augmentation draws, apart from the policy's own noise draws.
@@ -84,7 +86,7 @@ def make_optimizer(
     return optax.chain(optax.clip_by_global_norm(grad_clip), adamw) if grad_clip > 0 else adamw
 
 
-def learning_rate_schedule(config, total_steps: int) -> optax.Schedule:
+def learning_rate_schedule(config: TrainConfig, total_steps: int) -> optax.Schedule:
     """The learning rate at each step of a ``total_steps``-step run of a
     :class:`~mee_jax.training.config.TrainConfig`: what the optimizer applies and the train step logs.
 
@@ -102,7 +104,9 @@ def learning_rate_schedule(config, total_steps: int) -> optax.Schedule:
     return optax.constant_schedule(peak)
 
 
-def optimizer_and_schedule(config, total_steps: int) -> tuple[optax.GradientTransformation, optax.Schedule]:
+def optimizer_and_schedule(
+    config: TrainConfig, total_steps: int
+) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """The optimizer of a ``total_steps``-step run of a :class:`~mee_jax.training.config.TrainConfig` and the
     learning rate it applies at each step (:func:`learning_rate_schedule`, what the train step logs): one
     source for both, so the logged rate is the applied one.
@@ -119,7 +123,7 @@ def optimizer_and_schedule(config, total_steps: int) -> tuple[optax.GradientTran
     return optimizer, schedule
 
 
-def optimizer_for(config, total_steps: int | None = None) -> optax.GradientTransformation:
+def optimizer_for(config: TrainConfig, total_steps: int | None = None) -> optax.GradientTransformation:
     """The optimizer of :func:`optimizer_and_schedule` alone. Restoring a checkpoint needs only the state's
     structure, so ``total_steps`` may be left out: the schedule then gets a stand-in horizon."""
     return optimizer_and_schedule(config, config.warmup_steps + 1 if total_steps is None else total_steps)[0]
@@ -145,36 +149,58 @@ def gradient_scale_ratio(grad_of: Callable[[Objective], optax.Updates], objectiv
     return (optax.tree.norm(grad_of(reference)) / optax.tree.norm(grad_of(base))).astype(jnp.float32)
 
 
+@dataclasses.dataclass(frozen=True)
+class StepOptions:
+    """Everything a train step needs besides the policy, the optimizer and the objective: the run's length and
+    learning rate, when it logs its diagnostics, its augmentation and its parameter average. One value for the
+    per-device step and all the programs built from it (:func:`make_train_step`,
+    :func:`make_sharded_train_step`, :func:`mee_jax.training.population.make_sharded_population_step`)."""
+
+    total_steps: int
+    """The run's number of steps: the objective's MSE → MSE + α·MEE switch is a fraction of it, and its last
+    step is always a logged one."""
+    learning_rate: optax.Schedule
+    """The schedule the optimizer applies (:func:`optimizer_and_schedule` returns the two), logged as the
+    ``learning_rate`` metric."""
+    entropy_every: int
+    """The error entropy (``diagnostics.renyi_entropy`` of the global errors, the paper's entropy curve) costs
+    one more pairwise pass, so it is computed only at the steps the loop logs (every ``entropy_every``-th
+    completed step, and the last) and NaN in between."""
+    augment_shift: int = 0
+    """Pads the camera images by this many pixels and crops them back at a random offset per window (0: no
+    shift; :func:`mee_jax.training.augment.augment_observation`)."""
+    color_jitter: float = 0.0
+    """Scales brightness, contrast and saturation by random factors in [1 - it, 1 + it] per window (0: no
+    jitter; :func:`mee_jax.training.augment.color_jitter`)."""
+    coupling_tasks: tuple[int, ...] = ()
+    """The majority tasks of an imbalance regime: the logged steps then also get Proposition 4's
+    ``coupling_ratio`` R_B of the minority tasks' errors (B) to the majority's (A) in the global batch, at the
+    objective's σ (NaN when the batch lacks either group). Empty: no coupling metric."""
+    ema_decay: float = 0.0
+    """> 0: the state must hold an average (``init_state(..., ema=True)``), updated after every finite step
+    with the weight :func:`ema_decay_at`; it never feeds back into training."""
+
+    @classmethod
+    def for_run(cls, config: TrainConfig, total_steps: int, learning_rate: optax.Schedule,
+                coupling_tasks: tuple[int, ...]) -> StepOptions:
+        """The options of a ``total_steps``-step run of ``config``, logging its entropy every ``log_every``
+        steps, with the majority tasks ``coupling_tasks`` of its data regime."""
+        return cls(total_steps=total_steps, learning_rate=learning_rate, entropy_every=config.log_every,
+                   augment_shift=config.augment_shift, color_jitter=config.color_jitter,
+                   coupling_tasks=coupling_tasks, ema_decay=config.ema_decay)
+
+
 def train_step_fn(
-    policy: Policy,
-    optimizer: optax.GradientTransformation,
-    objective: Objective,
-    total_steps: int,
-    learning_rate: optax.Schedule,
-    entropy_every: int,
+    policy: Policy, optimizer: optax.GradientTransformation, objective: Objective, options: StepOptions,
     axis_name: str = AXIS,
-    *,
-    augment_shift: int = 0,
-    color_jitter: float = 0.0,
-    coupling_tasks: tuple[int, ...] = (),
-    ema_decay: float = 0.0,
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The per-device step (to be ``pmap``ped or ``shard_map``ped with ``axis_name``; see
-    :func:`make_train_step` and :func:`make_sharded_train_step`).
-
-    ``learning_rate`` is the schedule ``optimizer`` applies (:func:`optimizer_and_schedule` returns the two),
-    logged as the ``learning_rate`` metric.
+    :func:`make_train_step` and :func:`make_sharded_train_step`), as ``options`` (:class:`StepOptions`) set
+    it.
 
     ``rng`` is the step's key, identical on every device; each device folds in its index for its own noise
-    draws (generative heads) and, when ``augment_shift`` or ``color_jitter`` is set, for the image
-    augmentation of its windows (:func:`mee_jax.training.augment.augment_observation`). The error
-    entropy (``diagnostics.renyi_entropy`` of the global errors, the paper's entropy curve) costs one more
-    pairwise pass, so it is computed only at the steps the loop logs (every ``entropy_every``-th completed
-    step, and the last) and NaN in between. With ``coupling_tasks`` (the majority tasks of an imbalance regime),
-    the logged steps also get Proposition 4's ``coupling_ratio`` R_B of the minority tasks' errors (B) to the
-    majority's (A) in the global batch, at the objective's σ (NaN when the batch lacks either group).
-    With ``ema_decay`` > 0 the state must hold an average (``init_state(..., ema=True)``), updated after every
-    finite step with the weight :func:`ema_decay_at`; it never feeds back into training.
+    draws (generative heads) and, when ``options.augment_shift`` or ``options.color_jitter`` is set, for the
+    image augmentation of its windows.
 
     The step's optional fourth argument, ``weights`` (:class:`~mee_jax.losses.ObjectiveWeights`), replaces the
     objective's α, σ, σ_w and switch step by (traced) arrays, for the members of a population
@@ -184,24 +210,25 @@ def train_step_fn(
     def step(
         state: TrainState, batch: Batch, rng: jax.Array, weights: ObjectiveWeights | None = None
     ) -> tuple[TrainState, Metrics]:
-        if (ema_decay > 0) != (state.ema_params is not None):
-            raise ValueError(f"ema_decay {ema_decay} needs a state with an average (init_state(..., ema=True)) "
-                             "and a state with an average needs ema_decay > 0")
+        if (options.ema_decay > 0) != (state.ema_params is not None):
+            raise ValueError(f"ema_decay {options.ema_decay} needs a state with an average (init_state(..., "
+                             "ema=True)) and a state with an average needs ema_decay > 0")
         device_rng = jax.random.fold_in(rng, jax.lax.axis_index(axis_name))
-        if augment_shift or color_jitter:
+        if options.augment_shift or options.color_jitter:
             augment_rng = jax.random.fold_in(device_rng, AUGMENT_STREAM)
-            batch = augment_observation(batch, augment_rng, augment_shift, color_jitter)
+            batch = augment_observation(batch, augment_rng, options.augment_shift, options.color_jitter)
 
         base_scale = state.base_scale
         if objective.match_gradient_scale:
             if base_scale is None:
                 raise ValueError("match_gradient_scale needs a state with a base scale (init_state(..., base_scale=True))")
-            switch = objective.switch_step(total_steps)
+            switch = objective.switch_step(options.total_steps)
 
             def grad_of(reference: Objective) -> optax.Updates:
                 def reference_loss(params):
                     errors, mask = policy.errors(params, batch, device_rng)
-                    return reference(errors, mask, step=switch, total_steps=total_steps, axis_name=axis_name)[0]
+                    return reference(errors, mask, step=switch, total_steps=options.total_steps,
+                                     axis_name=axis_name)[0]
 
                 return jax.lax.psum(jax.grad(reference_loss)(state.params), axis_name)
 
@@ -211,8 +238,8 @@ def train_step_fn(
 
         def loss_fn(params):
             errors, mask = policy.errors(params, batch, device_rng)
-            total, terms = objective(errors, mask, step=state.step, total_steps=total_steps, axis_name=axis_name,
-                                     weights=weights, **scale_option)
+            total, terms = objective(errors, mask, step=state.step, total_steps=options.total_steps,
+                                     axis_name=axis_name, weights=weights, **scale_option)
             if getattr(policy, "base_loss", "mse") == "l1":  # a policy that names no base loss trains the objective's
                 total, terms = with_l1_base(terms, errors, mask, axis_name)
             return total, (terms, errors, mask)
@@ -230,7 +257,8 @@ def train_step_fn(
         )
         ema_params = state.ema_params
         if ema_params is not None:
-            decay = jnp.where(finite, ema_decay_at(ema_decay, state.step), 1.0)  # a skipped step keeps it too
+            # A skipped step keeps the average too.
+            decay = jnp.where(finite, ema_decay_at(options.ema_decay, state.step), 1.0)
             ema_params = update_ema(ema_params, params, decay)
 
         sigma = objective.sigma if weights is None else weights.sigma
@@ -243,7 +271,8 @@ def train_step_fn(
 
         def coupling(_):
             samples, sample_mask = error_samples(errors, mask, granularity=objective.granularity)
-            majority = _broadcast_windows(jnp.isin(batch["task_id"], jnp.asarray(coupling_tasks)), sample_mask.shape)
+            in_majority = jnp.isin(batch["task_id"], jnp.asarray(options.coupling_tasks))
+            majority = _broadcast_windows(in_majority, sample_mask.shape)
             flat = jax.lax.all_gather(samples.reshape(-1, samples.shape[-1]), axis_name, tiled=True)
             kept = jax.lax.all_gather(sample_mask.reshape(-1), axis_name, tiled=True)
             in_a = jax.lax.all_gather(majority.reshape(-1), axis_name, tiled=True)
@@ -251,8 +280,8 @@ def train_step_fn(
                                               where_b=kept & ~in_a)
 
         completed = state.step + 1
-        is_logged_step = (completed % entropy_every == 0) | (completed == total_steps)
-        if coupling_tasks:
+        is_logged_step = (completed % options.entropy_every == 0) | (completed == options.total_steps)
+        if options.coupling_tasks:
             coupling_metrics = {"coupling_ratio": jax.lax.cond(is_logged_step, coupling,
                                                                lambda _: jnp.float32(jnp.nan), None)}
         else:
@@ -262,7 +291,7 @@ def train_step_fn(
             **terms,
             "grad_norm": grad_norm,
             "finite": finite,
-            "learning_rate": jnp.asarray(learning_rate(state.step), jnp.float32),
+            "learning_rate": jnp.asarray(options.learning_rate(state.step), jnp.float32),
             "error_entropy": jax.lax.cond(
                 is_logged_step, entropy, lambda _: jnp.float32(jnp.nan), None
             ),
@@ -301,19 +330,8 @@ def _broadcast_windows(per_window: jax.Array, sample_shape: tuple[int, ...]) -> 
 
 
 def make_train_step(
-    policy: Policy,
-    optimizer: optax.GradientTransformation,
-    objective: Objective,
-    total_steps: int,
-    learning_rate: optax.Schedule,
-    entropy_every: int,
-    axis_name: str = AXIS,
-    *,
-    augment_shift: int = 0,
-    color_jitter: float = 0.0,
-    coupling_tasks: tuple[int, ...] = (),
-    ema_decay: float = 0.0,
-    devices: Sequence[jax.Device] | None = None,
+    policy: Policy, optimizer: optax.GradientTransformation, objective: Objective, options: StepOptions,
+    axis_name: str = AXIS, *, devices: Sequence[jax.Device] | None = None,
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The step of :func:`train_step_fn` (same arguments) ``pmap``ped over ``devices`` (default: all local
     devices) along ``axis_name``, with the state donated.
@@ -321,24 +339,12 @@ def make_train_step(
     Inputs carry a leading device axis: the replicated state (``flax.jax_utils.replicate``), the batch split
     with ``mee_jax.data.loader.split_for_devices``, and the step key replicated.
     """
-    step = train_step_fn(policy, optimizer, objective, total_steps, learning_rate, entropy_every, axis_name,
-                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks,
-                         ema_decay=ema_decay)
+    step = train_step_fn(policy, optimizer, objective, options, axis_name)
     return jax.pmap(step, axis_name=axis_name, devices=devices, donate_argnums=(0,))
 
 
 def make_sharded_train_step(
-    policy: Policy,
-    optimizer: optax.GradientTransformation,
-    objective: Objective,
-    total_steps: int,
-    learning_rate: optax.Schedule,
-    entropy_every: int,
-    *,
-    augment_shift: int = 0,
-    color_jitter: float = 0.0,
-    coupling_tasks: tuple[int, ...] = (),
-    ema_decay: float = 0.0,
+    policy: Policy, optimizer: optax.GradientTransformation, objective: Objective, options: StepOptions, *,
     mesh: jax.sharding.Mesh,
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """The step of :func:`train_step_fn` (same arguments; the axis is the mesh's) as one ``jax.jit`` program
@@ -350,7 +356,4 @@ def make_sharded_train_step(
     same devices, and as one device up to float reassociation.
     """
     (axis_name,) = mesh.axis_names
-    step = train_step_fn(policy, optimizer, objective, total_steps, learning_rate, entropy_every, axis_name,
-                         augment_shift=augment_shift, color_jitter=color_jitter, coupling_tasks=coupling_tasks,
-                         ema_decay=ema_decay)
-    return shard_step(step, mesh)
+    return shard_step(train_step_fn(policy, optimizer, objective, options, axis_name), mesh)
