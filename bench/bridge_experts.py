@@ -19,9 +19,9 @@ import numpy as np
 
 import envs
 from envs import experts
-from envs import platform as envs_platform
 from envs.core import EVALUATION_SEED
 from envs.rollout import rollout
+from mee_jax import platform as product_platform
 
 
 def run_episodes(env, policy, states, batch: int, timing: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -48,7 +48,7 @@ def run_episodes(env, policy, states, batch: int, timing: dict) -> tuple[np.ndar
 
 
 def main() -> None:
-    envs_platform.configure()
+    product_platform.configure()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--fresh", type=int, default=24, help="fresh layouts per task (seed --fresh-seed)")
     parser.add_argument("--fresh-seed", type=int, default=1)

@@ -9,7 +9,7 @@ threads (``PJRT_NPROC``). jaxlib's batched Cholesky splits its batch into tasks 
 calling thread until they finish; the calling threads are pool threads themselves, so when every pool thread is
 such a caller nothing runs the tasks and the process waits forever with no CPU use. A configuration that does not
 finish within ``--timeout`` seconds is reported as hung (CPU seconds show it waited rather than computed).
-`envs.platform.configure` sets ``PJRT_NPROC`` to devices + cores; ``tests/test_platform.py`` runs this program
+`mee_jax.platform.configure` sets ``PJRT_NPROC`` to devices + cores; ``tests/test_platform.py`` runs this program
 under that setting with a competing CPU load.
 """
 

@@ -17,9 +17,9 @@ import sys
 
 if __package__ in (None, ""):  # run as a file: import the repository's `envs`, not this file
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-from envs.platform import CPU_SCHEDULER_FLAG  # importing jax does not start XLA yet
+from envs.xla_cpu import CPU_SCHEDULER_FLAG  # importing jax does not start XLA yet
 
-# One XLA device: the benchmark measures one batched program (envs.platform.configure would split the CPU cores).
+# One XLA device: the benchmark measures one batched program (mee_jax.platform.configure would split the CPU cores).
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_SCHEDULER_FLAG).strip()
 
 import argparse

@@ -26,9 +26,9 @@ import sys
 if __package__ in (None, ""):  # run as a file: import the repository's `envs`, not this file
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-from envs import platform as env_platform
+from mee_jax import platform as product_platform
 
-env_platform.configure(os.environ.get("MEE_JAX_CACHE"))
+product_platform.configure(os.environ.get("MEE_JAX_CACHE"))
 
 import argparse
 import platform

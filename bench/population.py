@@ -122,7 +122,7 @@ def bench_evaluation(args, work: pathlib.Path, env: dict) -> dict:
     of as many episodes, and the outcome flips against members evaluated alone."""
     members = sorted((work / f"population{args.eval_members}").iterdir())
     script = (
-        "import json, sys, time; from envs import platform; platform.configure(); t = time.perf_counter(); "
+        "import json, sys, time; from mee_jax import platform; platform.configure(); t = time.perf_counter(); "
         "from mee_jax.evaluation.population import evaluate_population; "
         f"reports = evaluate_population({[str(m) for m in members]!r}, suites=['spatial'], trials={args.eval_trials}); "
         "json.dump({'seconds': time.perf_counter() - t, 'reports': reports}, open(sys.argv[1], 'w'))"
@@ -131,7 +131,7 @@ def bench_evaluation(args, work: pathlib.Path, env: dict) -> dict:
     wall = run_processes([[sys.executable, "-c", script, str(result_path)]], env)
     population = json.loads(result_path.read_text())
     expert_script = (
-        "import json, sys, time; from envs import platform; platform.configure(); t = time.perf_counter(); "
+        "import json, sys, time; from mee_jax import platform; platform.configure(); t = time.perf_counter(); "
         "import jax, jax.numpy as jnp, envs; from envs import evaluate, experts; "
         "from envs.rollout import rollout, spread_over_devices; "
         "env = envs.make('spatial', image_size=32, render=False); "
@@ -216,7 +216,7 @@ def main() -> None:
     args = parser.parse_args()
     args.sizes = [int(p) for p in args.sizes.split(",") if p]
     args.separate = [int(p) for p in args.separate.split(",") if p]
-    from envs import platform
+    from mee_jax import platform
     from mee_jax.data.cache import cache_dir
 
     platform.configure()

@@ -26,9 +26,10 @@ import mujoco
 import numpy as np
 
 import envs
-from envs import experts, platform, rollout, rollout_c
+from envs import experts, rollout, rollout_c
 from envs.evaluate import initial_state_batch
 from envs.physics_c import BatchPhysics, default_threads
+from mee_jax import platform
 
 PHASES = ("setup", "command", "physics", "conclude")
 

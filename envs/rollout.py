@@ -35,7 +35,7 @@ def spread_over_devices(batch):
     """``batch`` (a pytree of (N, ...) arrays) split along N over every device, when N divides evenly.
 
     A jitted rollout of a spread batch runs each device's share of the environments in parallel: on a CPU with one
-    XLA host device per core (`envs.platform.configure`) that is one share per core. Otherwise (one device, or N
+    XLA host device per core (`envs.xla_cpu.configure_cpu`) that is one share per core. Otherwise (one device, or N
     not divisible) the batch is returned as it is.
     """
     devices = jax.devices()

@@ -16,7 +16,7 @@ import numpy as np
 from PIL import Image
 
 import envs
-from envs import experts, platform
+from envs import experts, xla_cpu
 from envs.rollout import rollout
 from envs.video import VIDEO_FORMATS, require_writer, upscale, write_video
 
@@ -40,7 +40,7 @@ def episode_frames(suite: str, task: int, trial: int = 0, seed: int = 0, image_s
 
 
 def main() -> None:
-    platform.configure()
+    xla_cpu.configure_cpu()  # envs never imports mee_jax: its CPU settings alone (envs.xla_cpu)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="spatial", choices=envs.SUITES)
     parser.add_argument("--task", type=int, default=0)

@@ -3,7 +3,7 @@
 A long wait on the device (an evaluation batch, a training step, a dataset-building rollout) happens inside
 `watch`. Progress is either a `beat` (a stage reporting how far it got) or the process using CPU: a program that
 computes, however slowly on a loaded machine, is not hung, while a deadlocked one waits at 0% CPU (the
-two-device XLA:CPU deadlock of `envs.platform.intra_op_threads` waited like that). When a watched wait shows
+two-device XLA:CPU deadlock of `envs.xla_cpu.intra_op_threads` waited like that). When a watched wait shows
 neither for ``timeout`` seconds, the process prints one line naming the stage, what it was doing and its last
 progress, and exits with `STALLED_EXIT_CODE`. ``os._exit`` is the only way out: the waiting thread is blocked
 inside XLA and can't be interrupted, and a normal exit would wait for it.

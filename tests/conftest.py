@@ -1,7 +1,7 @@
 """Test-session setup that must happen before JAX starts a backend.
 
 * One temporary root for the whole session, removed when the session ends (see `_session_tmp_root`).
-* The entry points' XLA settings (`envs.platform.configure`: the scheduler flag and the intra-op pool size
+* The entry points' XLA settings (`mee_jax.platform.configure`: the scheduler flag and the intra-op pool size
   without which MJX programs can hang on small CPUs, docs/architecture.md), with four fake host devices, so
   data-parallel code (pmap / shard_map) is tested on a CPU.
 * A persistent compilation cache in that root, shared by the pytest-xdist workers and the tests' subprocesses.
@@ -38,8 +38,8 @@ _TMP_ROOT, _OWNS_TMP_ROOT = _session_tmp_root()
 os.environ["TMPDIR"] = _TMP_ROOT
 tempfile.tempdir = _TMP_ROOT  # `tempfile` may have read TMPDIR already
 
-# The entry points' XLA settings (envs.platform), with 4 host devices whatever the cores.
-from envs import platform
+# The entry points' XLA settings (mee_jax.platform), with 4 host devices whatever the cores.
+from mee_jax import platform
 
 platform.configure(host_devices=4)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")

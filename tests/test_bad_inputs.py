@@ -131,7 +131,7 @@ def test_a_bad_tokenizer_file_names_itself(tmp_path, text):
 
 
 def test_study_report_only_on_a_directory_without_a_study_names_it(tmp_path, monkeypatch):
-    from envs import platform
+    from mee_jax import platform
     from mee_jax.study import __main__ as study_cli
 
     monkeypatch.setattr(platform, "configure", lambda **_: None)  # the test process keeps its JAX settings
@@ -176,7 +176,7 @@ def test_a_run_at_image_size_10000_is_refused_before_its_run_directory(tmp_path)
 
 
 def test_a_build_of_a_billion_demos_is_refused_before_it_starts(tmp_path, capsys, monkeypatch):
-    from envs import platform
+    from mee_jax import platform
 
     monkeypatch.setattr(platform, "configure", lambda **_: None)  # the test process keeps its JAX settings
     (tmp_path / "spatial_lowdim" / "incomplete.abc").mkdir(parents=True)  # what a killed build left

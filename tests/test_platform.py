@@ -1,4 +1,5 @@
-"""The process-wide XLA settings (envs.platform), and the two-device CPU deadlock they prevent."""
+"""The process-wide XLA settings (mee_jax.platform, built on envs.xla_cpu), and the two-device CPU deadlock they
+prevent."""
 
 from __future__ import annotations
 
@@ -9,22 +10,25 @@ import sys
 
 import pytest
 
-from envs import platform
+from envs import xla_cpu
+from mee_jax import platform
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_the_pool_has_a_thread_per_device_beyond_the_cores():
-    assert platform.intra_op_threads(2, 2) == 4
-    assert platform.intra_op_threads(4, 2) == 6
-    assert platform.intra_op_threads(1, 16) == 17
+    assert xla_cpu.intra_op_threads(2, 2) == 4
+    assert xla_cpu.intra_op_threads(4, 2) == 6
+    assert xla_cpu.intra_op_threads(1, 16) == 17
 
 
-def test_configure_sets_the_flags_and_the_pool_and_keeps_the_users(monkeypatch):
+# The product's entry points configure through mee_jax.platform; envs.show through envs.xla_cpu alone.
+@pytest.mark.parametrize("configure", [platform.configure, xla_cpu.configure_cpu], ids=["mee_jax", "envs"])
+def test_configure_sets_the_flags_and_the_pool_and_keeps_the_users(monkeypatch, configure):
     cores = len(os.sched_getaffinity(0))
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     monkeypatch.delenv("PJRT_NPROC", raising=False)
-    platform.configure(host_devices=3)
+    configure(host_devices=3)
     flags = os.environ["XLA_FLAGS"].split()
     assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in flags
     assert "--xla_force_host_platform_device_count=3" in flags
@@ -33,16 +37,16 @@ def test_configure_sets_the_flags_and_the_pool_and_keeps_the_users(monkeypatch):
     # A device count and a pool size the user set win; the pool follows the user's device count.
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=5")
     monkeypatch.delenv("PJRT_NPROC")
-    platform.configure(host_devices=2)
+    configure(host_devices=2)
     assert os.environ["XLA_FLAGS"].split().count("--xla_force_host_platform_device_count=5") == 1
     assert os.environ["PJRT_NPROC"] == str(5 + cores)
     monkeypatch.setenv("PJRT_NPROC", "9")
-    platform.configure()
+    configure()
     assert os.environ["PJRT_NPROC"] == "9"
 
 
 _UNDER_CONFIGURE = """
-from envs import platform
+from mee_jax import platform
 platform.configure(host_devices=2)
 from bench.cpu_lapack_deadlock import factorise_repeatedly
 print(factorise_repeatedly())

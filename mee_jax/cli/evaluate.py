@@ -24,10 +24,10 @@ import math
 import time
 
 import envs
-from envs import evaluate, experts, platform
+from envs import evaluate, experts
 from envs.physics import PHYSICS
 from envs.video import VIDEO_FORMATS, require_writer
-from mee_jax import watchdog
+from mee_jax import platform, watchdog
 from mee_jax.data.cache import cache_dir
 from mee_jax.evaluation.report import (
     add_intervals,

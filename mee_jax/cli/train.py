@@ -14,8 +14,7 @@ import sys
 
 import jax
 
-from envs import platform
-from mee_jax import watchdog
+from mee_jax import platform, watchdog
 from mee_jax.data.cache import cache_dir
 from mee_jax.training.config import parse_args
 from mee_jax.training.loop import NonFiniteTrainingError, train

@@ -369,7 +369,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="fraction of each task's demos held out from training (episode_metadata/split)")
     watchdog.add_timeout_flag(parser)
     args = parser.parse_args(argv)
-    from envs import SUITES, platform
+    from envs import SUITES
+    from mee_jax import platform
 
     try:
         config = BuildConfig(

@@ -90,7 +90,7 @@ def plot_curve(rows: list[dict], out: str | pathlib.Path, title: str = "") -> pa
 
 
 def main(argv: list[str] | None = None) -> None:
-    from envs import platform
+    from mee_jax import platform
     from mee_jax.data.cache import cache_dir
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -93,7 +93,7 @@ def diagnose_run(run_dir: str, suite: str, trials: int, seed: int, execution: di
 
 
 def main() -> None:
-    from envs import platform
+    from mee_jax import platform
 
     platform.configure()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
-    from envs import platform
+    from mee_jax import platform
     from mee_jax.data.cache import cache_dir
 
     compilation_cache = cache_dir() / "xla"

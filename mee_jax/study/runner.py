@@ -172,7 +172,7 @@ def _group_process(cells: list[RunSpec], run_dirs: list[pathlib.Path], trials: i
                    compilation_cache: str | None, stall_timeout: float) -> None:
     """`_run_group` in this (fresh) process under a watchdog: XLA's settings first, before JAX starts. A failure
     or a stall is written to every cell's ``failed.json`` before the process ends."""
-    from envs import platform
+    from mee_jax import platform
 
     _end_with_the_study()
     platform.configure(compilation_cache=compilation_cache)

@@ -13,7 +13,7 @@ import numpy as np
 
 IMAGE_KEYS = ("image", "wrist_image")
 # ITU-R 601 luma weights, as torchvision's rgb_to_grayscale. NumPy, not jnp: a jnp array made at import time
-# would start the JAX backend before an entry point has set its XLA flags (envs.platform.configure).
+# would start the JAX backend before an entry point has set its XLA flags (mee_jax.platform.configure).
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 

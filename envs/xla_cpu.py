@@ -1,5 +1,5 @@
-"""Process-wide XLA settings for the entry points; call `configure` first thing in ``main``, before any JAX
-computation (XLA reads its flags and environment when the first backend starts, not when ``jax`` is imported).
+"""The XLA:CPU settings MuJoCo-MJX programs need; set them before any JAX computation (XLA reads its flags and
+environment when the first backend starts, not when ``jax`` is imported).
 
 * ``--xla_cpu_enable_concurrency_optimized_scheduler=false``: without it XLA can hang forever on some MJX
   programs with large batches on small CPUs.
@@ -8,23 +8,22 @@ computation (XLA reads its flags and environment when the first backend starts, 
   concerns the CPU platform; on a machine with a GPU the GPU stays the default device.
 * ``PJRT_NPROC``, the size of XLA:CPU's intra-op thread pool, set to devices + cores (see `intra_op_threads`):
   with the default (one thread per core) two devices' MJX programs deadlock on a 2-core CPU.
-* The persistent compilation cache, so that a second run of the same program skips its compilation.
+
+The product's entry points call ``mee_jax.platform.configure``, which applies these settings and adds the
+product-wide ones (the persistent compilation cache). They live here, on the environments' side, because
+``envs`` never imports ``mee_jax`` (the layer rule of docs/architecture.md) and the environments' own command
+line (``python -m envs.show``) needs them too: it calls `configure_cpu` directly.
 """
 
 from __future__ import annotations
 
 import os
-import pathlib
 
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
 # XLA:CPU reads the size of its intra-op thread pool from this variable when the CPU client starts (default: the
 # number of cores the process may run on).
 POOL_SIZE_VARIABLE = "PJRT_NPROC"
-# Cache every program, however quick its compile: a warm start of train.py or eval.py compiles a few hundred
-# small ones besides the big step and rollout. With JAX's 1 s threshold a warm start took 53 s (train.py) and
-# 54 s (eval.py) on 2 busy cores; with 0 it took 35 s and 36 s (bench/results/startup_cpu.md).
-MIN_CACHED_COMPILE_SECONDS = 0.0
 
 
 def cpu_cores() -> int:
@@ -48,10 +47,11 @@ def intra_op_threads(host_devices: int, cores: int) -> int:
     return host_devices + cores
 
 
-def configure(compilation_cache: str | pathlib.Path | None = None, host_devices: int | None = None) -> None:
-    """Sets the flags above (keeping any the user set) and, if given, the compilation cache directory.
+def configure_cpu(host_devices: int | None = None) -> None:
+    """Sets the flags above in ``XLA_FLAGS`` and the pool size in ``PJRT_NPROC``, keeping any the user set.
 
-    ``host_devices``: XLA CPU devices (default: one per core; a device count already in ``XLA_FLAGS`` wins).
+    ``host_devices``: XLA CPU devices (default: one per core; a device count already in ``XLA_FLAGS`` wins, and
+    the pool is sized for that count).
     """
     flags = os.environ.get("XLA_FLAGS", "").split()
     if CPU_SCHEDULER_FLAG not in flags:
@@ -64,8 +64,3 @@ def configure(compilation_cache: str | pathlib.Path | None = None, host_devices:
         flags.append(f"{DEVICE_COUNT_FLAG}={host_devices}")
     os.environ["XLA_FLAGS"] = " ".join(flags)
     os.environ.setdefault(POOL_SIZE_VARIABLE, str(intra_op_threads(host_devices, cpu_cores())))
-    if compilation_cache is not None:
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", str(compilation_cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPILE_SECONDS)
