@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from mee_jax.models.encoders import ObservationEncoder
-from mee_jax.models.layers import MLP, TemporalTransformer, timestep_embedding
+from mee_jax.models.encoders import HistoryBackbone
+from mee_jax.models.layers import MLP, over_leading_axes, timestep_embedding
 from mee_jax.models.policy import (
     GENERATIVE_PRESETS,
     Batch,
@@ -106,33 +106,21 @@ class NoisePredictor(nn.Module):
         return nn.Dense(noisy.shape[-1], kernel_init=nn.initializers.zeros)(x)
 
 
-class BCDiffusion(nn.Module):
+class BCDiffusion(HistoryBackbone):
     """Backbone (``encode``) and noise predictor (``predict_noise``); ``__call__`` is the training forward."""
 
     config: BCDiffusionConfig
 
     def setup(self):
+        super().setup()
         c = self.config
-        self.observation = ObservationEncoder(c)
-        self.backbone = TemporalTransformer(c.width, c.depth, c.heads)
         self.denoiser = NoisePredictor(c.denoiser_width, c.denoiser_depth, c.denoiser_heads)
-
-    def encode(self, observation: Batch) -> jax.Array:
-        """Observation -> per-step features (B, T, width); the feature at t reads steps <= t."""
-        return self.backbone(self.observation(observation), observation["obs_mask"])
 
     def predict_noise(
         self, features: jax.Array, noisy: jax.Array, time: jax.Array, chunk_mask: jax.Array
     ) -> jax.Array:
         """features (..., width), noisy (..., K, D), time (...), chunk_mask (..., K) -> noise (..., K, D)."""
-        lead = noisy.shape[:-2]
-        noise = self.denoiser(
-            noisy.reshape(-1, *noisy.shape[-2:]),
-            time.reshape(-1),
-            features.reshape(-1, features.shape[-1]),
-            chunk_mask.reshape(-1, chunk_mask.shape[-1]),
-        )
-        return noise.reshape(*lead, *noise.shape[1:])
+        return over_leading_axes(self.denoiser, noisy.ndim - 2, noisy, time, features, chunk_mask)
 
     def __call__(
         self, observation: Batch, noisy: jax.Array, time: jax.Array, chunk_mask: jax.Array

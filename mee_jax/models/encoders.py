@@ -15,7 +15,8 @@ from flax import linen as nn
 
 from mee_jax.batch import CAMERA_KEYS, observation_keys
 from mee_jax.models.language import LearnedInstructionEncoder
-from mee_jax.models.policy import Batch, PolicyConfig
+from mee_jax.models.layers import TemporalTransformer
+from mee_jax.models.policy import Batch, GenerativeConfig, PolicyConfig
 
 
 class FiLM(nn.Module):
@@ -149,3 +150,21 @@ class ObservationEncoder(nn.Module):
         parts.append(jnp.broadcast_to(language[:, None, :], (b, t, c.language_features)))
         features = jnp.concatenate(parts, axis=-1)
         return jnp.where(obs_mask[..., None], features, 0.0)
+
+
+class HistoryBackbone(nn.Module):
+    """BC-Transformer's backbone, the base of the generative heads' modules (BC-DP, flow matching): the
+    observation encoder (``observation``) and the causal temporal transformer over its steps (``backbone``). A
+    subclass adds its action head in ``setup`` after ``super().setup()``; the submodule names, and so the
+    parameter trees of checkpoints, stay those of the modules that set the two up themselves."""
+
+    config: GenerativeConfig
+
+    def setup(self):
+        c = self.config
+        self.observation = ObservationEncoder(c)
+        self.backbone = TemporalTransformer(c.width, c.depth, c.heads)
+
+    def encode(self, observation: Batch) -> jax.Array:
+        """Observation -> per-step features (B, T, width); the feature at t reads steps <= t."""
+        return self.backbone(self.observation(observation), observation["obs_mask"])

@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from mee_jax.models.encoders import ObservationEncoder
-from mee_jax.models.layers import MLP, TemporalTransformer, timestep_embedding
+from mee_jax.models.encoders import HistoryBackbone
+from mee_jax.models.layers import MLP, over_leading_axes, timestep_embedding
 from mee_jax.models.policy import (
     GENERATIVE_PRESETS,
     Batch,
@@ -98,21 +98,16 @@ class ActionExpert(nn.Module):
         return nn.Dense(noisy.shape[-1])(nn.LayerNorm()(x))
 
 
-class FlowMatching(nn.Module):
+class FlowMatching(HistoryBackbone):
     """Backbone (``encode``) and action expert (``predict_velocity``); ``__call__`` is the training
     forward."""
 
     config: FlowMatchingConfig
 
     def setup(self):
+        super().setup()
         c = self.config
-        self.observation = ObservationEncoder(c)
-        self.backbone = TemporalTransformer(c.width, c.depth, c.heads)
         self.expert = ActionExpert(c.denoiser_width, c.denoiser_depth, c.denoiser_heads)
-
-    def encode(self, observation: Batch) -> jax.Array:
-        """Observation -> per-step features (B, T, width); the feature at t reads steps <= t."""
-        return self.backbone(self.observation(observation), observation["obs_mask"])
 
     def predict_velocity(
         self,
@@ -124,15 +119,7 @@ class FlowMatching(nn.Module):
     ) -> jax.Array:
         """context (..., T, width), context_mask (..., T), noisy (..., K, D), time (...), chunk_mask (..., K)
         -> velocity (..., K, D)."""
-        lead = noisy.shape[:-2]
-        velocity = self.expert(
-            noisy.reshape(-1, *noisy.shape[-2:]),
-            time.reshape(-1),
-            context.reshape(-1, *context.shape[-2:]),
-            context_mask.reshape(-1, context_mask.shape[-1]),
-            chunk_mask.reshape(-1, chunk_mask.shape[-1]),
-        )
-        return velocity.reshape(*lead, *velocity.shape[1:])
+        return over_leading_axes(self.expert, noisy.ndim - 2, noisy, time, context, context_mask, chunk_mask)
 
     def __call__(
         self, observation: Batch, noisy: jax.Array, time: jax.Array, chunk_mask: jax.Array

@@ -5,6 +5,7 @@ sinusoidal embedding of a denoising time."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -82,3 +83,11 @@ def timestep_embedding(time: jax.Array, dim: int, max_period: float = 10_000.0) 
     frequencies = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
     angles = time.astype(jnp.float32)[:, None] * frequencies[None, :]
     return jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+
+
+def over_leading_axes(module: Callable[..., jax.Array], leading: int, *arrays: jax.Array) -> jax.Array:
+    """``module`` (written for inputs of shape (N, ...)) applied to ``arrays`` that share their first ``leading``
+    axes: those are flattened into N before the call and restored on the output, (L..., ...) -> (L..., ...)."""
+    lead = arrays[0].shape[:leading]
+    output = module(*(array.reshape(-1, *array.shape[leading:]) for array in arrays))
+    return output.reshape(*lead, *output.shape[1:])
