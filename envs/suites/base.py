@@ -26,6 +26,8 @@ from typing import NamedTuple
 
 import jax
 
+from envs import scene
+
 
 class GoalKind(enum.IntEnum):
     """A goal's predicate (module docstring); stored as int32 in the env's (tasks, goals) ``goal_kind`` table."""
@@ -81,6 +83,16 @@ class FreeObject:
     grasp_radius: float = 0.0
     rim_segments: int = 1
     push_half_width: float = 0.0
+
+
+# LIBERO's black bowl (two in Spatial, one in Goal and Long).
+BOWL_RGBA = (0.09, 0.09, 0.1, 1.0)
+
+
+def black_bowl(name: str, base_class: str = "object") -> FreeObject:
+    """LIBERO's black bowl as a free object grasped by its rim (``base_class``: `envs.scene.bowl`'s)."""
+    return FreeObject(name, scene.bowl(name, BOWL_RGBA, base_class=base_class), GRASP_RIM, grasp_height=0.038,
+                      bottom=0.0, grasp_radius=scene.BOWL_RIM_RADIUS, rim_segments=scene.BOWL_RIM_SEGMENTS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,6 +172,11 @@ class Goal:
         if self.kind in JOINT_KINDS:
             return ACTUATE
         return PUSH if self.push else PICK_PLACE
+
+
+# The gap between a released object's bottom and the surface it is placed on (m), added to that surface's height in
+# the ``place_height`` of the Spatial, Goal and Long placement goals (Object's basket has its own).
+PLACE_CLEARANCE = 0.012
 
 
 @dataclasses.dataclass(frozen=True)

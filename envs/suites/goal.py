@@ -17,10 +17,10 @@ from envs.suites import kitchen
 from envs.suites.base import (
     AT,
     GRASP_CENTRE,
-    GRASP_RIM,
     IN,
     ON,
     OPEN,
+    PLACE_CLEARANCE,
     TURN_ON,
     FreeObject,
     Goal,
@@ -28,10 +28,8 @@ from envs.suites.base import (
     Region,
     SuiteSpec,
     Task,
+    black_bowl,
 )
-
-_BLACK = (0.09, 0.09, 0.1, 1.0)
-PLACE_CLEARANCE = 0.012
 
 WINE_BOTTLE = scene.Item("wine_bottle", "cylinder", (0.03, 0.03, 0.1), (0.2, 0.05, 0.1, 1), mass=0.2,
                          decoration='<geom class="visual" type="cylinder" pos="0 0 0.03" size="0.0305 0.03" '
@@ -39,8 +37,7 @@ WINE_BOTTLE = scene.Item("wine_bottle", "cylinder", (0.03, 0.03, 0.1), (0.2, 0.0
 CREAM_CHEESE = scene.Item("cream_cheese", "box", (0.04, 0.028, 0.018), (0.55, 0.75, 0.95, 1))
 
 OBJECTS = (
-    FreeObject("bowl", scene.bowl("bowl", _BLACK, base_class="support"), GRASP_RIM, grasp_height=0.038, bottom=0.0,
-               grasp_radius=scene.BOWL_RIM_RADIUS, rim_segments=scene.BOWL_RIM_SEGMENTS),
+    black_bowl("bowl", base_class="support"),
     FreeObject("plate", scene.free_plate("plate"), GRASP_CENTRE, grasp_height=0.0, bottom=0.0,
                push_half_width=scene.PLATE_RADIUS / np.sqrt(2.0) * 1.15),
     FreeObject("wine_bottle", WINE_BOTTLE.xml(), GRASP_CENTRE, grasp_height=WINE_BOTTLE.half[2] - 0.02,

@@ -18,9 +18,9 @@ from envs.suites.base import (
     AT,
     CLOSE,
     GRASP_CENTRE,
-    GRASP_RIM,
     IN,
     ON,
+    PLACE_CLEARANCE,
     TURN_ON,
     Fixture,
     FreeObject,
@@ -29,10 +29,8 @@ from envs.suites.base import (
     Region,
     SuiteSpec,
     Task,
+    black_bowl,
 )
-
-_BLACK = (0.09, 0.09, 0.1, 1.0)
-PLACE_CLEARANCE = 0.012
 
 
 def _mug(name: str, rgba, stripe_rgba) -> scene.Item:
@@ -67,8 +65,7 @@ def _grasp(item: scene.Item) -> FreeObject:
 
 OBJECTS = (
     *(_grasp(item) for item in ITEMS),
-    FreeObject("bowl", scene.bowl("bowl", _BLACK, base_class="support"), GRASP_RIM, grasp_height=0.038, bottom=0.0,
-               grasp_radius=scene.BOWL_RIM_RADIUS, rim_segments=scene.BOWL_RIM_SEGMENTS),
+    black_bowl("bowl", base_class="support"),
 )
 OBJECT_NAMES = tuple(o.name for o in OBJECTS)
 OBJECT_HEIGHT = np.array([*(item.half[2] for item in ITEMS), 0.0], np.float32)

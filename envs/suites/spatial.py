@@ -13,9 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import scene
-from envs.suites.base import GRASP_RIM, ON, Fixture, FreeObject, Goal, Layout, SuiteSpec, Task
-
-_BLACK = (0.09, 0.09, 0.1, 1.0)
+from envs.suites.base import ON, PLACE_CLEARANCE, Fixture, Goal, Layout, SuiteSpec, Task, black_bowl
 
 RAMEKIN_RADIUS, RAMEKIN_HEIGHT = 0.045, 0.05
 COOKIE_BOX_HALF = (0.07, 0.085, 0.025)
@@ -103,12 +101,6 @@ ANCHOR_OFFSETS = np.stack([anchor[1] for _, anchor in _RELATIONS])  # (A, 3)
 DISTRACTOR_ANCHOR = np.array([1, 2, 6, 8, 5, 2, 1, 0, 3, 7], np.int32)
 
 FIXTURE_JITTER, BOWL_JITTER = 0.01, 0.01
-PLACE_CLEARANCE = 0.012
-
-
-def _bowl(name: str) -> FreeObject:
-    return FreeObject(name, scene.bowl(name, _BLACK), GRASP_RIM, grasp_height=0.038, bottom=0.0,
-                      grasp_radius=scene.BOWL_RIM_RADIUS, rim_segments=scene.BOWL_RIM_SEGMENTS)
 
 
 def sample_layout(rng: jax.Array, task_id: jax.Array) -> Layout:
@@ -131,7 +123,7 @@ SUITE = SuiteSpec(
     max_steps=220,
     static_xml=scene.table(),
     fixtures=FIXTURES,
-    objects=(_bowl("bowl_target"), _bowl("bowl_other")),
+    objects=(black_bowl("bowl_target"), black_bowl("bowl_other")),
     tasks=tuple(
         Task(f"pick up the black bowl {phrase} and place it on the plate",
              (Goal(ON, "bowl_target", "plate", place_height=2 * scene.PLATE_HALF_HEIGHT + PLACE_CLEARANCE),))
