@@ -7,8 +7,15 @@ imports brax::
     import envs.brax_env  # noqa: F401  (registers the suites)
     from brax import envs as brax_envs
 
-    env = brax_envs.get_environment("mee_jax_spatial")                # or (..., task_id=3): one task only
-    env = brax_envs.training.wrap(env, episode_length=env.max_steps)  # Vmap + Episode + AutoReset
+    env = brax_envs.get_environment("mee_jax_spatial")         # or (..., task_id=3): one task only
+    env = envs.brax_env.wrap(env, episode_length=env.max_steps)  # Vmap + Episode + AutoReset
+    state = env.reset(jax.random.split(jax.random.key(0), 8))  # typed keys, or raw jax.random.PRNGKey ones
+
+Keys: brax's ``EpisodeWrapper`` takes the batch shape from ``rng.shape[:-1]``, the shape of a raw uint32 key
+array (..., 2); a typed key array (``jax.random.key``) has no trailing axis, so under ``brax_envs.training.wrap``
+alone its step counters get the wrong shape and the first step fails. `wrap` is that same stack behind
+`RawKeyWrapper`, which hands brax the raw data of typed keys (``jax.random.key_data``), so both forms work;
+the adapter itself takes either form.
 
 `BraxSuiteEnv` adapts one `envs.core.Env` (built with ``render=False``: no cameras) to
 ``brax.envs.base.Env``. It is not a ``PipelineEnv``: that class steps a brax ``System`` with brax's own
@@ -48,12 +55,14 @@ Rewards, dones and metrics come from the env's own state through `transition`, a
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 from brax import envs as brax_envs
 from brax.envs.base import Env as BraxEnv
 from brax.envs.base import State as BraxState
+from brax.envs.base import Wrapper as BraxWrapper
 from mujoco import mjx
 
 import envs
@@ -182,6 +191,39 @@ class BraxSuiteEnv(BraxEnv):
 
     def _observe(self, suite_state: SuiteState) -> jax.Array:
         return flat_observation(suite_state.obs, suite_state.info["task_id"], self._env.num_tasks)
+
+
+def raw_key_data(rng: jax.Array) -> jax.Array:
+    """``rng`` as raw uint32 key data (..., 2): typed keys (``jax.random.key``) converted, raw keys unchanged.
+
+    Raw key data is read as the default implementation's (threefry); a typed key of another implementation
+    would be read wrongly, so it is refused."""
+    if not jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+        return rng
+    data = jax.random.key_data(rng)
+    if data.shape[-1:] != (2,) or data.dtype != jnp.uint32:
+        raise ValueError(f"brax env reset: a {jax.random.key_impl(rng)} key has raw data of shape "
+                         f"{data.shape[rng.ndim:]}, not the (2,) uint32 of the default threefry keys brax's "
+                         "wrappers take: pass jax.random.key(seed) or jax.random.PRNGKey(seed) keys")
+    return data
+
+
+class RawKeyWrapper(BraxWrapper):
+    """The outermost wrapper of `wrap`: ``reset`` takes typed or raw keys and passes raw ones on (brax's
+    ``EpisodeWrapper`` reads the batch shape off a raw key array, see the module docstring)."""
+
+    def reset(self, rng: jax.Array) -> BraxState:
+        return self.env.reset(raw_key_data(rng))
+
+
+def wrap(
+    env: BraxEnv, episode_length: int, action_repeat: int = 1,
+    randomization_fn: Callable[[mjx.Model], tuple[mjx.Model, mjx.Model]] | None = None,
+) -> BraxWrapper:
+    """``brax.envs.training.wrap`` (Vmap or domain randomisation, Episode, AutoReset; same arguments) behind
+    `RawKeyWrapper`, so that its ``reset`` accepts typed keys as well as raw ones."""
+    return RawKeyWrapper(brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=action_repeat,
+                                                 randomization_fn=randomization_fn))
 
 
 def register() -> None:

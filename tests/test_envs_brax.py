@@ -19,7 +19,7 @@ from brax import envs as brax_envs
 from brax.envs.wrappers import training
 from brax.training import acting
 
-from envs.brax_env import BraxSuiteEnv, transition
+from envs.brax_env import BraxSuiteEnv, raw_key_data, transition, wrap
 from envs.core import State as SuiteState
 
 # 8 proprioception + free objects · 7 (position, quaternion) + fixtures · 3 + articulations · 1
@@ -136,6 +136,55 @@ def test_brax_wrappers_and_generate_unroll_drive_the_spatial_suite(spatial):
     # The env's own state was restored too: its step counter restarted at step 10 and counted steps 11 and 12.
     np.testing.assert_array_equal(final.pipeline_state.info["step"], 2)
     np.testing.assert_array_equal(final.info["steps"], 2)
+
+
+def test_raw_key_data_converts_typed_keys_and_passes_raw_ones():
+    raw = jax.random.split(jax.random.PRNGKey(3), 4)
+    assert raw_key_data(raw) is raw
+    typed = jax.random.split(jax.random.key(3), 4)
+    converted = raw_key_data(typed)
+    assert converted.shape == (4, 2) and converted.dtype == jnp.uint32
+    np.testing.assert_array_equal(converted, raw)  # the same threefry keys in either form
+    with pytest.raises(ValueError, match="rbg key has raw data of shape"):
+        raw_key_data(jax.random.key(0, impl="rbg"))
+
+
+@pytest.mark.slow
+def test_typed_keys_batch_like_raw_ones_under_wrap_and_not_under_brax_alone(spatial):
+    """Traced only (``jax.eval_shape``): brax's stack alone counts steps per key array, not per env, for typed
+    keys (the failure this adapter's `wrap` avoids); under `wrap` both forms give per-env counters."""
+    typed = jax.random.split(jax.random.key(0), NUM_ENVS)
+    raw = jax.random.split(jax.random.PRNGKey(0), NUM_ENVS)
+    brax_alone = jax.eval_shape(training.wrap(spatial, episode_length=EPISODE_LENGTH).reset, typed)
+    assert brax_alone.info["steps"].shape == ()
+    wrapped = wrap(spatial, episode_length=EPISODE_LENGTH)
+    for keys in (typed, raw):
+        state = jax.eval_shape(wrapped.reset, keys)
+        assert state.info["steps"].shape == state.info["truncation"].shape == (NUM_ENVS,)
+        stepped = jax.eval_shape(wrapped.step, state, jax.ShapeDtypeStruct((NUM_ENVS, 7), jnp.float32))
+        assert stepped.obs.shape == (NUM_ENVS, OBSERVATION_SIZES["spatial"])
+
+
+@pytest.mark.slow
+def test_wrap_resets_and_steps_from_typed_keys_as_brax_does_from_raw_ones(spatial):
+    """One program: brax's own stack from raw keys (the reference) and `wrap` from the same keys typed, reset
+    and one step each; the states agree exactly."""
+    reference_env, wrapped = training.wrap(spatial, episode_length=EPISODE_LENGTH), wrap(spatial, EPISODE_LENGTH)
+    action = jnp.tile(jnp.array([0.5, 0.0, -0.5, 0.0, 0.0, 0.0, -1.0], jnp.float32), (NUM_ENVS, 1))
+
+    @jax.jit
+    def run(raw, typed):
+        reference, state = reference_env.reset(raw), wrapped.reset(typed)
+        return reference, reference_env.step(reference, action), state, wrapped.step(state, action)
+
+    raw = jax.random.split(jax.random.PRNGKey(5), NUM_ENVS)
+    reference, reference_step, state, stepped = jax.device_get(run(raw, jax.random.split(jax.random.key(5),
+                                                                                           NUM_ENVS)))
+    for expected, got in ((reference, state), (reference_step, stepped)):
+        np.testing.assert_array_equal(got.obs, expected.obs)
+        np.testing.assert_array_equal(got.info["steps"], expected.info["steps"])
+    np.testing.assert_array_equal(stepped.info["steps"], np.ones(NUM_ENVS))
+    assert not np.array_equal(stepped.obs, state.obs)  # the step moved the gripper
 
 
 @pytest.mark.slow
