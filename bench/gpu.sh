@@ -7,7 +7,7 @@
 #
 # STAGE: losses   bench/losses.py, N = 3,200 to 65,536 (5 rounds), then 10^6 (1 round; its rows are in the log)
 #        envs     python -m bench.envs, all four suites, batches 1, 1,024 and 4,096, both 64-px cameras
-#        models   bench/models.py, every policy at the paper, small (the VLA families) and tiny presets
+#        models   python -m bench.models, every policy at the paper, small (the VLA families) and tiny presets
 #        experts  the scripted experts' 2,000 episodes (4 suites × 10 tasks × 50 fixed states), timed
 #        physics  bench/physics_stability.py: 10,000 random-action control steps × 64 envs per suite, the four
 #                 suites as four processes side by side
@@ -54,7 +54,7 @@ for stage in "$@"; do
       run_stage envs python3 -m bench.envs --suites spatial,object,goal,long --batches 1,1024,4096 --steps 20 \
         --repeats 2 --out "$out/envs_gpu.md";;
     models)
-      run_stage models python3 bench/models.py --presets paper,small,tiny --out "$out/models_gpu.md";;
+      run_stage models python3 -m bench.models --presets paper,small,tiny --out "$out/models_gpu.md";;
     experts)
       run_stage experts python3 eval.py --policy expert --suites spatial,object,goal,long --trials 50 \
         --tasks-per-batch 10 --seed 0 --out "$out/experts_gpu.json";;

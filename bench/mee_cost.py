@@ -1,4 +1,4 @@
-"""What the MEE term costs in a train step: ``python bench/mee_cost.py --out FILE.md``.
+"""What the MEE term costs in a train step: ``python -m bench.mee_cost --out FILE.md``.
 
 For each policy and preset, two copies of the real train step (``mee_jax.training.step.make_train_step``: forward,
 loss, backward, AdamW update) are built on the same synthetic batch, one with MSE only and one with MSE + 1·T-MEE
@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import jax_utils
 
+from bench.results_table import ResultsTable
 from mee_jax.batch import synthetic_batch
 from mee_jax.models import POLICY_NAMES, make_policy
 from mee_jax.training.config import PRESETS
@@ -91,14 +92,10 @@ def main() -> None:
 
     device = jax.devices()[0]
     columns = ["policy", "preset", "observation", "B", "N errors", "MSE step (ms)", "MSE + T-MEE step (ms)", "ratio", "MEE share"]
-    lines = [
+    table = ResultsTable(
         (f"Train step with and without the MEE term, timed in alternation: median over {args.blocks} blocks of "
          f"{args.steps} steps each. Device: {device.platform} / {device.device_kind}, jax {jax.__version__}."),
-        "",
-        "| " + " | ".join(columns) + " |",
-        "|---|---|---|" + "---:|" * (len(columns) - 3),
-    ]
-    print("\n".join(lines), flush=True)
+        columns, text_columns=3)
     for preset in args.presets.split(","):
         for name in args.policies.split(","):
             row = {"policy": name, "preset": preset, "observation": args.observation, "B": str(args.batch_size)}
@@ -106,11 +103,8 @@ def main() -> None:
                 row |= bench(name, preset, args.batch_size, args.blocks, args.steps, args.observation, args.image_size)
             except Exception as error:  # noqa: BLE001 - e.g. out of memory: report it and go on
                 row |= {key: "" for key in columns[4:]} | {"N errors": f"failed: {type(error).__name__}: {error}"[:80]}
-            lines.append("| " + " | ".join(row[key] for key in columns) + " |")
-            print(lines[-1], flush=True)
-    if args.out:
-        with open(args.out, "w") as file:
-            file.write("\n".join(lines) + "\n")
+            table.add(row)
+    table.write(args.out)
 
 
 if __name__ == "__main__":

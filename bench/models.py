@@ -1,4 +1,4 @@
-"""Forward+backward and inference time of every policy and preset: ``python bench/models.py --out FILE.md``.
+"""Forward+backward and inference time of every policy and preset: ``python -m bench.models --out FILE.md``.
 
 For each policy and preset it times, on a synthetic batch of the preset's shapes, (1) one jitted gradient of
 the masked MSE of the policy's errors (the train step's forward and backward pass, without the optimiser
@@ -17,6 +17,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from bench.results_table import ResultsTable
 from mee_jax.batch import OBSERVATION_KEYS, synthetic_batch
 from mee_jax.models import POLICY_NAMES, PRESET_NAMES, make_policy, parameter_count, presets_of
 
@@ -90,16 +91,12 @@ def main() -> None:
     device = jax.devices()[0]
     columns = ["policy", "preset", "B", "parameters", "first call (s)", "forward+backward (ms)", "temporaries (MiB)",
                "act (ms)"]
-    lines = [
+    table = ResultsTable(
         (f"Policies: forward+backward (jitted gradient of the masked MSE of `errors`) and `act`, median of "
          f"{args.steps} runs. Device: {device.platform} / {device.device_kind} "
          f"({jax.device_count()} device(s)), "
          f"jax {jax.__version__}."),
-        "",
-        "| " + " | ".join(columns) + " |",
-        "|" + "---|" * 2 + "---:|" * (len(columns) - 2),
-    ]
-    print("\n".join(lines), flush=True)
+        columns, text_columns=2)
     for preset in args.presets.split(","):
         batch_size = args.batch_size or DEFAULT_BATCH_SIZE[preset]
         for name in args.policies.split(","):
@@ -110,11 +107,8 @@ def main() -> None:
                 row |= bench(name, preset, batch_size, args.steps)
             except Exception as error:  # noqa: BLE001 - e.g. out of memory: report it and go on
                 row |= {key: "" for key in columns[3:]} | {"parameters": f"failed: {type(error).__name__}"}
-            lines.append("| " + " | ".join(row[key] for key in columns) + " |")
-            print(lines[-1], flush=True)
-    if args.out:
-        with open(args.out, "w") as file:
-            file.write("\n".join(lines) + "\n")
+            table.add(row)
+    table.write(args.out)
 
 
 if __name__ == "__main__":
