@@ -5,6 +5,8 @@
   without which MJX programs can hang on small CPUs, docs/architecture.md), with four fake host devices, so
   data-parallel code (pmap / shard_map) is tested on a CPU.
 * A persistent compilation cache in that root, shared by the pytest-xdist workers and the tests' subprocesses.
+* Fixtures several modules share: ``spatial``, ``goal_env`` and ``long_env``, suites without cameras (a module
+  that needs other settings defines its own fixture of that name, which wins).
 """
 
 import os
@@ -58,6 +60,8 @@ import gc
 import jax
 import pytest
 
+import envs
+
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
@@ -71,6 +75,21 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+def _suite_without_cameras(suite: str, name: str):
+    """A fixture ``name``: the ``suite`` env built with ``render=False`` (no camera programs), once per module."""
+
+    @pytest.fixture(scope="module", name=name)
+    def env():
+        return envs.make(suite, render=False)
+
+    return env
+
+
+spatial = _suite_without_cameras("spatial", "spatial")
+goal_env = _suite_without_cameras("goal", "goal_env")
+long_env = _suite_without_cameras("long", "long_env")
 
 
 def pytest_unconfigure(config):

@@ -21,16 +21,6 @@ GOAL_TASKS = (0, 3, 5, 7)  # open a drawer; open a drawer and put the bowl in; p
 LONG_TASKS = (2, 3, 6)  # knob then place; place in a drawer then close it; place in the microwave then close it
 
 
-@pytest.fixture(scope="module")
-def goal_env():
-    return envs.make("goal", render=False)
-
-
-@pytest.fixture(scope="module")
-def long_env():
-    return envs.make("long", render=False)
-
-
 def _first_states(env, tasks):
     """One initial state (the first of the evaluation set) of each task, batched."""
     return jax.tree.map(lambda *parts: jnp.concatenate(parts), *[env.initial_states(t, 1) for t in tasks])

@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
 from envs import experts, primitives, scene
 from envs.core import State
 from envs.primitives import PickPlacePhase as PP
@@ -24,21 +23,6 @@ SPATIAL_TASK = 0  # the bowl_target (a rim grasp) on the plate
 GOAL_OPEN_DRAWER, GOAL_OPEN_AND_PLACE, GOAL_PUSH_PLATE, GOAL_TURN_ON = 0, 3, 5, 7
 LONG_MICROWAVE = 6  # the mug into the microwave (entered from the front), then close its door
 LONG_DRAWER = 3  # the bowl into the bottom drawer, then close it
-
-
-@pytest.fixture(scope="module")
-def spatial():
-    return envs.make("spatial", render=False)
-
-
-@pytest.fixture(scope="module")
-def goal_env():
-    return envs.make("goal", render=False)
-
-
-@pytest.fixture(scope="module")
-def long_env():
-    return envs.make("long", render=False)
 
 
 class _Data(NamedTuple):

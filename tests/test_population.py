@@ -4,15 +4,14 @@ trained alone, member run directories, a non-finite member, SIGKILL and resume."
 import dataclasses
 import json
 import pathlib
-import signal
 import subprocess
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from run_processes import finish, sigkill_once_exists
 
 from mee_jax.data.loader import save_dataset_statistics
 from mee_jax.data.rlds import write_dataset
@@ -124,26 +123,16 @@ def _population_process(dataset_dir, workdir: pathlib.Path, resume: bool = False
                             stderr=subprocess.PIPE, text=True)
 
 
-def _finish(process: subprocess.Popen) -> None:
-    _, errors = process.communicate(timeout=900)
-    assert process.returncode == 0, errors[-3000:]
-
-
 @pytest.mark.slow
 def test_sigkill_and_resume_reproduce_the_uninterrupted_population(dataset_dir, tmp_path):
     """A population SIGKILLed once its first member has saved step 4 (the other may not have: members save one
     after another) and resumed from the last step both saved and resumed logs what an uninterrupted population logs."""
-    _finish(_population_process(dataset_dir, tmp_path / "reference"))
+    finish(_population_process(dataset_dir, tmp_path / "reference"), timeout=900)
     killed = tmp_path / "killed"
-    process = _population_process(dataset_dir, killed)
-    deadline = time.time() + 600
-    while time.time() < deadline and process.poll() is None and not (
-            killed / "member00_seed0" / "checkpoints" / "4").exists():
-        time.sleep(0.01)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
+    sigkill_once_exists(_population_process(dataset_dir, killed), killed / "member00_seed0" / "checkpoints" / "4",
+                        timeout=600, poll=0.01)
     assert not (killed / "member00_seed0" / "summary.json").exists(), "the run finished before it was killed"
-    _finish(_population_process(dataset_dir, killed, resume=True))
+    finish(_population_process(dataset_dir, killed, resume=True), timeout=900)
     for member in ("member00_seed0", "member01_seed1"):
         reference = read_metrics(tmp_path / "reference" / member / "metrics.jsonl")
         resumed = read_metrics(killed / member / "metrics.jsonl")

@@ -7,13 +7,13 @@ import pathlib
 import signal
 import subprocess
 import sys
-import time
 
 import jax
 import numpy as np
 import optax
 import pytest
 from flax import jax_utils
+from run_processes import finish, sigkill_once_exists
 
 from mee_jax.batch import synthetic_batch
 from mee_jax.data.loader import save_dataset_statistics, split_for_devices
@@ -302,11 +302,6 @@ def _training_process(config: TrainConfig, run_dir: pathlib.Path, resume: bool =
                             stderr=subprocess.PIPE, text=True)
 
 
-def _finish(process: subprocess.Popen) -> None:
-    _, errors = process.communicate(timeout=600)
-    assert process.returncode == 0, errors[-3000:]
-
-
 @pytest.mark.slow
 def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_path):
     """A run SIGKILLed after a checkpoint and resumed logs the same losses as an uninterrupted one, bit for bit.
@@ -314,20 +309,15 @@ def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_
     All three runs are separate processes, as they would be for a user.
     """
     config = tiny_config(dataset_dir, steps=30, checkpoint_every=5)
-    _finish(_training_process(config, tmp_path / "reference"))
+    finish(_training_process(config, tmp_path / "reference"), timeout=600)
     reference = read_metrics(tmp_path / "reference" / "metrics.jsonl")
 
     run_dir = tmp_path / "killed"
-    process = _training_process(config, run_dir)
-    deadline = time.time() + 300
-    while time.time() < deadline and process.poll() is None and not (run_dir / "checkpoints" / "5").exists():
-        time.sleep(0.02)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
+    sigkill_once_exists(_training_process(config, run_dir), run_dir / "checkpoints" / "5", timeout=300, poll=0.02)
     resume_step = checkpoint.manager(run_dir).latest_step()
     assert resume_step is not None and resume_step < 30, "the run must be killed between checkpoints"
 
-    _finish(_training_process(config, run_dir, resume=True))
+    finish(_training_process(config, run_dir, resume=True), timeout=600)
     resumed = read_metrics(run_dir / "metrics.jsonl")
     assert [row["step"] for row in resumed] == list(range(30))
     for before, after in zip(reference[resume_step:], resumed[resume_step:]):
