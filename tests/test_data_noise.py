@@ -44,13 +44,17 @@ def _salt_pepper_fractions(noisy, clean):
     return changed_white.mean(), changed_black.mean()
 
 
+def _corrupted(backend: str, kind: str, clean: np.ndarray) -> np.ndarray:
+    """``clean`` through ``noise.<kind>`` (NumPy, seeded 0) or its jitted ``<kind>_jax`` (key 0)."""
+    if backend == "numpy":
+        return getattr(noise, kind)(clean, np.random.default_rng(0))
+    return np.asarray(jax.jit(getattr(noise, f"{kind}_jax"))(jnp.asarray(clean), jax.random.key(0)))
+
+
 @pytest.mark.parametrize("backend", ["numpy", "jax"])
 def test_salt_and_pepper_fraction(backend):
     clean = np.full((8, 64, 64, 3), 128, np.uint8)
-    if backend == "numpy":
-        noisy = noise.salt_and_pepper(clean, np.random.default_rng(0))
-    else:
-        noisy = np.asarray(jax.jit(noise.salt_and_pepper_jax)(jnp.asarray(clean), jax.random.key(0)))
+    noisy = _corrupted(backend, "salt_and_pepper", clean)
     salt, pepper = _salt_pepper_fractions(noisy, clean)
     # 32768 pixels: binomial standard error of each fraction ~0.0017
     assert abs(salt - 0.1) < 0.01 and abs(pepper - 0.1) < 0.01
@@ -61,11 +65,7 @@ def test_salt_and_pepper_fraction(backend):
 
 @pytest.mark.parametrize("backend", ["numpy", "jax"])
 def test_gaussian_noise_sigma(backend):
-    clean = np.full((4, 64, 64, 3), 100, np.uint8)
-    if backend == "numpy":
-        noisy = noise.gaussian_noise(clean, np.random.default_rng(0))
-    else:
-        noisy = np.asarray(noise.gaussian_noise_jax(jnp.asarray(clean), jax.random.key(0)))
+    noisy = _corrupted(backend, "gaussian_noise", np.full((4, 64, 64, 3), 100, np.uint8))
     difference = noisy.astype(np.float64) - 100
     assert noisy.dtype == np.uint8
     assert abs(difference.mean()) < 0.2
