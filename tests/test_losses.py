@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.sharding import Mesh, PartitionSpec
+from sharded_losses import AXIS, sharded_value_and_grad
 
 from mee_jax import Objective, cw_tmee, error_samples, ew_tmee, mse, tmee
 from mee_jax import losses as losses_module
@@ -330,17 +331,29 @@ def test_sigma_gradient_matches_finite_differences():
 # numerical range
 
 
+def _bandwidths(name: str, sigma: float) -> dict[str, float]:
+    """The loss's bandwidths at ``sigma``: σ, and for the weighted losses σ_w = σ."""
+    return {"sigma": sigma} if name == "tmee" else {"sigma": sigma, "sigma_w": sigma}
+
+
+def _dense_and_blockwise(name: str, errors, bandwidths: dict[str, float]):
+    """(method, value, gradient) of loss ``name`` on ``errors`` with the dense and the blockwise pairwise sums
+    (blocks of 10 rows)."""
+    for method in ("dense", "blockwise"):
+        value, grad = jax.value_and_grad(
+            lambda e, method=method: LOSSES[name](e, **bandwidths, method=method, block_rows=10)
+        )(errors)
+        yield method, value, grad
+
+
 @pytest.mark.parametrize("name", LOSSES)
 @pytest.mark.parametrize("scale", [1e-6, 1e-2, 1.0, 1e2, 1e4])
 @pytest.mark.parametrize("sigma", [1e-3, 0.5, 1e3])
 def test_extreme_inputs_stay_finite_and_exact(name, scale, sigma):
     errors = random_errors(11, (24, 7), scale=scale)
-    bandwidths = {"sigma": sigma} if name == "tmee" else {"sigma": sigma, "sigma_w": sigma}
+    bandwidths = _bandwidths(name, sigma)
     expected = NP_REFERENCES[name](errors, *bandwidths.values())
-    for method in ("dense", "blockwise"):
-        value, grad = jax.value_and_grad(
-            lambda e, method=method: LOSSES[name](e, **bandwidths, method=method, block_rows=10)
-        )(errors)
+    for method, value, grad in _dense_and_blockwise(name, errors, bandwidths):
         assert np.isfinite(value) and np.all(np.isfinite(grad)), (method, value)
         np.testing.assert_allclose(value, expected, rtol=1e-4, atol=1e-4)
 
@@ -480,12 +493,9 @@ def test_16_bit_errors_at_extreme_bandwidths(dtype_name, name, scale, sigma):
     """float16 would overflow 2σ² at σ = 1e3 and flush it to subnormals at σ = 1e-3; float32 does neither."""
     dtype, grad_rtol = LOW_PRECISION[dtype_name]
     errors, reference_errors = low_precision(random_errors(40, (24, 7), scale=scale), dtype)
-    bandwidths = {"sigma": sigma} if name == "tmee" else {"sigma": sigma, "sigma_w": sigma}
+    bandwidths = _bandwidths(name, sigma)
     expected = NP_REFERENCES[name](reference_errors, *bandwidths.values())
-    for method in ("dense", "blockwise"):
-        value, grad = jax.value_and_grad(
-            lambda e, method=method: LOSSES[name](e, **bandwidths, method=method, block_rows=10)
-        )(errors)
+    for method, value, grad in _dense_and_blockwise(name, errors, bandwidths):
         assert value.dtype == jnp.float32 and grad.dtype == dtype
         assert np.isfinite(value) and np.all(np.isfinite(np.asarray(grad, np.float32))), (method, value)
         np.testing.assert_allclose(value, expected, rtol=1e-4, atol=1e-4)
@@ -618,19 +628,7 @@ def test_pmap_global_mse_equals_single_device():
 
 def test_shard_map_global_loss_equals_single_device():
     errors, where = _global_and_sharded()
-    mesh = Mesh(np.array(jax.local_devices()[:4]), ("batch",))
-
-    def per_shard(e, w):
-        value, grad = jax.value_and_grad(lambda x: tmee(x, where=w, axis_name="batch"))(e)
-        return value[None], grad
-
-    sharded = jax.shard_map(
-        per_shard,
-        mesh=mesh,
-        in_specs=(PartitionSpec("batch"), PartitionSpec("batch")),
-        out_specs=(PartitionSpec("batch"), PartitionSpec("batch")),
-    )
-    values, grads = jax.jit(sharded)(errors, where)
+    values, grads = sharded_value_and_grad(lambda x, w: tmee(x, where=w, axis_name=AXIS), errors, where)
     value, grad = jax.value_and_grad(lambda x: tmee(x, where=where))(errors)
     np.testing.assert_allclose(values, np.full(4, value), rtol=1e-6)
     np.testing.assert_allclose(grads, grad, rtol=1e-5, atol=1e-8)

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.sharding import Mesh, PartitionSpec
+from sharded_losses import AXIS, sharded_value_and_grad
 
 from mee_jax import _pairwise, cw_tmee, ew_tmee, tmee
 
@@ -275,19 +275,8 @@ def test_shard_map_global_loss_with_the_gram_form(method, dim):
     """Inside shard_map (varying types checked): the Gram custom VJP, and auto's lax.cond on gathered errors."""
     errors = points(16, (4 * 9, dim), 0.5)
     where = np.random.default_rng(17).random(4 * 9) > 0.25
-    mesh = Mesh(np.array(jax.local_devices()[:4]), ("batch",))
-
-    def per_shard(e, w):
-        value, grad = jax.value_and_grad(lambda x: ew_tmee(x, where=w, axis_name="batch", method=method))(e)
-        return value[None], grad
-
-    sharded = jax.shard_map(
-        per_shard,
-        mesh=mesh,
-        in_specs=(PartitionSpec("batch"), PartitionSpec("batch")),
-        out_specs=(PartitionSpec("batch"), PartitionSpec("batch")),
-    )
-    values, grads = jax.jit(sharded)(errors, where)
+    values, grads = sharded_value_and_grad(lambda x, w: ew_tmee(x, where=w, axis_name=AXIS, method=method),
+                                           errors, where)
     value, grad = jax.value_and_grad(lambda x: ew_tmee(x, where=where, method="dense"))(errors)
     np.testing.assert_allclose(values, np.full(4, value), rtol=1e-5)
     np.testing.assert_allclose(grads, grad, rtol=1e-4, atol=1e-4 * np.abs(grad).max())
