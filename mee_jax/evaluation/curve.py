@@ -17,7 +17,7 @@ import pathlib
 
 from mee_jax.evaluation.report import evaluate_run
 from mee_jax.training import checkpoint
-from mee_jax.training.metrics import read_metrics
+from mee_jax.training.metrics import pyplot, read_metrics, save_figure
 
 
 def _held_out_mse_near(rows: list[dict], step: int) -> float | None:
@@ -63,11 +63,7 @@ def success_curve(run_dir: str | pathlib.Path, *, suite: str, trials: int, seed:
 
 def plot_curve(rows: list[dict], out: str | pathlib.Path, title: str = "") -> pathlib.Path:
     """Success rate (with its 95% interval) against the training step, and the held-out MSE beside it."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     steps = [row["step"] for row in rows]
     rates = [row["success_rate"] for row in rows]
     low = [row["success_rate"] - row["ci95"][0] for row in rows]
@@ -82,11 +78,7 @@ def plot_curve(rows: list[dict], out: str | pathlib.Path, title: str = "") -> pa
         mse_axis.set_ylabel("held-out action MSE (normalised)")
         mse_axis.legend(loc="upper right")
     success_axis.legend(loc="upper left")
-    figure.tight_layout()
-    out = pathlib.Path(out)
-    figure.savefig(out, dpi=120)
-    plt.close(figure)
-    return out
+    return save_figure(figure, out, dpi=120)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mee_jax.diagnostics import renyi_entropy
+from mee_jax.training.metrics import pyplot
 
 _DPI = 120
 _BINS = 40
@@ -82,19 +83,9 @@ def renyi_entropies(errors_by_arm: dict[str, np.ndarray], sigma: float) -> dict[
 # Shared plotting helpers
 
 
-def _pyplot():
-    """matplotlib.pyplot on the Agg backend, imported only when a figure is drawn."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save(figure, out: str | pathlib.Path) -> pathlib.Path:
     """Writes the figure as a PNG (creating the folder), closes it, and returns the path."""
-    plt = _pyplot()
+    plt = pyplot()
     out = pathlib.Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=_DPI, bbox_inches="tight")  # long tick labels and outside legends stay in
@@ -104,7 +95,7 @@ def _save(figure, out: str | pathlib.Path) -> pathlib.Path:
 
 def _no_data(out: str | pathlib.Path, title: str) -> pathlib.Path:
     """A figure that says "no data", so that a report always has an image where it expects one."""
-    plt = _pyplot()
+    plt = pyplot()
     figure, axis = plt.subplots(figsize=(5, 3))
     axis.text(0.5, 0.5, "no data", ha="center", va="center", fontsize=14, transform=axis.transAxes)
     axis.set_axis_off()
@@ -168,7 +159,7 @@ def plot_error_distributions(
     """
     from matplotlib.colors import LogNorm
 
-    plt = _pyplot()
+    plt = pyplot()
     arrays = _checked_error_sets(errors_by_arm)
     arms = list(arrays)
     dim = next(iter(arrays.values())).shape[1]
@@ -260,7 +251,7 @@ def plot_training_curves(
       labels: display names, looked up for both the metric keys (a panel's y label) and the arms (the legend);
         a name not in it is shown as it is.
     """
-    plt = _pyplot()
+    plt = pyplot()
     bands = {key: {arm: band for arm, seeds in curves.items() if (band := _seed_band(seeds, key))[0].size}
              for key in keys}
     drawn = [key for key in keys if bands[key]]
@@ -294,7 +285,7 @@ def plot_forest(
     Args:
       differences: regime → arm → (mean, low, high) as success-rate differences (fractions).
     """
-    plt = _pyplot()
+    plt = pyplot()
     if not differences:
         return _no_data(out, title)
     arms = list(dict.fromkeys(arm for by_arm in differences.values() for arm in by_arm))
@@ -332,7 +323,7 @@ def plot_success_against_alpha(
     Args:
       series: name → α → (mean, low, high) success rates.
     """
-    plt = _pyplot()
+    plt = pyplot()
     if not series:
         return _no_data(out, title)
     figure, axis = plt.subplots(figsize=(5.6, 3.6), layout="constrained")
@@ -360,7 +351,7 @@ def plot_gradient_scales(
     Args:
       scales: group name (regime / arm) → seed → r.
     """
-    plt = _pyplot()
+    plt = pyplot()
     if not scales:
         return _no_data(out, title)
     figure, axis = plt.subplots(figsize=(1.8 + 1.3 * len(scales), 3.6), layout="constrained")
@@ -390,7 +381,7 @@ def plot_paired_seeds(
       pairs: group name → (seed → rate in [0, 1] under ``labels[0]``, seed → rate under ``labels[1]``); seeds
         present in only one of the two are left out.
     """
-    plt = _pyplot()
+    plt = pyplot()
     if not pairs:
         return _no_data(out, title)
     figure, axes = plt.subplots(1, len(pairs), figsize=(1.2 + 2.2 * len(pairs), 3.4), sharey=True,
@@ -444,7 +435,7 @@ def plot_sensitivity_grid(
     Args:
       values: (sigma, alpha) → value (e.g. a success rate). label: what the value is (the colour bar's label).
     """
-    plt = _pyplot()
+    plt = pyplot()
     sigmas, alphas, grid = _sensitivity_matrix(values)
     if not np.isfinite(grid).any():
         return _no_data(out, title)

@@ -53,13 +53,29 @@ def read_metrics(path: str | pathlib.Path) -> list[dict]:
     return rows
 
 
-def plot_curves(run_dir: str | pathlib.Path, out: str | pathlib.Path) -> pathlib.Path:
-    """Plots MSE, the MEE term (with the switch-on step) and the error entropy against the step."""
+def pyplot():
+    """matplotlib's ``pyplot`` on the Agg backend (PNG files, no display), imported at the first plot rather than
+    with this module: most processes that log metrics never plot."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def save_figure(figure, out: str | pathlib.Path, dpi: int) -> pathlib.Path:
+    """Lays ``figure`` out, writes it to ``out`` (PNG) at ``dpi`` and closes it; returns the path."""
+    figure.tight_layout()
+    out = pathlib.Path(out)
+    figure.savefig(out, dpi=dpi)
+    pyplot().close(figure)
+    return out
+
+
+def plot_curves(run_dir: str | pathlib.Path, out: str | pathlib.Path) -> pathlib.Path:
+    """Plots MSE, the MEE term (with the switch-on step) and the error entropy against the step."""
+    plt = pyplot()
     rows = read_metrics(pathlib.Path(run_dir) / METRICS_FILE)
     if not rows:
         raise ValueError(f"{run_dir}: {METRICS_FILE} has no rows to plot")
@@ -77,11 +93,7 @@ def plot_curves(run_dir: str | pathlib.Path, out: str | pathlib.Path) -> pathlib
         axis.set_title(title, fontsize=10)
         axis.set_xlabel("step")
         axis.grid(alpha=0.3)
-    figure.tight_layout()
-    out = pathlib.Path(out)
-    figure.savefig(out, dpi=110)
-    plt.close(figure)
-    return out
+    return save_figure(figure, out, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> None:
