@@ -12,6 +12,7 @@ validation runs jitted on the same mesh.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -21,20 +22,23 @@ import time
 
 import jax
 import numpy as np
+import optax
+import orbax.checkpoint as ocp
 import tqdm
 
 from mee_jax import watchdog
 from mee_jax.data import cache, memory
 from mee_jax.data.checks import check_dataset_matches, describe_dataset
 from mee_jax.data.layout import resolve_layout
-from mee_jax.data.loader import load_training_data, validation_batches
-from mee_jax.models import make_policy
+from mee_jax.data.loader import TrainingData, load_training_data, validation_batches
+from mee_jax.models import Policy, make_policy
 from mee_jax.training import checkpoint, sharding
 from mee_jax.training.config import TrainConfig
 from mee_jax.training.metrics import MetricsWriter, plot_curves
 from mee_jax.training.run import policy_for
 from mee_jax.training.step import (
     StepOptions,
+    TrainState,
     deployed_params,
     init_state,
     make_sharded_train_step,
@@ -218,13 +222,32 @@ def _checkpoint_meta(config: TrainConfig, data, dataset_dir: pathlib.Path, total
     }
 
 
-def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
-    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl,
-    summary.json and curves.png when finished, :data:`REGIME_FILE`, and :data:`HELD_OUT_ERRORS_FILE` when it
-    validates)."""
+@dataclasses.dataclass
+class _Run:
+    """A run once set up: what its loop reads (the data, the validator, the mesh, the keys) and where it writes
+    (the run directory, the checkpoints). Not the train state: the loop donates it at every step."""
+
+    config: TrainConfig
+    run_dir: pathlib.Path
+    data: TrainingData
+    validator: Validator | None
+    total_steps: int
+    mesh: jax.sharding.Mesh
+    optimizer: optax.GradientTransformation
+    learning_rate: optax.Schedule
+    policy: Policy
+    base_key: jax.Array
+    start_step: int
+    checkpoints: ocp.CheckpointManager
+    meta: dict
+    resumed: bool
+
+
+def _set_up(config: TrainConfig, workdir: str | pathlib.Path | None, resume: bool) -> tuple[_Run, TrainState]:
+    """Checks, prepares and writes what a run needs before its first step: the run directory with its config and
+    data regime; and the state it starts from, the initial one or with ``resume`` the last checkpoint's."""
     run_dir = _checked_run_dir(config, workdir, resume)
     _check_memory(config)
-    config_path = run_dir / CONFIG_FILE
     created = _make_run_dir(run_dir)  # before any work, so that a path that cannot be written fails at once
     try:
         dataset_dir, data, policy, validator, total_steps, mesh = _prepare(config)
@@ -233,44 +256,74 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
             run_dir.rmdir()
         raise
 
-    config.save(config_path)
+    config.save(run_dir / CONFIG_FILE)
     (run_dir / REGIME_FILE).write_text(json.dumps(data.regime_record, indent=2) + "\n")
     optimizer, learning_rate = optimizer_and_schedule(config, total_steps)
     base_key = jax.random.key(config.seed)
     first_batch = next(data.loader.from_batch(0))
     state = init_state(policy, optimizer, base_key, {k: v[:1] for k, v in first_batch.items()},
                        ema=config.ema_decay > 0, base_scale=config.objective.match_gradient_scale)
-    meta = _checkpoint_meta(config, data, dataset_dir, total_steps)
     checkpoints = checkpoint.manager(run_dir, keep=config.keep_checkpoints)
-    start_step = 0
-    if resume and checkpoints.latest_step() is not None:
+    resumed = resume and checkpoints.latest_step() is not None
+    if resumed:
         state, _ = checkpoint.restore(checkpoints, state)
-        start_step = int(state.step)
-        if start_step >= total_steps:
-            print(f"{run_dir} finished all {total_steps} steps already: nothing to resume")
-            return run_dir
-        print(f"resuming {run_dir} at step {start_step}")
+    run = _Run(config=config, run_dir=run_dir, data=data, validator=validator, total_steps=total_steps, mesh=mesh,
+               optimizer=optimizer, learning_rate=learning_rate, policy=policy, base_key=base_key,
+               start_step=int(state.step), checkpoints=checkpoints,
+               meta=_checkpoint_meta(config, data, dataset_dir, total_steps), resumed=resumed)
+    return run, state
 
-    options = StepOptions.for_run(config, total_steps, learning_rate,
-                                  coupling_tasks=tuple(data.regime_record.get("majority_tasks", ())))
-    train_step = make_sharded_train_step(policy, optimizer, config.objective, options, mesh=mesh)
-    state = sharding.replicate(state, mesh)  # on the mesh before the first step, which donates it
-    writer = MetricsWriter(run_dir, resume_step=start_step)
-    stream = data.loader.from_batch(start_step)
+
+def write_summary(run_dir: pathlib.Path, total_steps: int, logged: dict) -> None:
+    """The end of a finished run: summary.json (the step count and the last logged row) and curves.png."""
+    (run_dir / "summary.json").write_text(json.dumps({"steps": total_steps, "final": logged}, indent=2) + "\n")
+    try:  # the curves a user looks at first; a plotting failure must not fail a finished run
+        plot_curves(run_dir, run_dir / "curves.png")
+    except (ValueError, OSError, ImportError) as error:
+        print(f"{run_dir}: curves.png not written: {error}")
+
+
+def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume: bool = False) -> pathlib.Path:
+    """Trains ``config``'s policy; returns the run directory (config.json, checkpoints/, metrics.jsonl,
+    summary.json and curves.png when finished, :data:`REGIME_FILE`, and :data:`HELD_OUT_ERRORS_FILE` when it
+    validates)."""
+    run, state = _set_up(config, workdir, resume)
+    if run.resumed:
+        if run.start_step >= run.total_steps:
+            print(f"{run.run_dir} finished all {run.total_steps} steps already: nothing to resume")
+            return run.run_dir
+        print(f"resuming {run.run_dir} at step {run.start_step}")
+    state = sharding.replicate(state, run.mesh)  # on the mesh before the first step, which donates it
+    logged = _train_steps(run, state)
+    write_summary(run.run_dir, run.total_steps, logged)
+    return run.run_dir
+
+
+def _train_steps(run: _Run, state: TrainState) -> dict:
+    """Steps ``run`` from ``state`` (on the mesh, at the start step) to its last step, logging, validating and
+    saving checkpoints on the way; returns the last logged row. SIGINT/SIGTERM save a checkpoint and exit
+    with 130."""
+    config, checkpoints, mesh, validator, total_steps = (run.config, run.checkpoints, run.mesh, run.validator,
+                                                         run.total_steps)
+    options = StepOptions.for_run(config, total_steps, run.learning_rate,
+                                  coupling_tasks=tuple(run.data.regime_record.get("majority_tasks", ())))
+    train_step = make_sharded_train_step(run.policy, run.optimizer, config.objective, options, mesh=mesh)
+    writer = MetricsWriter(run.run_dir, resume_step=run.start_step)
+    stream = run.data.loader.from_batch(run.start_step)
     stop = _StopFlag()
     previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    progress = tqdm.tqdm(total=total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
-    step, logged, held_out_shown = start_step, {}, "-"
+    progress = tqdm.tqdm(total=total_steps, initial=run.start_step, desc="train", unit="step", dynamic_ncols=True)
+    step, logged, held_out_shown = run.start_step, {}, "-"
     window_start, window_steps = time.perf_counter(), 0
     unchecked = None  # (step, metrics) of the last step, checked for non-finite numbers one step late
     try:
         while step < total_steps:
             if stop.signal_name is not None:
                 progress.write(f"{stop.signal_name}: saving a checkpoint at step {step} before exiting")
-                checkpoint.save(checkpoints, step, state, meta)
+                checkpoint.save(checkpoints, step, state, run.meta)
                 raise SystemExit(130)
             batch = sharding.shard_batch(next(stream), mesh)
-            step_key = sharding.replicate(jax.random.fold_in(base_key, step), mesh)
+            step_key = sharding.replicate(jax.random.fold_in(run.base_key, step), mesh)
             state, metrics = train_step(state, batch, step_key)
             if unchecked is not None:  # the previous step has finished computing by now, or soon will
                 _stop_if_not_finite(*unchecked, checkpoints)
@@ -285,7 +338,7 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
                 held_out = validator(deployed_params(state), vectors)
                 held_out_shown = f"{held_out['val_mse']:.4f}"
                 if vectors:  # the final policy's held-out errors, for the study's error-distribution figure
-                    np.save(run_dir / HELD_OUT_ERRORS_FILE, vectors[0].astype(np.float32))
+                    np.save(run.run_dir / HELD_OUT_ERRORS_FILE, vectors[0].astype(np.float32))
             if step % config.log_every == 0 or step == total_steps:
                 _stop_if_not_finite(*unchecked, checkpoints)
                 logged = {key: float(value) for key, value in jax.device_get(metrics).items() if key != "finite"}
@@ -301,16 +354,10 @@ def train(config: TrainConfig, workdir: str | pathlib.Path | None = None, resume
                 logged |= held_out
             if step % config.checkpoint_every == 0 or step == total_steps:
                 _stop_if_not_finite(*unchecked, checkpoints)
-                checkpoint.save(checkpoints, step, state, meta)
+                checkpoint.save(checkpoints, step, state, run.meta)
     finally:
         progress.close()
         writer.close()
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)
-    (run_dir / "summary.json").write_text(json.dumps({"steps": total_steps, "final": logged}, indent=2) + "\n")
-    try:  # the curves a user looks at first; a plotting failure must not fail a finished run
-        plot_curves(run_dir, run_dir / "curves.png")
-    except (ValueError, OSError, ImportError) as error:
-        print(f"curves.png not written: {error}")
-    return run_dir
-
+    return logged

@@ -46,7 +46,7 @@ from mee_jax.models import Policy
 from mee_jax.training import checkpoint, sharding
 from mee_jax.training import loop as single
 from mee_jax.training.config import TrainConfig
-from mee_jax.training.metrics import MetricsWriter, plot_curves
+from mee_jax.training.metrics import MetricsWriter
 from mee_jax.training.step import (
     Batch,
     Metrics,
@@ -367,12 +367,6 @@ def train_population(
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)
     for index, run_dir in enumerate(run_dirs):
-        if not active[index]:
-            continue
-        (run_dir / "summary.json").write_text(json.dumps({"steps": total_steps, "final": logged[index]},
-                                                         indent=2) + "\n")
-        try:
-            plot_curves(run_dir, run_dir / "curves.png")
-        except (ValueError, OSError, ImportError) as error:
-            print(f"{run_dir}: curves.png not written: {error}")
+        if active[index]:
+            single.write_summary(run_dir, total_steps, logged[index])
     return run_dirs
