@@ -1,4 +1,4 @@
-"""What the MEE term costs in a train step: ``python bench/mee_cost.py --out FILE.md``.
+"""What the MEE term costs in a train step: ``python -m bench.mee_cost --out FILE.md``.
 
 For each policy and preset, two copies of the real train step (``mee_jax.training.step.make_train_step``: forward,
 loss, backward, AdamW update) are built on the same synthetic batch, one with MSE only and one with MSE + 1·T-MEE
@@ -19,10 +19,11 @@ import jax
 import jax.numpy as jnp
 from flax import jax_utils
 
+from bench.results_table import ResultsTable
 from mee_jax.batch import synthetic_batch
 from mee_jax.models import POLICY_NAMES, make_policy
 from mee_jax.training.config import PRESETS
-from mee_jax.training.step import init_state, make_train_step, optimizer_and_schedule
+from mee_jax.training.step import StepOptions, init_state, make_train_step, optimizer_and_schedule
 
 SPATIAL_OBJECT_STATE_DIM = 29  # the low-dim observation of the Spatial suite (envs.Env.object_state_dim)
 NEVER = 10**9  # a step count the timed steps never reach: no entropy diagnostic, MEE past its warm-up
@@ -57,8 +58,8 @@ def bench(name: str, preset: str, batch_size: int, blocks: int, steps_per_block:
     runs = {}
     for loss in ("mse", "tmee"):
         config = dataclasses.replace(base, loss=loss)
-        step = make_train_step(policy, optimizer, config.objective, NEVER, learning_rate,
-                               entropy_every=NEVER, devices=jax.local_devices()[:1])
+        step = make_train_step(policy, optimizer, config.objective,
+                               StepOptions(NEVER, learning_rate, entropy_every=NEVER), devices=jax.local_devices()[:1])
         state = init_state(policy, optimizer, jax.random.key(0), {k: v[0, :1] for k, v in batch.items()})
         state = jax_utils.replicate(state, jax.local_devices()[:1])
         state = step(state, batch, key)[0]  # compile
@@ -91,14 +92,10 @@ def main() -> None:
 
     device = jax.devices()[0]
     columns = ["policy", "preset", "observation", "B", "N errors", "MSE step (ms)", "MSE + T-MEE step (ms)", "ratio", "MEE share"]
-    lines = [
+    table = ResultsTable(
         (f"Train step with and without the MEE term, timed in alternation: median over {args.blocks} blocks of "
          f"{args.steps} steps each. Device: {device.platform} / {device.device_kind}, jax {jax.__version__}."),
-        "",
-        "| " + " | ".join(columns) + " |",
-        "|---|---|---|" + "---:|" * (len(columns) - 3),
-    ]
-    print("\n".join(lines), flush=True)
+        columns, text_columns=3)
     for preset in args.presets.split(","):
         for name in args.policies.split(","):
             row = {"policy": name, "preset": preset, "observation": args.observation, "B": str(args.batch_size)}
@@ -106,11 +103,8 @@ def main() -> None:
                 row |= bench(name, preset, args.batch_size, args.blocks, args.steps, args.observation, args.image_size)
             except Exception as error:  # noqa: BLE001 - e.g. out of memory: report it and go on
                 row |= {key: "" for key in columns[4:]} | {"N errors": f"failed: {type(error).__name__}: {error}"[:80]}
-            lines.append("| " + " | ".join(row[key] for key in columns) + " |")
-            print(lines[-1], flush=True)
-    if args.out:
-        with open(args.out, "w") as file:
-            file.write("\n".join(lines) + "\n")
+            table.add(row)
+    table.write(args.out)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
 """Test-session setup that must happen before JAX starts a backend.
 
 * One temporary root for the whole session, removed when the session ends (see `_session_tmp_root`).
-* The entry points' XLA settings (`envs.platform.configure`: the scheduler flag and the intra-op pool size
+* The entry points' XLA settings (`mee_jax.platform.configure`: the scheduler flag and the intra-op pool size
   without which MJX programs can hang on small CPUs, docs/architecture.md), with four fake host devices, so
   data-parallel code (pmap / shard_map) is tested on a CPU.
 * A persistent compilation cache in that root, shared by the pytest-xdist workers and the tests' subprocesses.
+* Fixtures several modules share: ``spatial``, ``goal_env`` and ``long_env``, suites without cameras (a module
+  that needs other settings defines its own fixture of that name, which wins).
 """
 
 import os
@@ -38,8 +40,8 @@ _TMP_ROOT, _OWNS_TMP_ROOT = _session_tmp_root()
 os.environ["TMPDIR"] = _TMP_ROOT
 tempfile.tempdir = _TMP_ROOT  # `tempfile` may have read TMPDIR already
 
-# The entry points' XLA settings (envs.platform), with 4 host devices whatever the cores.
-from envs import platform
+# The entry points' XLA settings (mee_jax.platform), with 4 host devices whatever the cores.
+from mee_jax import platform
 
 platform.configure(host_devices=4)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -58,6 +60,8 @@ import gc
 import jax
 import pytest
 
+import envs
+
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
@@ -71,6 +75,21 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+def _suite_without_cameras(suite: str, name: str):
+    """A fixture ``name``: the ``suite`` env built with ``render=False`` (no camera programs), once per module."""
+
+    @pytest.fixture(scope="module", name=name)
+    def env():
+        return envs.make(suite, render=False)
+
+    return env
+
+
+spatial = _suite_without_cameras("spatial", "spatial")
+goal_env = _suite_without_cameras("goal", "goal_env")
+long_env = _suite_without_cameras("long", "long_env")
 
 
 def pytest_unconfigure(config):

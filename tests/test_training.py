@@ -7,13 +7,13 @@ import pathlib
 import signal
 import subprocess
 import sys
-import time
 
 import jax
 import numpy as np
 import optax
 import pytest
 from flax import jax_utils
+from run_processes import finish, sigkill_once_exists
 
 from mee_jax.batch import synthetic_batch
 from mee_jax.data.loader import save_dataset_statistics, split_for_devices
@@ -26,7 +26,7 @@ from mee_jax.training import checkpoint
 from mee_jax.training.config import PRESETS, TrainConfig, parse_args
 from mee_jax.training.loop import NonFiniteTrainingError, train
 from mee_jax.training.metrics import plot_curves, read_metrics
-from mee_jax.training.step import AXIS, init_state, make_train_step, optimizer_for, train_step_fn
+from mee_jax.training.step import AXIS, StepOptions, init_state, make_train_step, optimizer_for, train_step_fn
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,8 @@ def test_one_device_and_four_devices_take_the_same_step():
     objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
     results = []
     for devices in (jax.local_devices()[:1], jax.local_devices()[:4]):
-        step = make_train_step(policy, optimizer, objective, 10, lambda s: 1e-3, entropy_every=1, devices=devices)
+        step = make_train_step(policy, optimizer, objective, StepOptions(10, lambda s: 1e-3, entropy_every=1),
+                               devices=devices)
         replicated = jax_utils.replicate(state, devices)
         key = jax_utils.replicate(jax.random.key(1), devices)
         for _ in range(2):
@@ -166,7 +167,7 @@ def test_window_granularity_gives_one_sample_per_window_of_every_policy(name):
     # The train step (loss, gradient, entropy diagnostic) traces with it.
     objective = Objective(loss="cw_tmee", granularity="window", adaptive_sigma_w=True, warmup_fraction=0.0)
     optimizer = optax.adamw(1e-3)
-    step = train_step_fn(policy, optimizer, objective, 10, optax.constant_schedule(1e-3), 1)
+    step = train_step_fn(policy, optimizer, objective, StepOptions(10, optax.constant_schedule(1e-3), 1))
     state = jax.eval_shape(lambda r, b: init_state(policy, optimizer, r, b), jax.random.key(0), batch)
     key = jax.eval_shape(lambda: jax.random.key(0))
     _, metrics = jax.eval_shape(jax.pmap(step, axis_name=AXIS), jax.tree.map(_per_device, state),
@@ -301,11 +302,6 @@ def _training_process(config: TrainConfig, run_dir: pathlib.Path, resume: bool =
                             stderr=subprocess.PIPE, text=True)
 
 
-def _finish(process: subprocess.Popen) -> None:
-    _, errors = process.communicate(timeout=600)
-    assert process.returncode == 0, errors[-3000:]
-
-
 @pytest.mark.slow
 def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_path):
     """A run SIGKILLed after a checkpoint and resumed logs the same losses as an uninterrupted one, bit for bit.
@@ -313,20 +309,15 @@ def test_sigkill_and_resume_reproduce_the_uninterrupted_losses(dataset_dir, tmp_
     All three runs are separate processes, as they would be for a user.
     """
     config = tiny_config(dataset_dir, steps=30, checkpoint_every=5)
-    _finish(_training_process(config, tmp_path / "reference"))
+    finish(_training_process(config, tmp_path / "reference"), timeout=600)
     reference = read_metrics(tmp_path / "reference" / "metrics.jsonl")
 
     run_dir = tmp_path / "killed"
-    process = _training_process(config, run_dir)
-    deadline = time.time() + 300
-    while time.time() < deadline and process.poll() is None and not (run_dir / "checkpoints" / "5").exists():
-        time.sleep(0.02)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
+    sigkill_once_exists(_training_process(config, run_dir), run_dir / "checkpoints" / "5", timeout=300, poll=0.02)
     resume_step = checkpoint.manager(run_dir).latest_step()
     assert resume_step is not None and resume_step < 30, "the run must be killed between checkpoints"
 
-    _finish(_training_process(config, run_dir, resume=True))
+    finish(_training_process(config, run_dir, resume=True), timeout=600)
     resumed = read_metrics(run_dir / "metrics.jsonl")
     assert [row["step"] for row in resumed] == list(range(30))
     for before, after in zip(reference[resume_step:], resumed[resume_step:]):
@@ -367,8 +358,8 @@ def test_train_step_logs_the_coupling_ratio_of_the_minority_to_the_majority_task
     state = init_state(policy, optimizer, jax.random.key(0), batch)
     objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
     devices = jax.local_devices()[:1]
-    step = make_train_step(policy, optimizer, objective, 10, lambda s: 0.0, entropy_every=1, devices=devices,
-                           coupling_tasks=(0, 1))
+    options = StepOptions(10, lambda s: 0.0, entropy_every=1, coupling_tasks=(0, 1))
+    step = make_train_step(policy, optimizer, objective, options, devices=devices)
     key = jax.random.key(1)
     _, metrics = step(jax_utils.replicate(state, devices), split_for_devices(batch, 1),
                       jax_utils.replicate(key, devices))
