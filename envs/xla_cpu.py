@@ -3,9 +3,13 @@ environment when the first backend starts, not when ``jax`` is imported).
 
 * ``--xla_cpu_enable_concurrency_optimized_scheduler=false``: without it XLA can hang forever on some MJX
   programs with large batches on small CPUs.
-* One XLA host device per CPU core: XLA runs one program on one core, so a batch of environments (or a
-  data-parallel train step) is split over the cores as devices (`envs.rollout.spread_over_devices`). This only
-  concerns the CPU platform; on a machine with a GPU the GPU stays the default device.
+* One XLA host device by default: XLA:CPU's intra-op pool already spreads one program's operations over the
+  cores, and on the 2-core CPU splitting the demo's train step over two devices made it slower (steady 71 against
+  111 steps/s on one device, bench/results/host_devices_cpu.md); on a CPU the environments' physics runs in
+  MuJoCo C on its own threads. An MJX rollout on a CPU (``--physics mjx``) can still be split over the cores as
+  devices (`envs.rollout.spread_over_devices`): ask for them with ``host_devices`` or
+  ``--xla_force_host_platform_device_count=N`` in ``XLA_FLAGS``. This only concerns the CPU platform; on a
+  machine with a GPU the GPU stays the default device.
 * ``PJRT_NPROC``, the size of XLA:CPU's intra-op thread pool, set to devices + cores (see `intra_op_threads`):
   with the default (one thread per core) two devices' MJX programs deadlock on a 2-core CPU.
 
@@ -50,8 +54,8 @@ def intra_op_threads(host_devices: int, cores: int) -> int:
 def configure_cpu(host_devices: int | None = None) -> None:
     """Sets the flags above in ``XLA_FLAGS`` and the pool size in ``PJRT_NPROC``, keeping any the user set.
 
-    ``host_devices``: XLA CPU devices (default: one per core; a device count already in ``XLA_FLAGS`` wins, and
-    the pool is sized for that count).
+    ``host_devices``: XLA CPU devices (default: one; a device count already in ``XLA_FLAGS`` wins, and the pool
+    is sized for that count).
     """
     flags = os.environ.get("XLA_FLAGS", "").split()
     if CPU_SCHEDULER_FLAG not in flags:
@@ -60,7 +64,7 @@ def configure_cpu(host_devices: int | None = None) -> None:
     if counts:
         host_devices = int(counts[-1].split("=", 1)[1])
     else:
-        host_devices = host_devices or cpu_cores()
+        host_devices = host_devices or 1
         flags.append(f"{DEVICE_COUNT_FLAG}={host_devices}")
     os.environ["XLA_FLAGS"] = " ".join(flags)
     os.environ.setdefault(POOL_SIZE_VARIABLE, str(intra_op_threads(host_devices, cpu_cores())))

@@ -4,7 +4,7 @@ before any JAX computation (XLA reads its flags and environment when the first b
 is imported).
 
 * The XLA:CPU settings MJX programs need (`envs.xla_cpu.configure_cpu`): the CPU scheduler flag, one host
-  device per core, and an intra-op pool of devices + cores threads (``PJRT_NPROC``, the two-device deadlock fix
+  device unless asked for more, and an intra-op pool of devices + cores threads (``PJRT_NPROC``, the two-device deadlock fix
   of docs/architecture.md).
 * The persistent compilation cache, so that a second run of the same program skips its compilation.
 
@@ -29,7 +29,7 @@ def configure(compilation_cache: str | pathlib.Path | None = None, host_devices:
     """Sets the XLA:CPU flags and pool size (keeping any the user set) and, if given, the compilation cache
     directory.
 
-    ``host_devices``: XLA CPU devices (default: one per core; a device count already in ``XLA_FLAGS`` wins).
+    ``host_devices``: XLA CPU devices (default: one; a device count already in ``XLA_FLAGS`` wins).
     """
     configure_cpu(host_devices)
     if compilation_cache is not None:

@@ -1,7 +1,7 @@
 """Importing the project must not start JAX's backend; the console scripts run the entry points.
 
-The entry points set their XLA flags (the CPU scheduler flag without which some MJX programs hang, one host
-device per core) in ``mee_jax.platform.configure`` after their imports. XLA reads the flags when the backend
+The entry points set their XLA flags (the CPU scheduler flag without which some MJX programs hang, the host
+device count) in ``mee_jax.platform.configure`` after their imports. XLA reads the flags when the backend
 starts, so a module that computes a jnp array at import time silently drops them: ``eval.py`` then ran on one
 CPU device without the scheduler flag. This imports every module and the two scripts in a fresh process, then
 sets a device count and checks that JAX still honours it.
