@@ -1,15 +1,17 @@
 """The Bridge suite's scripted experts: success on the 24 evaluation episodes of each task and on fresh layouts,
 with the rollout's compile time and control steps per second.
 
-    python -m bench.bridge_experts --fresh 24 --batch 8 --out bench/results/bridge_experts_cpu.md
+    python -m bench.bridge_experts --fresh 24 --batch 8 --physics c --out bench/results/bridge_experts_cpu.md
 
-Episodes run in batches of ``--batch`` (one compiled rollout serves them all); a batch runs until its slowest
-episode ends, so steps/s counts the control steps actually simulated (batch × the batch's longest episode).
+``--physics`` picks the engine (`envs.physics`: MuJoCo C by default on a CPU, MJX on an accelerator). Episodes
+run in batches of ``--batch`` (one compiled rollout serves them all); a batch runs until its slowest episode
+ends, so steps/s counts the control steps actually simulated (batch × the batch's longest episode).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import subprocess
 import time
@@ -18,15 +20,16 @@ import jax
 import numpy as np
 
 import envs
-from envs import experts
+from envs import experts, physics
 from envs import platform as envs_platform
 from envs.core import EVALUATION_SEED
-from envs.rollout import rollout
 
 
-def run_episodes(env, policy, states, batch: int, timing: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(success (N,), length (N,)) of ``policy`` from ``states`` (N episodes), ``batch`` at a time. Pass the same
-    ``policy`` object every time: the rollout is compiled for it (a new one would compile again)."""
+def run_episodes(env, policy, states, batch: int, timing: dict, engine: str) -> tuple[np.ndarray, np.ndarray]:
+    """(success (N,), length (N,)) of ``policy`` from ``states`` (N episodes), ``batch`` at a time, under physics
+    ``engine``. Pass the same ``policy`` object every time: the rollout is compiled for it (a new one would
+    compile again)."""
+    rollout = physics.rollout_function(engine)
     total = states.done.shape[0]
     success, length = [], []
     for first in range(0, total, batch):
@@ -53,6 +56,8 @@ def main() -> None:
     parser.add_argument("--fresh", type=int, default=24, help="fresh layouts per task (seed --fresh-seed)")
     parser.add_argument("--fresh-seed", type=int, default=1)
     parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--physics", choices=physics.PHYSICS, default=physics.default_physics(),
+                        help="physics engine (default: MuJoCo C on a CPU, MJX on an accelerator)")
     parser.add_argument("--out", help="markdown file to write")
     args = parser.parse_args()
     if args.fresh_seed == EVALUATION_SEED:
@@ -63,12 +68,13 @@ def main() -> None:
     timing: dict = {}
     rows = []
     for task in range(env.num_tasks):
-        fixed = env.initial_states(task, env.evaluation_episodes)
+        fixed = physics.initial_states(env, task, env.evaluation_episodes, physics=args.physics)
         sets = [("evaluation grid", fixed)]
         if args.fresh:
-            sets.append((f"fresh (seed {args.fresh_seed})", env.initial_states(task, args.fresh, args.fresh_seed)))
+            sets.append((f"fresh (seed {args.fresh_seed})",
+                         physics.initial_states(env, task, args.fresh, args.fresh_seed, physics=args.physics)))
         for label, states in sets:
-            success, length = run_episodes(env, policy, states, args.batch, timing)
+            success, length = run_episodes(env, policy, states, args.batch, timing, args.physics)
             rows.append((task, env.instructions[task], label, int(success.sum()), success.size,
                          float(np.mean(length[success])) if success.any() else float("nan")))
             print(f"task {task} {label}: {int(success.sum())}/{success.size}", flush=True)
@@ -78,9 +84,9 @@ def main() -> None:
     lines = [
         "# Bridge experts",
         "",
-        (f"`python -m bench.bridge_experts --fresh {args.fresh} --batch {args.batch}` at {commit}, "
-         f"{platform.processor() or platform.machine()}, {jax.devices()[0].platform} ({jax.device_count()} "
-         "device(s))."),
+        (f"`python -m bench.bridge_experts --fresh {args.fresh} --batch {args.batch} --physics {args.physics}` at "
+         f"{commit}, {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} CPU cores, "
+         f"{jax.devices()[0].platform} ({jax.device_count()} device(s))."),
         "",
         "| task | instruction | episodes | success | mean length (steps) |",
         "|---|---|---|---|---|",

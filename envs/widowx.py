@@ -48,6 +48,11 @@ HOME_TCP = (-0.12, 0.0, 0.22)
 
 FINGER_OPEN = 0.037  # each pad's inner face from the centre line when open (wx250s finger range 0.015-0.037 m)
 FINGER_CLOSED_TARGET = -0.012  # aimed past the centre line so a held object is squeezed at the force limit
+# Finger joint damping (N·s/m): the 15 N servo force then closes the fingers at ~0.1 m/s (0.5 mm per 5 ms physics
+# step, ~0.25 s from open to a 2 cm object, well within the expert's 1 s close). With light damping they would
+# reach ~3 m/s, 1.5 cm per physics step, and tunnel into a thin object's side (the spoon is 1.4 cm tall) until the
+# contact resolves through its top face: the pads ride up onto the object instead of squeezing it.
+FINGER_DAMPING = 150.0
 
 # Servo gains (N·m/rad) and joint damping (N·m·s/rad): stiff enough that a 5 cm / 0.5 rad step settles within
 # the 0.2 s control step; armature (kg·m²) keeps the light distal links stable at the 5 ms physics step.
@@ -90,7 +95,7 @@ def arm_xml() -> tuple[str, str]:
             f'<geom class="visual" type="cylinder" fromto="0 0 0 {_vec(end)}" size="0.02" rgba="{_ARM_RGBA}"/>')
     fingers = "".join(
         f'<body name="finger_{side}" gravcomp="1">'
-        f'<joint name="finger_{side}" type="slide" axis="0 {sign} 0" range="0 {FINGER_OPEN}" damping="4" '
+        f'<joint name="finger_{side}" type="slide" axis="0 {sign} 0" range="0 {FINGER_OPEN}" damping="{FINGER_DAMPING}" '
         f'armature="0.01"/>'
         f'<geom name="finger_{side}" class="gripper" type="box" pos="0 {sign * PAD_HALF[1]} {PAD_CENTRE_Z}" '
         f'size="{_vec(PAD_HALF)}" mass="0.016" rgba="{_PAD_RGBA}"/>'

@@ -3,6 +3,7 @@ and (slow) the scripted experts and MJX against MuJoCo C on the same controls.""
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import jax
@@ -135,6 +136,55 @@ def test_the_bridge_env_is_the_arm_at_5_hz_with_one_camera():
         env.initial_states(0, 25)
 
 
+# ------------------------------------------------------------------------------------------- grasps (MuJoCo C)
+LIFT_HEIGHT = 0.1
+CLOSE_SECONDS = 1.0  # the expert's close wait (envs.primitives.CLOSE_STEPS control steps of 0.2 s)
+
+
+@functools.cache
+def _bridge_env():
+    return envs.make("bridge", render=False)
+
+
+_solve_ik = jax.jit(functools.partial(widowx.solve_ik, iterations=100))
+
+
+@pytest.mark.parametrize("task", range(4))
+def test_closing_fingers_hold_each_source_object_through_a_lift(task):
+    """MuJoCo C, no expert: the TCP put at the task's grasp point (the source's centre + its grasp height, the
+    fingers across its grasp axis), the fingers closed for the expert's close wait, then the TCP raised 10 cm:
+    the object comes up with it. Fingers that close too fast tunnel into a thin object's side until the contact
+    resolves through its top face and the pads ride up onto it (the spoon, 1.4 cm tall, was lost this way)."""
+    env = _bridge_env()
+    model = env.mj_model
+    data = mujoco.MjData(model)
+    initial = env.initial_data_batch(task, 1)
+    for name in ("qpos", "ctrl", "mocap_pos", "mocap_quat"):
+        getattr(data, name)[:] = np.asarray(getattr(initial, name)[0])
+    mujoco.mj_forward(model, data)
+    source = int(env.tables.goals.subject_body[task, 0])
+    subject = int(env.tables.goals.subject[task, 0])
+    grasp_axis = data.xmat[source].reshape(3, 3)[:, int(env.tables.grasps.axis[subject])]
+    down = widowx.robot_pointing_down(float(np.arctan2(grasp_axis[1], grasp_axis[0])))
+    grasp = data.xpos[source] + np.array([0.0, 0.0, float(env.tables.grasps.height[subject])])
+    arm = list(env.arm.joint_qpos_adr)
+
+    def servo_to(position: np.ndarray, seconds: float) -> None:
+        joints = _solve_ik(jnp.asarray(data.qpos[arm], jnp.float32), jnp.asarray(position, jnp.float32),
+                           jnp.asarray(down, jnp.float32))
+        data.ctrl[:6] = np.asarray(joints)
+        for _ in range(round(seconds / model.opt.timestep)):
+            mujoco.mj_step(model, data)
+
+    servo_to(grasp + np.array([0.0, 0.0, 0.05]), 0.6)
+    servo_to(grasp, 0.6)
+    start_height = float(data.xpos[source][2])
+    data.ctrl[6:] = widowx.FINGER_CLOSED_TARGET
+    servo_to(grasp, CLOSE_SECONDS)
+    servo_to(grasp + np.array([0.0, 0.0, LIFT_HEIGHT]), 1.0)
+    assert data.xpos[source][2] - start_height > LIFT_HEIGHT - 0.01, (task, data.xpos[source])
+
+
 # ------------------------------------------------------------------------------------------- slow tier
 def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
     angle = np.linalg.norm(rotvec)
@@ -146,11 +196,35 @@ def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
 
 
 
+EXPERT_GRID_EPISODES = (0, 13)  # spoon/carrot: corner pairs (0→1, 1→2) at yaw 0 and π/2; cubes: both squares
+EXPERT_FRESH_EPISODES = 2
+
+
+@pytest.mark.slow
+def test_experts_succeed_on_every_task_under_mujoco_c():
+    """The scripted expert, MuJoCo C physics: two grid episodes and two fresh layouts (seed 1) of each of the four
+    tasks, all in one batch, each ending in SimplerEnv's success within the 120-step limit."""
+    from envs import experts, physics
+
+    env = envs.make("bridge", render=False)
+    parts = []
+    for task in range(4):
+        grid = physics.initial_states(env, task, max(EXPERT_GRID_EPISODES) + 1, physics="c")
+        parts.append(jax.tree.map(lambda x: x[np.array(EXPERT_GRID_EPISODES)], grid))
+        parts.append(physics.initial_states(env, task, EXPERT_FRESH_EPISODES, seed=1, physics="c"))
+    initial = jax.tree.map(lambda *arrays: jnp.concatenate(arrays), *parts)
+    result = physics.rollout_function("c")(env, experts.expert_policy(env), initial, env.max_steps,
+                                           jax.random.PRNGKey(0))
+    per_task = len(EXPERT_GRID_EPISODES) + EXPERT_FRESH_EPISODES
+    success = np.asarray(result.success).reshape(4, per_task)
+    assert success.all(), success
+
+
 @pytest.mark.slow
 def test_experts_succeed_and_mjx_follows_mujoco_c_on_the_same_controls():
-    """One expert episode per task in MJX (episodes 0 and 13 of each grid); then MuJoCo C replays the first
-    control steps of each from the same initial state with the controller's own joint targets, and the TCP
-    follows the same path (before any contact, the two simulators differ only numerically)."""
+    """Expert episodes in MJX (episodes 0 and 13 of each grid); then MuJoCo C replays the first control steps of
+    each from the same initial state with the controller's own joint targets, and the TCP follows the same path
+    (before any contact, the two simulators differ only numerically)."""
     from envs import experts
     from envs.rollout import rollout
 
@@ -159,7 +233,8 @@ def test_experts_succeed_and_mjx_follows_mujoco_c_on_the_same_controls():
     states = [jax.tree.map(lambda x: x[np.array(episodes)], env.initial_states(task, 24)) for task in range(4)]
     initial = jax.tree.map(lambda *parts: jnp.concatenate(parts), *states)
     result = rollout(env, experts.expert_policy(env), initial, env.max_steps, jax.random.PRNGKey(0), record=True)
-    # Put Spoon (the first two episodes) is a known failure of the scripted expert (docs/bridge.md): not asserted.
+    # Put Spoon (the first two episodes) is asserted under MuJoCo C (the test above); its MJX rate is not measured
+    # (docs/bridge.md).
     assert np.all(np.asarray(result.success)[len(episodes):]), np.asarray(result.success)
 
     model = env.mj_model

@@ -34,7 +34,7 @@ CUBE_GRID_SIDES = (0.05, 0.10)
 CUBE_HALF = 0.015
 PARK_X = 2.0  # parked things stand on the floor plane this far in front, out of the camera's view
 
-SPOON_HALF = (0.065, 0.011, 0.007)
+SPOON_HALF = (0.065, 0.011, 0.012)
 CARROT_HALF = (0.055, 0.016, 0.016)
 EGGPLANT_HALF = (0.05, 0.024, 0.024)
 TOWEL_HALF = (0.07, 0.07, 0.003)
@@ -81,10 +81,16 @@ def _object(name: str, half, rgba, cls: str = "object", visual: str = "", axis: 
 
 
 def _spoon() -> FreeObject:
+    """A spoon lying on its back: the bowl flat on the table at +x, the handle rising from it to -x. Its collision
+    box is that bounding box (2.4 cm tall): the finger pads, which reach 1.7 cm below the TCP and stop 3 mm above
+    the table, then overlap it by 2 cm (a 1.4 cm-tall box would leave them 1 cm, too little to keep a carried
+    spoon from tilting out of the grasp)."""
     hx, _, hz = SPOON_HALF
     steel = "0.75 0.75 0.78 1"
-    visual = (f'<geom class="visual" type="box" pos="{-0.02:.3f} 0 0" size="{hx - 0.02:.4f} 0.006 0.003" rgba="{steel}"/>'
-              f'<geom class="visual" type="cylinder" pos="{hx - 0.02:.4f} 0 {-hz + 0.004:.4f}" size="0.02 0.004" '
+    bowl_x, bowl_z = hx - 0.02, -hz + 0.004
+    visual = (f'<geom class="visual" type="capsule" fromto="{bowl_x - 0.015:.4f} 0 {bowl_z:.4f} {-hx + 0.004:.4f} 0 '
+              f'{hz - 0.004:.4f}" size="0.004" rgba="{steel}"/>'
+              f'<geom class="visual" type="cylinder" pos="{bowl_x:.4f} 0 {bowl_z:.4f}" size="0.02 0.004" '
               f'rgba="{steel}"/>')
     return _object("spoon", SPOON_HALF, (0.75, 0.75, 0.78, 1), visual=visual)
 
