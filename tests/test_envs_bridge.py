@@ -153,8 +153,8 @@ _solve_ik = jax.jit(functools.partial(widowx.solve_ik, iterations=100))
 def test_closing_fingers_hold_each_source_object_through_a_lift(task):
     """MuJoCo C, no expert: the TCP put at the task's grasp point (the source's centre + its grasp height, the
     fingers across its grasp axis), the fingers closed for the expert's close wait, then the TCP raised 10 cm:
-    the object comes up with it. Fingers that close too fast tunnel into a thin object's side until the contact
-    resolves through its top face and the pads ride up onto it (the spoon, 1.4 cm tall, was lost this way)."""
+    the object comes up with it. (Fingers that close too fast tunnel into a thin object's side until the contact
+    resolves through its top face, and the pads ride up onto it: `widowx.FINGER_DAMPING`.)"""
     env = _bridge_env()
     model = env.mj_model
     data = mujoco.MjData(model)
