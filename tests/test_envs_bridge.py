@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from rotations import rotation_matrix
 
 import envs
 from envs import robot, widowx
@@ -186,14 +187,6 @@ def test_closing_fingers_hold_each_source_object_through_a_lift(task):
 
 
 # ------------------------------------------------------------------------------------------- slow tier
-def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
-    angle = np.linalg.norm(rotvec)
-    if angle < 1e-12:
-        return np.eye(3)
-    k = rotvec / angle
-    skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
-
 
 
 EXPERT_GRID_EPISODES = (0, 13)  # corner pair 0→1 (spoon, carrot: yaw 0; cubes: 5 cm), 0→2 (yaw π/2; 10 cm)
@@ -261,7 +254,7 @@ def test_experts_succeed_and_mjx_follows_mujoco_c_on_the_same_controls():
             mjx_tcp = np.asarray(result.trajectory["state"][k, t, :3])
             np.testing.assert_allclose(data.xpos[tcp], mjx_tcp, atol=3e-3)
             target_position = data.xpos[tcp] + robot.POSITION_SCALE * action[:3]
-            target_rotation = _rodrigues(robot.ROTATION_SCALE * action[3:6]) @ data.xmat[tcp].reshape(3, 3)
+            target_rotation = rotation_matrix(robot.ROTATION_SCALE * action[3:6]) @ data.xmat[tcp].reshape(3, 3)
             joints = np.asarray(widowx.solve_ik(jnp.asarray(data.qpos[arm], jnp.float32),
                                                 jnp.asarray(target_position, jnp.float32),
                                                 jnp.asarray(target_rotation, jnp.float32)))

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from rotations import rotation_matrix
 
 from envs import robot, scene, widowx
 
@@ -79,15 +80,6 @@ def test_inverse_kinematics_reaches_reachable_poses():
         assert np.all(solution >= widowx.JOINT_LOWER - 1e-6) and np.all(solution <= widowx.JOINT_UPPER + 1e-6)
 
 
-def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
-    angle = np.linalg.norm(rotvec)
-    if angle < 1e-12:
-        return np.eye(3)
-    k = rotvec / angle
-    skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
-
-
 def test_controller_tracks_commanded_deltas_in_mujoco():
     """Commanded TCP deltas (world-frame translation and rotation vector, `robot`'s scaling) are reached within
     one control step of MuJoCo C physics, from the IK's joint targets."""
@@ -102,7 +94,7 @@ def test_controller_tracks_commanded_deltas_in_mujoco():
     for _ in range(12):
         action = rng.uniform(-0.5, 0.5, 6)
         target_position = data.xpos[tcp] + robot.POSITION_SCALE * action[:3]
-        target_rotation = _rodrigues(robot.ROTATION_SCALE * action[3:]) @ data.xmat[tcp].reshape(3, 3)
+        target_rotation = rotation_matrix(robot.ROTATION_SCALE * action[3:]) @ data.xmat[tcp].reshape(3, 3)
         data.ctrl[:6] = np.asarray(solve(jnp.asarray(data.qpos[:6], jnp.float32),
                                          jnp.asarray(target_position, jnp.float32),
                                          jnp.asarray(target_rotation, jnp.float32)))
