@@ -1,6 +1,15 @@
 """The benchmarks' Markdown results table (bench/results_table.py), against a table written by hand."""
 
-from bench.results_table import ResultsTable
+import importlib.util
+import pathlib
+
+# bench/ is a folder of scripts run from the repository root (`python -m bench.models`), not an installed
+# package: the module is loaded from its file.
+_SPEC = importlib.util.spec_from_file_location(
+    "results_table", pathlib.Path(__file__).resolve().parents[1] / "bench" / "results_table.py")
+_MODULE = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(_MODULE)
+ResultsTable = _MODULE.ResultsTable
 
 
 def test_the_table_prints_as_it_grows_and_writes_caption_header_alignment_and_rows(tmp_path, capsys):
