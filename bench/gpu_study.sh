@@ -13,7 +13,8 @@
 # finish within the budget are left out of the file (a partial call still gives whole cells).
 #
 # Environment (defaults in brackets): PRESET [paper-small], STEPS [2000], DEMOS [50], IMAGE_SIZE [64],
-# TRIALS [50], SEEDS_PER_CALL [1], JOBS [4 processes on the card], REGIMES [standard],
+# TRIALS [50], SEEDS_PER_CALL [1], JOBS [4 processes on the card], POPULATION_SIZE [16 cells per program],
+# REGIMES [standard],
 # ARMS [mse tmee variance tmee:match_gradient_scale=true], PRIMARY [tmee:mse tmee:variance
 # tmee:tmee_match_gradient_scaleTrue], EXTRA_SETS [more --set FIELD=VALUE words], PYTHON [python3].
 # Without nvidia-smi (a CPU) it runs with the current Python environment: a dry run, e.g.
@@ -49,11 +50,13 @@ arms=(${ARMS:-mse tmee variance tmee:match_gradient_scale=true})
 regimes=(${REGIMES:-standard})
 # shellcheck disable=SC2206
 primary=(${PRIMARY:-tmee:mse tmee:variance tmee:tmee_match_gradient_scaleTrue})
-sets=(--set "suite=spatial" --set "demos_per_task=${DEMOS:-50}" --set "image_size=${IMAGE_SIZE:-64}"
-      --set "steps=${STEPS:-2000}")
+sets=(--set "suite=spatial" --set "demos_per_task=${DEMOS:-50}" --set "steps=${STEPS:-2000}")
+# IMAGE_SIZE=none leaves the preset's observation as it is (the low-dimensional demo preset has no cameras)
+[ "${IMAGE_SIZE:-64}" = none ] || sets+=(--set "image_size=${IMAGE_SIZE:-64}")
 for assignment in ${EXTRA_SETS:-}; do sets+=(--set "$assignment"); done
 study=(-m mee_jax.study --out "$out/study" --preset "${PRESET:-paper-small}" "${sets[@]}" --objectives "${arms[@]}"
-       --regimes "${regimes[@]}" --seeds "$seeds" --vary-data-seed --trials "${TRIALS:-50}" --primary "${primary[@]}")
+       --regimes "${regimes[@]}" --seeds "$seeds" --vary-data-seed --trials "${TRIALS:-50}" --primary "${primary[@]}"
+       --population-size "${POPULATION_SIZE:-16}")
 
 # Train and evaluate until 60 s before the end (the report needs them), then the report of whatever finished.
 left=$(( end - $(date +%s) - 60 ))

@@ -92,12 +92,37 @@ def test_members_log_the_losses_of_their_configs_trained_alone(dataset_dir, tmp_
             np.testing.assert_allclose(leaf, leaf_alone, rtol=0, atol=config.learning_rate)
 
 
+@pytest.mark.slow
+def test_gradient_scale_members_measure_their_own_ratio_as_alone(dataset_dir, tmp_path):
+    """Members of the gradient-scale control (r·MSE after the switch, r measured on the member's own batch)
+    log the base weight r and the losses of their configs trained alone."""
+    configs = [tiny_config(dataset_dir, seed=seed, match_gradient_scale=True) for seed in (0, 1)]
+    population = train_population(configs, [tmp_path / f"member{i}" for i in range(2)])
+    ratios = []
+    for index, (config, member_dir) in enumerate(zip(configs, population)):
+        alone = read_metrics(train(config, tmp_path / f"alone{index}") / "metrics.jsonl")
+        together = read_metrics(member_dir / "metrics.jsonl")
+        for row_alone, row_together in zip(alone, together, strict=True):
+            for key in (*LOGGED, "base_scale"):
+                if key in row_alone:
+                    np.testing.assert_allclose(row_together[key], row_alone[key], rtol=1e-5,
+                                               err_msg=f"member {index} step {row_alone['step']} {key}")
+        # 1 before the switch step (2), then the ratio measured there, held.
+        scales = [row["base_scale"] for row in together]
+        assert scales[:2] == [1.0, 1.0] and len(set(scales[2:])) == 1 and scales[2] != 1.0
+        ratios.append(scales[2])
+    assert ratios[0] != ratios[1]  # each member its own batch and parameters
+
+
 def test_population_refuses_members_of_other_shapes_or_kinds(dataset_dir):
     base = tiny_config(dataset_dir)
     with pytest.raises(ValueError, match=r"member 1 differs from member 0 in batch_size \(8 vs 16\)"):
         population_objective([base, dataclasses.replace(base, batch_size=16)])
     with pytest.raises(ValueError, match="one MEE kind per population"):
         population_objective([base, dataclasses.replace(base, loss="ew_tmee")])
+    scaled = dataclasses.replace(base, match_gradient_scale=True)
+    with pytest.raises(ValueError, match="match_gradient_scale members"):
+        population_objective([scaled, dataclasses.replace(scaled, seed=1, alpha=1.0)])
     with pytest.raises(ValueError, match="at least one member"):
         population_objective([])
     # MSE joins a T-MEE population; the objective run is T-MEE's.

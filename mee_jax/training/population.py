@@ -88,6 +88,13 @@ def population_objective(configs: Sequence[TrainConfig]) -> Objective:
                          "(MSE members may join any)")
     if len({objective.adaptive_sigma_w for objective in mee_members}) > 1:
         raise ValueError("population members differ in adaptive_sigma_w: one sigma_w rule per population")
+    # The gradient-scale ratio is measured against the objective's own (compiled) numbers, so its members
+    # may differ in their seed and data draw only.
+    if any(objective.match_gradient_scale for objective in mee_members):
+        numbers = {(o.alpha, o.sigma, o.sigma_w, o.warmup_fraction) for o in mee_members}
+        if len(numbers) > 1 or len(mee_members) < len(configs):
+            raise ValueError("match_gradient_scale members of a population must share alpha, sigma, sigma_w and "
+                             "warmup_fraction, and no MSE member may join them")
     return mee_members[0] if mee_members else first.objective
 
 
@@ -107,14 +114,16 @@ def member_weights(configs: Sequence[TrainConfig], total_steps: int) -> tuple[di
     return shared, varying
 
 
-def _member_axes(ema: bool) -> TrainState:
-    """vmap axes of a population's train state: every member's parameters and optimizer state on axis 0, the
-    step counter shared."""
-    return TrainState(step=None, params=0, opt_state=0, ema_params=0 if ema else None)
+def _member_axes(ema: bool, base_scale: bool) -> TrainState:
+    """vmap axes of a population's train state: every member's parameters, optimizer state, average and
+    base-loss weight on axis 0, the step counter shared."""
+    return TrainState(step=None, params=0, opt_state=0, ema_params=0 if ema else None,
+                      base_scale=0 if base_scale else None)
 
 
 def population_step_fn(
-    member_step: Callable[..., tuple[TrainState, Metrics]], shared_weights: dict, *, ema: bool
+    member_step: Callable[..., tuple[TrainState, Metrics]], shared_weights: dict, *, ema: bool,
+    base_scale: bool = False,
 ) -> Callable[[TrainState, Batch, jax.Array, dict, jax.Array], tuple[TrainState, Metrics]]:
     """``member_step`` (a :func:`train_step_fn` step) vmapped over the members.
 
@@ -129,7 +138,7 @@ def population_step_fn(
                             (state.params, state.opt_state, state.ema_params))
         return new.replace(params=kept[0], opt_state=kept[1], ema_params=kept[2]), metrics
 
-    axes = _member_axes(ema)
+    axes = _member_axes(ema, base_scale)
     return jax.vmap(one_member, in_axes=(axes, 0, 0, 0, 0), out_axes=(axes, 0))
 
 
@@ -149,7 +158,8 @@ def make_sharded_population_step(
     :func:`mee_jax.training.sharding.shard_step` gives."""
     (axis_name,) = mesh.axis_names
     step = train_step_fn(policy, optimizer, objective, options, axis_name)
-    population = population_step_fn(step, shared_weights, ema=options.ema_decay > 0)
+    population = population_step_fn(step, shared_weights, ema=options.ema_decay > 0,
+                                     base_scale=objective.match_gradient_scale)
     whole, split = PartitionSpec(), PartitionSpec(None, axis_name)
     mapped = jax.shard_map(population, mesh=mesh, in_specs=(whole, split, whole, whole, whole),
                            out_specs=(whole, whole), check_vma=False)
@@ -170,16 +180,18 @@ def member_state(population: TrainState, index: int) -> TrainState:
         return jax.tree.map(lambda leaf: leaf[index], tree)
 
     return TrainState(step=population.step, params=pick(population.params), opt_state=pick(population.opt_state),
-                      ema_params=None if population.ema_params is None else pick(population.ema_params))
+                      ema_params=None if population.ema_params is None else pick(population.ema_params),
+                      base_scale=None if population.base_scale is None else pick(population.base_scale))
 
 
 def _stack_states(states: Sequence[TrainState], step: int) -> TrainState:
     """Member states as one population state at ``step`` (shared; a stopped member's own step is ignored)."""
-    ema = states[0].ema_params is not None
+    ema, scaled = states[0].ema_params is not None, states[0].base_scale is not None
     return TrainState(step=jnp.asarray(step, jnp.int32),
                       params=stack_members([s.params for s in states]),
                       opt_state=stack_members([s.opt_state for s in states]),
-                      ema_params=stack_members([s.ema_params for s in states]) if ema else None)
+                      ema_params=stack_members([s.ema_params for s in states]) if ema else None,
+                      base_scale=stack_members([s.base_scale for s in states]) if scaled else None)
 
 
 def _resume_step(managers: Sequence) -> int:
@@ -270,7 +282,8 @@ def train_population(
     metas = [single._checkpoint_meta(config, data, dataset_dir, total_steps) for config, data in zip(configs, datas)]
     managers = [checkpoint.manager(run_dir, keep=first.keep_checkpoints) for run_dir in run_dirs]
 
-    initialise = jax.jit(lambda key, batch: init_state(policy, optimizer, key, batch, ema=first.ema_decay > 0))
+    initialise = jax.jit(lambda key, batch: init_state(policy, optimizer, key, batch, ema=first.ema_decay > 0,
+                                                       base_scale=objective.match_gradient_scale))
     states = [initialise(key, {k: v[:1] for k, v in next(data.loader.from_batch(0)).items()})
               for key, data in zip(base_keys, datas)]
     active = np.array([not _stopped(run_dir) for run_dir in run_dirs])
