@@ -77,6 +77,17 @@ def _release_compiled_programs():
     gc.collect()
 
 
+@pytest.fixture(scope="module")
+def fast_compiles():
+    """Compiles the module's programs without most XLA optimisations (much faster compiles, slower programs):
+    for modules that check shapes and values of many small models. Use with
+    ``pytestmark = pytest.mark.usefixtures("fast_compiles")``."""
+    previous = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", previous)
+
+
 def _suite_without_cameras(suite: str, name: str):
     """A fixture ``name``: the ``suite`` env built with ``render=False`` (no camera programs), once per module."""
 

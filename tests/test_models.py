@@ -20,6 +20,9 @@ from mee_jax.batch import OBSERVATION_KEYS, synthetic_batch
 from mee_jax.models import POLICY_NAMES, VLA_POLICIES, example_batch, make_policy, parameter_count
 from mee_jax.models.count import PAPER_SIZES, count
 
+# Shapes and losses, not speed: compile without XLA's optimisations (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("fast_compiles")
+
 GENERATIVE = ("bc_diffusion", "flow_matching")
 # The paper's small models (the VLA families have their own tests, tests/test_vla.py).
 SMALL_MODELS = tuple(name for name in POLICY_NAMES if name not in VLA_POLICIES)
@@ -34,14 +37,6 @@ class Compiled:
     params: object
     errors: object
     act: object
-
-
-@pytest.fixture(scope="module", autouse=True)
-def fast_compiles():
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
 
 
 @pytest.fixture(scope="module")

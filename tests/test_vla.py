@@ -22,6 +22,9 @@ from mee_jax.models.vla import backbone, flow, oft, pi0
 from mee_jax.training.config import TrainConfig, parse_args
 from mee_jax.training.step import with_l1_base
 
+# Shapes and losses, not speed: compile without XLA's optimisations (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("fast_compiles")
+
 KEY = jax.random.key(0)
 # The smallest models that keep every part: one block of each kind (GR00T's DiT needs two: cross, then self).
 MINIATURE = {"width": 16, "depth": 1, "heads": 2, "image_size": 16, "patch_size": 8, "vocab_size": 32,
@@ -33,14 +36,6 @@ HEAD_MINIATURE = {
     "vla_pi0": {"expert_width": 16, "action_pad_dim": 8, "repeats": 2},
     "vla_oft": {"head_hidden": 32},
 }
-
-
-@pytest.fixture(scope="module", autouse=True)
-def fast_compiles():
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
 
 
 def miniature(name: str, observation: str = "rgb", **overrides):

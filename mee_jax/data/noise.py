@@ -49,29 +49,27 @@ def _check_kernel_size(kernel_size: int) -> None:
         raise ValueError(f"motion blur kernel size must be odd and positive, got {kernel_size}")
 
 
-def motion_blur(images: np.ndarray, kernel_size: int = MOTION_BLUR_KERNEL) -> np.ndarray:
-    """Mean over ``kernel_size`` horizontal neighbours (borders reflected without repeating the edge pixel,
-    like OpenCV's default), rounded to the nearest integer."""
+def _motion_blur(xp, images, kernel_size: int):
+    """The horizontal box blur of ``motion_blur`` written once for NumPy and jax.numpy (``xp``)."""
     _check_images(images)
     _check_kernel_size(kernel_size)
     half = kernel_size // 2
     pad = [(0, 0)] * (images.ndim - 2) + [(half, half), (0, 0)]
-    padded = np.pad(images.astype(np.float32), pad, mode="reflect")
+    padded = xp.pad(images.astype(xp.float32), pad, mode="reflect")
     width = images.shape[-2]
     total = sum(padded[..., shift : shift + width, :] for shift in range(kernel_size))
-    return np.rint(total / kernel_size).astype(np.uint8)
+    return xp.rint(total / kernel_size).astype(xp.uint8)
+
+
+def motion_blur(images: np.ndarray, kernel_size: int = MOTION_BLUR_KERNEL) -> np.ndarray:
+    """Mean over ``kernel_size`` horizontal neighbours (borders reflected without repeating the edge pixel,
+    like OpenCV's default), rounded to the nearest integer."""
+    return _motion_blur(np, images, kernel_size)
 
 
 def motion_blur_jax(images: jax.Array, kernel_size: int = MOTION_BLUR_KERNEL) -> jax.Array:
     """``motion_blur`` in jax.numpy (same result bit for bit)."""
-    _check_images(images)
-    _check_kernel_size(kernel_size)
-    half = kernel_size // 2
-    pad = [(0, 0)] * (images.ndim - 2) + [(half, half), (0, 0)]
-    padded = jnp.pad(images.astype(jnp.float32), pad, mode="reflect")
-    width = images.shape[-2]
-    total = sum(padded[..., shift : shift + width, :] for shift in range(kernel_size))
-    return jnp.rint(total / kernel_size).astype(jnp.uint8)
+    return _motion_blur(jnp, images, kernel_size)
 
 
 def salt_and_pepper(
