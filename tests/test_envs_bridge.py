@@ -225,26 +225,26 @@ def test_expert_succeeds_under_mujoco_c(task):
 
 @pytest.mark.slow
 def test_experts_succeed_and_mjx_follows_mujoco_c_on_the_same_controls():
-    """Expert episodes in MJX (episodes 0 and 13 of each grid); then MuJoCo C replays the first control steps of
-    each from the same initial state with the controller's own joint targets, and the TCP follows the same path
-    (before any contact, the two simulators differ only numerically)."""
+    """Expert episodes in MJX (grid episode 0 of Put Carrot, Stack Cube and Put Eggplant; Put Spoon is asserted
+    under MuJoCo C above, its MJX rate is not measured, docs/bridge.md); then MuJoCo C replays the first control
+    steps of each from the same initial state with the controller's own joint targets, and the TCP follows the
+    same path (before any contact, the two simulators differ only numerically). One episode per task keeps the
+    MJX batch, whose cost on a CPU grows with it, small."""
     from envs import experts
     from envs.rollout import rollout
 
     env = envs.make("bridge", render=False)
-    episodes = (0, 13)
-    states = [jax.tree.map(lambda x: x[np.array(episodes)], env.initial_states(task, 24)) for task in range(4)]
+    episodes = (0,)
+    states = [jax.tree.map(lambda x: x[np.array(episodes)], env.initial_states(task, 24)) for task in (1, 2, 3)]
     initial = jax.tree.map(lambda *parts: jnp.concatenate(parts), *states)
     result = rollout(env, experts.expert_policy(env), initial, env.max_steps, jax.random.PRNGKey(0), record=True)
-    # Put Spoon (the first two episodes) is asserted under MuJoCo C (the test above); its MJX rate is not measured
-    # (docs/bridge.md).
-    assert np.all(np.asarray(result.success)[len(episodes):]), np.asarray(result.success)
+    assert np.all(np.asarray(result.success)), np.asarray(result.success)
 
     model = env.mj_model
     data = mujoco.MjData(model)
     tcp, arm = env.tables.hand.body, list(env.arm.joint_qpos_adr)
     steps = 6
-    for k in range(len(episodes) * 4):
+    for k in range(len(episodes) * 3):
         data.qpos[:] = np.asarray(initial.data.qpos[k])
         data.qvel[:] = 0.0
         data.ctrl[:] = np.asarray(initial.data.ctrl[k])
