@@ -11,7 +11,6 @@ backward. The error entropy the loop logs every ``log_every`` steps is switched 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import statistics
 import time
 
@@ -51,13 +50,13 @@ def bench(name: str, preset: str, batch_size: int, blocks: int, steps_per_block:
     batch = synthetic_batch(0, batch_size, history=c.history, chunk=c.chunk, image_size=c.image_size,
                             vocab_size=c.vocab_size, object_state_dim=SPATIAL_OBJECT_STATE_DIM)
     batch = {key: jnp.asarray(value)[None] for key, value in batch.items()}  # one device
-    base = dataclasses.replace(PRESETS["paper-small"], policy=name, model_preset=preset, alpha=1.0,
-                               warmup_fraction=0.0)
+    base = PRESETS["paper-small"].override({"policy": name, "model_preset": preset, "objective.alpha": 1.0,
+                                            "objective.warmup_fraction": 0.0})
     optimizer, learning_rate = optimizer_and_schedule(base, NEVER)
     key = jax_utils.replicate(jax.random.key(1), jax.local_devices()[:1])
     runs = {}
     for loss in ("mse", "tmee"):
-        config = dataclasses.replace(base, loss=loss)
+        config = base.override({"objective.loss": loss})
         step = make_train_step(policy, optimizer, config.objective,
                                StepOptions(NEVER, learning_rate, entropy_every=NEVER), devices=jax.local_devices()[:1])
         state = init_state(policy, optimizer, jax.random.key(0), {k: v[0, :1] for k, v in batch.items()})

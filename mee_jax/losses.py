@@ -526,35 +526,35 @@ class Objective:
     its weight is > 0: not at all for ``loss="mse"`` or ``alpha=0``, and behind ``jax.lax.cond`` on the step
     during the warm-up, so that neither its value nor its gradient is computed there.
 
-    Attributes:
-      loss: "mse" (α ≡ 0), "tmee", "cw_tmee", "ew_tmee" or "variance" (:func:`variance_penalty`).
-      alpha: MEE weight after warm-up, finite and ≥ 0 (paper: 0.01, 0.1 or 1.0).
-      sigma: kernel bandwidth, finite and > 0 (paper: 0.5).
-      sigma_w: bandwidth of the reliability weights of the weighted variants, finite and > 0 (paper: 0.5).
-      warmup_fraction: share of training steps with MSE only, in [0, 1] (paper: 1/3).
-      granularity: "step" (paper), "chunk" or "window" (authors' code), see :func:`error_samples`.
-      adaptive_sigma_w: Cw-TMEE with σ_w = √(N/1000) of the N kept samples (the authors' code) instead of the
-        fixed ``sigma_w`` (the paper); only for ``loss="cw_tmee"``, where it is refused otherwise (it would
-        change nothing, and Ew-TMEE's authors' bandwidth is not known here). See docs/protocol.md.
-      base_loss: the data-fitting term in place of MSE: "mse", "l1" (:func:`l1`) or "huber" (:func:`huber`).
-        ``loss`` names the regulariser added to it ("mse": none; "variance": :func:`variance_penalty`).
-      huber_delta: Huber's δ, finite and > 0 (used by ``base_loss="huber"``).
-      match_gradient_scale: the control "base loss at the regulariser's gradient scale": the regulariser is
-        never trained; at the switch step the train step measures r = ‖∇(base + α·MEE)‖ / ‖∇base‖ (parameter
-        gradients of that step's batch) and trains r·base from then on (``base_scale`` in ``__call__``). Needs
-        a regulariser ``loss`` and ``alpha`` > 0.
+    Each field's documentation follows it (``train.py``'s ``--objective.FIELD`` flags show it).
     """
 
     loss: LossName = "tmee"
+    """The regulariser added to the base loss: mse (none, α ≡ 0), tmee, cw_tmee, ew_tmee or variance
+    (:func:`variance_penalty`)."""
     alpha: float = 0.1
+    """The MEE weight α after the warm-up, finite and ≥ 0 (paper: 0.01, 0.1 or 1.0)."""
     sigma: float = 0.5
+    """The kernel bandwidth σ, finite and > 0 (paper: 0.5)."""
     sigma_w: float = 0.5
+    """The bandwidth σ_w of the reliability weights of the weighted variants, finite and > 0 (paper: 0.5)."""
     warmup_fraction: float = 1.0 / 3.0
+    """The share of training steps with the base loss only, in [0, 1] (paper: 1/3)."""
     granularity: Granularity = "step"
+    """The error samples: step (paper), chunk or window (authors' code); see :func:`error_samples`."""
     adaptive_sigma_w: bool = False
+    """Cw-TMEE with σ_w = √(N/1000) of the N kept samples (the authors' code) instead of the fixed sigma_w (the
+    paper); only for loss cw_tmee, refused otherwise (it would change nothing, and Ew-TMEE's authors' bandwidth
+    is not known here). See docs/protocol.md."""
     base_loss: BaseLossName = "mse"
+    """The data-fitting term in place of MSE: mse, l1 (:func:`l1`) or huber (:func:`huber`)."""
     huber_delta: float = 1.0
+    """Huber's δ, finite and > 0 (used by base_loss huber)."""
     match_gradient_scale: bool = False
+    """The control "base loss at the regulariser's gradient scale": the regulariser is never trained; at the
+    switch step the train step measures r = ‖∇(base + α·MEE)‖ / ‖∇base‖ (parameter gradients of that step's
+    batch) and trains r·base from then on (``base_scale`` in ``__call__``). Needs a regulariser loss and
+    alpha > 0."""
 
     def __post_init__(self):
         if self.loss not in OBJECTIVE_LOSSES:

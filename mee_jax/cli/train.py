@@ -1,12 +1,14 @@
 """Train a policy with MSE + MEE on an MJX task suite, then evaluate it.
 
     python train.py                                   # the demo preset: CPU, minutes, prints a success table
-    python train.py --preset paper-small --loss tmee --alpha 1.0 --workdir runs/spatial_tmee
-    python train.py --workdir runs/spatial_tmee --preset paper-small --loss tmee --alpha 1.0 --resume
+    python train.py --preset paper-small --objective.loss tmee --objective.alpha 1.0 --workdir runs/spatial_tmee
+    python train.py --workdir runs/spatial_tmee --preset paper-small --objective.loss tmee --objective.alpha 1.0 --resume
     python train.py --population-seeds 0-15 --workdir runs/demo16   # 16 seeds as one program, then evaluated
 
-Every field of mee_jax.training.config.TrainConfig is a flag (--field-name value). Multi-host: start one process
-per host with --distributed (jax.distributed.initialize() reads the coordinator from the cluster environment).
+Every field of mee_jax.training.config.TrainConfig is a flag: --field-name value, --objective.field-name value
+and --data.field-name value for the fields of its objective and data regime (--help lists them). Multi-host:
+start one process per host with --distributed (jax.distributed.initialize() reads the coordinator from the
+cluster environment).
 """
 
 import os

@@ -32,31 +32,33 @@ IMBALANCE_TASKS = ("random", "authors")
 class DataRegime:
     """Which regime to train under; the default is the standard (full, clean) dataset.
 
-    few_shot_fraction: keep this fraction r of each task's demonstrations (``max(1, round(r * n))``, drawn
-      at random), e.g. the paper's 0.2.
-    imbalance_minority_demos: imbalance: ``imbalance_majority_tasks`` tasks keep ``imbalance_majority_demos``
-      demonstrations (the paper's 5 and 40), the others keep this many (the paper's m in {10, 4, 1}: imbalance
-      ratios 4, 10, 40). See ``DataRegime.imbalanced``.
-    imbalance_tasks: which tasks are the majority (one of ``IMBALANCE_TASKS``): ``"random"``, drawn at random
-      from the seed; ``"authors"``, the minority is the first (number of tasks - ``imbalance_majority_tasks``)
-      task ids in sorted order and the majority the rest (tasks 5-9 of a ten-task suite), as in the authors'
-      code. Only with ``imbalance_minority_demos``.
-    image_noise: one of ``noise.IMAGE_NOISES`` applied to both cameras of every kept frame.
-    action_noise: one of ``noise.ACTION_NOISES`` applied to every kept action.
-    action_noise_draw: one of ``noise.ACTION_NOISE_DRAWS``: ``"once"``, on the raw actions of the kept episodes
-      here; ``"per_batch"``, anew on every training batch's normalised targets by the loader (the authors'
-      code), which leaves the episodes' actions clean here.
+    Each field's documentation follows it (``train.py``'s ``--data.FIELD`` flags show it).
     """
 
     few_shot_fraction: float | None = None
+    """Few-shot: keep this fraction r of each task's demonstrations (``max(1, round(r * n))``, drawn at random),
+    e.g. the paper's 0.2 (None: all)."""
     imbalance_minority_demos: int | None = None
+    """Imbalance: the minority tasks keep this many demonstrations (the paper's m in {10, 4, 1}: imbalance ratios
+    4, 10, 40; None: no imbalance). See ``DataRegime.imbalanced``."""
     imbalance_majority_demos: int = 40
+    """Imbalance: the demonstrations each majority task keeps (the paper's 40)."""
     imbalance_majority_tasks: int = 5
+    """Imbalance: the number of majority tasks (the paper's 5)."""
     imbalance_tasks: str = "random"
+    """Which tasks are the majority (one of ``IMBALANCE_TASKS``): random, drawn from the seed; authors, the
+    minority is the first (number of tasks - imbalance_majority_tasks) task ids in sorted order and the majority
+    the rest (tasks 5-9 of a ten-task suite), as in the authors' code. Only with imbalance_minority_demos."""
     image_noise: str | None = None
+    """One of ``noise.IMAGE_NOISES`` applied to both cameras of every kept frame (None: clean images)."""
     action_noise: str | None = None
+    """One of ``noise.ACTION_NOISES`` applied to every kept action (None: clean actions)."""
     action_noise_draw: str = "once"
+    """One of ``noise.ACTION_NOISE_DRAWS``: once, on the raw actions of the kept episodes here; per_batch, anew on
+    every training batch's normalised targets by the loader (the authors' code), which leaves the episodes'
+    actions clean here."""
     seed: int = 0
+    """The seed of the regime's draws: which demonstrations are kept, the noise added (each part its own stream)."""
 
     def __post_init__(self):
         for name in ("imbalance_majority_demos", "imbalance_majority_tasks"):

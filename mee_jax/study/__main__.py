@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="study directory (created; reused to resume)")
     parser.add_argument("--preset", default="demo", help="train.py preset every run starts from (default demo)")
     parser.add_argument("--set", dest="assignments", action="append", default=[], metavar="FIELD=VALUE",
-                        help="a train.py flag for every run, e.g. --set steps=6000 (repeatable)")
+                        help="a config field (dotted name, as train.py's flag) for every run, e.g. --set steps=6000 "
+                             "--set objective.sigma=1 (repeatable)")
     parser.add_argument("--objectives", nargs="+", default=["mse", "tmee"],
                         help="objective tokens: loss[:field=v1|v2...], fields alpha, sigma, sigma_w, granularity, "
                              "warmup_fraction (default: mse tmee)")

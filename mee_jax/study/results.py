@@ -13,12 +13,15 @@ so seeds accumulate. Schema :data:`SCHEMA`::
      "primary": [["tmee", "mse"], ...],             # (treatment, reference) compared in every regime
      "runs": [{"regime": "standard", "arm": "tmee", "seed": 0,
                "commit": "1f2e3d4...",              # code that trained the run ("-dirty": uncommitted changes)
-               "config": {"loss": "tmee", "seed": 3, "data_seed": 3, ...},   # its flags that differ from base_config
+               "config": {"objective.loss": "tmee", "seed": 3, "data.seed": 3, ...},  # fields unlike base_config
                "task_successes": [3, 5, ...], "task_trials": [5, 5, ...],  # fixed initial states, per task
                "held_out": {"val_mse": 0.012, "val_entropy": -3.1},
                "gradient_scale": 2.4}]}             # r of match_gradient_scale runs, else null
 
-Nothing in it depends on wall time or on the machine's paths, so a resumed study writes the same file.
+A run's ``config`` names the fields that differ from ``base_config`` by their dotted names
+(:meth:`TrainConfig.differences`); files naming them in the flat layout of ``config.json`` (``loss``,
+``data_seed``) are read as those dotted names. Nothing in it depends on wall time or on the machine's paths, so a
+resumed study writes the same file.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import subprocess
 
 from mee_jax.study.files import RUNS_DIR
 from mee_jax.study.spec import RunSpec, StudySpec
-from mee_jax.training.config import TrainConfig
+from mee_jax.training.config import FLAT_LAYOUT_NAMES, TrainConfig
 
 SCHEMA = "mee_jax.study.results/1"
 RESULTS_FILE = "results.json"
@@ -132,6 +135,7 @@ def merge_results(files: list[pathlib.Path]) -> dict:
         merged["regimes"] += [regime for regime in content["regimes"] if regime not in merged["regimes"]]
         merged["sources"].append({"file": path.name, "command": content["command"]})
         for run in content["runs"]:
+            run = {**run, "config": {FLAT_LAYOUT_NAMES.get(name, name): value for name, value in run["config"].items()}}
             key = (run["regime"], run["arm"], run["seed"])
             if key in seen:
                 if seen[key] != run:

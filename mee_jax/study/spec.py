@@ -17,8 +17,10 @@ before anything is trained, so that a typo in the fifth regime fails at once, na
   ``imbalance=M``), e.g. ``few_shot=0.2+action_noise=cauchy``.
 
 A seed sets ``TrainConfig.seed`` (the policy's initialisation and the batch order). The dataset and the regime's
-draws (which demonstrations a few-shot run keeps, the noise added) use ``data_seed``, fixed for the whole study
-unless ``vary_data_seed`` makes it follow the seed.
+draws (which demonstrations a few-shot run keeps, the noise added) use ``data.seed``, fixed for the whole study
+unless ``vary_data_seed`` makes it follow the seed. The base config is a preset with ``--set FIELD=VALUE``
+assignments, FIELD a dotted name of :class:`~mee_jax.training.config.TrainConfig` (``steps=6000``,
+``objective.sigma=1``, ``data.few_shot_fraction=0.2``).
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ import dataclasses
 import itertools
 import re
 
-from mee_jax.losses import BASE_LOSSES, OBJECTIVE_LOSSES
-from mee_jax.training.config import NESTED_FLAGS, PRESETS, TrainConfig, parse_flag
+from mee_jax.losses import BASE_LOSSES, OBJECTIVE_LOSSES, Objective
+from mee_jax.training.config import PRESET_FACTORIES, TrainConfig, parse_flag, preset
 
 LOSSES = OBJECTIVE_LOSSES
 # The heads an objective token may start with: a loss (MSE plus it), a base loss alone, or ``base+loss``.
@@ -37,12 +39,12 @@ HEADS = (*dict.fromkeys((*LOSSES, *BASE_LOSSES)), *(f"{base}+{loss}" for base in
 # parameters instead, on the same checkpoint and initial states: the average's effect, paired run by run.
 RAW_PARAMS = "raw_params"
 
-# Objective fields an arm may set: every field of mee_jax.Objective but the loss (the token's head). Their values
-# are parsed as train.py parses the flags of the same names (mee_jax.training.config.parse_flag). The base loss is
-# part of the head too.
-_OBJECTIVE_FIELDS = tuple(name for name, (group, _) in NESTED_FLAGS.items()
-                          if group == "objective" and name not in ("loss", "base_loss"))
-# Regime part name -> the TrainConfig flag (a field of its DataRegime) it sets.
+# Objective fields an arm may set: every field of mee_jax.Objective but the loss and the base loss (the token's
+# head). Their values are parsed as train.py parses the flags of the same fields, --objective.FIELD
+# (mee_jax.training.config.parse_flag).
+_OBJECTIVE_FIELDS = tuple(field.name for field in dataclasses.fields(Objective)
+                          if field.name not in ("loss", "base_loss"))
+# Regime part name -> the field of DataRegime it sets.
 _REGIME_PARTS = {
     "few_shot": "few_shot_fraction",
     "imbalance": "imbalance_minority_demos",
@@ -59,8 +61,8 @@ class StudySpecError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Arm:
-    """One objective: ``base`` loss plus the regulariser ``loss`` (``mse``: none) with the objective fields in
-    ``settings`` (the rest from the base config)."""
+    """One objective: ``base`` loss plus the regulariser ``loss`` (``mse``: none) with the fields of
+    :class:`~mee_jax.Objective` in ``settings`` (the rest from the base config)."""
 
     loss: str
     settings: tuple[tuple[str, object], ...] = ()
@@ -85,17 +87,20 @@ class Arm:
         return self.loss == "mse" and self.base == "mse"
 
     def overrides(self) -> dict:
+        """The fields of :class:`~mee_jax.Objective` this arm sets."""
         return {"loss": self.loss, **({"base_loss": self.base} if self.base != "mse" else {}), **dict(self.settings)}
 
 
 @dataclasses.dataclass(frozen=True)
 class Regime:
-    """One training-data regime: ``TrainConfig`` regime fields to set (none: the standard regime)."""
+    """One training-data regime: the fields of :class:`~mee_jax.data.regimes.DataRegime` to set (none: the
+    standard regime)."""
 
     name: str
     fields: tuple[tuple[str, object], ...] = ()
 
     def overrides(self) -> dict:
+        """The fields of :class:`~mee_jax.data.regimes.DataRegime` this regime sets."""
         return dict(self.fields)
 
     @property
@@ -147,11 +152,13 @@ class StudySpec:
         """Every cell, regime-major then seed then arm, so that a partial study has whole seed pairs first."""
         cells = []
         for regime, seed, arm in itertools.product(self.regimes, self.seeds, self.arms):
-            changes = {**arm.overrides(), **regime.overrides(), "seed": seed, "eval_trials": 0}
+            changes = {**{f"objective.{name}": value for name, value in arm.overrides().items()},
+                       **{f"data.{name}": value for name, value in regime.overrides().items()},
+                       "seed": seed, "eval_trials": 0}
             if self.vary_data_seed:
-                changes["data_seed"] = seed
+                changes["data.seed"] = seed
             try:
-                config = dataclasses.replace(self.base, **changes)
+                config = self.base.override(changes)
             except ValueError as error:
                 raise StudySpecError(f"objective {arm.name!r} under regime {regime.name!r}: {error}") from None
             cells.append(RunSpec(arm, regime, seed, config))
@@ -176,10 +183,11 @@ def _format(value: object) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
-def _parse_value(token: str, flag: str, text: str) -> object:
-    """``text`` as train.py's ``--flag`` would parse it; a StudySpecError naming the token otherwise."""
+def _parse_value(token: str, name: str, text: str) -> object:
+    """``text`` as train.py's flag of the field ``name`` (dotted) would parse it; a StudySpecError naming the
+    token otherwise."""
     try:
-        return parse_flag(flag, text)
+        return parse_flag(name, text)
     except ValueError as error:
         raise StudySpecError(f"{token!r}: {error}") from None
 
@@ -201,7 +209,7 @@ def parse_objectives(tokens: list[str]) -> tuple[Arm, ...]:
             if key not in _OBJECTIVE_FIELDS or not text:
                 raise StudySpecError(f"{token!r}: expected field=value with a field among "
                                      f"{', '.join(_OBJECTIVE_FIELDS)}, got {assignment!r}")
-            choices.append([(key, _parse_value(token, key, value)) for value in text.split("|")])
+            choices.append([(key, _parse_value(token, f"objective.{key}", value)) for value in text.split("|")])
         arms += [Arm(loss, tuple(combination), base) for combination in itertools.product(*choices)]
     return tuple(arms)
 
@@ -220,7 +228,7 @@ def parse_regimes(tokens: list[str]) -> tuple[Regime, ...]:
                 raise StudySpecError(f"unknown regime {part!r} in {token!r}; expected standard or "
                                      f"{', '.join(f'{k}=...' for k in _REGIME_PARTS)}")
             field = _REGIME_PARTS[key]
-            fields.append((field, _parse_value(token, field, text)))
+            fields.append((field, _parse_value(token, f"data.{field}", text)))
         regimes.append(Regime(re.sub(r"[^A-Za-z0-9_.=+-]", "_", token), tuple(fields)))
     return tuple(regimes)
 
@@ -243,20 +251,22 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return tuple(range(count))
 
 
-def base_config(preset: str, assignments: list[str]) -> TrainConfig:
-    """The ``preset`` with ``field=value`` assignments (train.py's flags, underscores or dashes)."""
-    from mee_jax.training.config import parse_args
-
-    if preset not in PRESETS:
-        raise StudySpecError(f"unknown preset {preset!r}; choose from {', '.join(sorted(PRESETS))}")
-    flags = ["--preset", preset]
+def base_config(preset_name: str, assignments: list[str]) -> TrainConfig:
+    """The preset with ``FIELD=VALUE`` assignments, FIELD a dotted field name (underscores or dashes) and VALUE
+    parsed as train.py parses its flag: the config of ``train.py --preset NAME --FIELD VALUE ...``."""
+    if preset_name not in PRESET_FACTORIES:
+        raise StudySpecError(f"unknown preset {preset_name!r}; choose from {', '.join(sorted(PRESET_FACTORIES))}")
+    changes = {}
     for assignment in assignments:
-        key, _, value = assignment.partition("=")
-        if not key or not _:
+        key, equals, text = assignment.partition("=")
+        if not key or not equals:
             raise StudySpecError(f"--set expects field=value, got {assignment!r}")
-        flags += ["--" + key.replace("_", "-"), value]
+        name = key.replace("-", "_")
+        try:
+            changes[name] = parse_flag(name, text)
+        except ValueError as error:
+            raise StudySpecError(f"--set {assignment}: {error}") from None
     try:
-        config, _args = parse_args(flags)
-    except SystemExit:  # argparse printed what is wrong
-        raise StudySpecError(f"invalid base config flags: {' '.join(flags)}") from None
-    return config
+        return preset(preset_name, changes)
+    except ValueError as error:
+        raise StudySpecError(f"invalid base config (--preset {preset_name} --set ...): {error}") from None

@@ -261,9 +261,9 @@ def _success_by_alpha(results: dict, analysis: dict) -> dict[str, dict[float, tu
         # What the arm changes beyond its regime and seed: its flags that the MSE arm's run of that seed lacks.
         reference = next((r["config"] for r in results["runs"]
                           if r["regime"] == regime and r["arm"] == "mse" and r["seed"] == run["seed"]), {})
-        config = {k: v for k, v in run["config"].items() if k == "loss" or reference.get(k) != v}
-        loss = config.pop("loss", results["base_config"]["objective"]["loss"])
-        alpha = config.pop("alpha", base_alpha)
+        config = {k: v for k, v in run["config"].items() if k == "objective.loss" or reference.get(k) != v}
+        loss = config.pop("objective.loss", results["base_config"]["objective"]["loss"])
+        alpha = config.pop("objective.alpha", base_alpha)
         if loss == "mse" or config:  # only arms that differ from MSE in the loss and α alone
             continue
         mean, (low, high) = summary["success"]["mean"], summary["success"]["ci95"]

@@ -58,11 +58,12 @@ from mee_jax.training.step import (
     train_step_fn,
 )
 
-# The config fields (flag names) in which members may differ: the seed, the data regime, the objective's numbers
-# and its loss (one MEE kind, or mse).
+# The config fields (dotted names) in which members may differ: the seed, the data regime, the objective's
+# numbers and its loss (one MEE kind, or mse).
 MEMBER_FIELDS = frozenset(
-    {"seed", "loss", "alpha", "sigma", "sigma_w", "warmup_fraction", "adaptive_sigma_w"}
-    | {("data_seed" if field.name == "seed" else field.name) for field in dataclasses.fields(DataRegime)}
+    {"seed", *(f"objective.{name}" for name in ("loss", "alpha", "sigma", "sigma_w", "warmup_fraction",
+                                                 "adaptive_sigma_w"))}
+    | {f"data.{field.name}" for field in dataclasses.fields(DataRegime)}
 )
 # Written into a member's run directory when the member is stopped for a non-finite loss or gradient.
 STOPPED_FILE = "stopped.json"
