@@ -48,9 +48,10 @@ def learnable_dataset(tmp_path_factory):
 @pytest.mark.slow
 def test_low_dim_training_beats_a_constant_predictor_on_held_out_demos(learnable_dataset, tmp_path):
     directory, episodes = learnable_dataset
-    config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(directory), observation="low_dim",
-                                 model_preset="tiny", loss="mse", batch_size=32, steps=600, log_every=100,
-                                 validate_every=600, checkpoint_every=600, eval_trials=0)
+    config = PRESETS["demo"].override({
+        "dataset_dir": str(directory), "observation": "low_dim", "model_preset": "tiny", "objective.loss": "mse",
+        "batch_size": 32, "steps": 600, "log_every": 100, "validate_every": 600, "checkpoint_every": 600,
+        "eval_trials": 0})
     run_dir = train(config, tmp_path / "run")
     held_out = [row for row in read_metrics(run_dir / "metrics.jsonl") if "val_mse" in row][-1]["val_mse"]
 
@@ -83,9 +84,9 @@ def test_low_dim_dataset_build_makes_its_env_without_cameras(monkeypatch, tmp_pa
 @pytest.mark.slow
 def test_low_dim_evaluation_makes_its_env_without_cameras_but_videos_render(monkeypatch, learnable_dataset, tmp_path):
     directory, _ = learnable_dataset
-    config = dataclasses.replace(PRESETS["demo"], dataset_dir=str(directory), observation="low_dim",
-                                 model_preset="tiny", loss="mse", batch_size=8, steps=1, log_every=1,
-                                 validate_every=0, checkpoint_every=1, eval_trials=0)
+    config = PRESETS["demo"].override({
+        "dataset_dir": str(directory), "observation": "low_dim", "model_preset": "tiny", "objective.loss": "mse",
+        "batch_size": 8, "steps": 1, "log_every": 1, "validate_every": 0, "checkpoint_every": 1, "eval_trials": 0})
     run = train(config, tmp_path / "run")
     import envs
 

@@ -43,18 +43,20 @@ def dataset_dir(tmp_path_factory):
     return directory
 
 
-def tiny_config(dataset_dir, **changes) -> TrainConfig:
-    base = dataclasses.replace(
-        PRESETS["demo"], dataset_dir=str(dataset_dir), observation="low_dim", model_preset="tiny", image_size=16,
-        batch_size=8, steps=6, log_every=1, validate_every=0, validation_windows=16, checkpoint_every=3,
-        eval_trials=0, warmup_fraction=1 / 3, alpha=0.5, loss="tmee",
-    )
-    return dataclasses.replace(base, **changes)
+def tiny_config(dataset_dir, changes: dict | None = None, **fields) -> TrainConfig:
+    """The tiny T-MEE config with ``changes`` (dotted names) and top-level ``fields``."""
+    base = PRESETS["demo"].override({
+        "dataset_dir": str(dataset_dir), "observation": "low_dim", "model_preset": "tiny", "image_size": 16,
+        "batch_size": 8, "steps": 6, "log_every": 1, "validate_every": 0, "validation_windows": 16,
+        "checkpoint_every": 3, "eval_trials": 0, "objective.warmup_fraction": 1 / 3, "objective.alpha": 0.5,
+        "objective.loss": "tmee",
+    })
+    return base.override({**(changes or {}), **fields})
 
 
 def members(dataset_dir) -> list[TrainConfig]:
     """A T-MEE member and an MSE member of another seed and σ: every kind of difference a member may have."""
-    return [tiny_config(dataset_dir, seed=0), tiny_config(dataset_dir, seed=1, loss="mse", sigma=0.8)]
+    return [tiny_config(dataset_dir, seed=0), tiny_config(dataset_dir, {"objective.loss": "mse", "objective.sigma": 0.8}, seed=1)]
 
 
 @pytest.mark.slow
@@ -62,7 +64,7 @@ def test_members_log_the_losses_of_their_configs_trained_alone(dataset_dir, tmp_
     """Every logged step of each member equals its config's trained alone; a third member whose gradient
     overflows at the switch step (α = 3e38) is stopped there without disturbing the others."""
     configs = members(dataset_dir)
-    diverging = tiny_config(dataset_dir, seed=2, alpha=3e38)
+    diverging = tiny_config(dataset_dir, {"objective.alpha": 3e38}, seed=2)
     population = train_population([*configs, diverging], [tmp_path / f"member{i}" for i in range(3)])
     stopped = json.loads((population[2] / STOPPED_FILE).read_text())
     assert stopped["step"] == 2 and stopped["last_checkpoint"] is None and "grad_norm" in stopped["non_finite"]
@@ -79,7 +81,7 @@ def test_members_log_the_losses_of_their_configs_trained_alone(dataset_dir, tmp_
                                                err_msg=f"member {index} step {row_alone['step']} {key}")
         # The warm-up is a third of 6 steps: MEE from step 2 on for the T-MEE members, never for MSE.
         weights = [row["mee_weight"] for row in together]
-        expected = [0.0] * 6 if config.loss == "mse" else [0.0, 0.0] + [config.alpha] * 4
+        expected = [0.0] * 6 if config.objective.loss == "mse" else [0.0, 0.0] + [config.objective.alpha] * 4
         np.testing.assert_allclose(weights, expected, rtol=1e-7)
         # An ordinary run directory: its config, and a checkpoint evaluation restores.
         assert TrainConfig.load(member_dir / "config.json") == config
@@ -96,7 +98,7 @@ def test_members_log_the_losses_of_their_configs_trained_alone(dataset_dir, tmp_
 def test_gradient_scale_members_measure_their_own_ratio_as_alone(dataset_dir, tmp_path):
     """Members of the gradient-scale control (r·MSE after the switch, r measured on the member's own batch)
     log the base weight r and the losses of their configs trained alone."""
-    configs = [tiny_config(dataset_dir, seed=seed, match_gradient_scale=True) for seed in (0, 1)]
+    configs = [tiny_config(dataset_dir, {"objective.match_gradient_scale": True}, seed=seed) for seed in (0, 1)]
     population = train_population(configs, [tmp_path / f"member{i}" for i in range(2)])
     ratios = []
     for index, (config, member_dir) in enumerate(zip(configs, population)):
@@ -119,14 +121,14 @@ def test_population_refuses_members_of_other_shapes_or_kinds(dataset_dir):
     with pytest.raises(ValueError, match=r"member 1 differs from member 0 in batch_size \(8 vs 16\)"):
         population_objective([base, dataclasses.replace(base, batch_size=16)])
     with pytest.raises(ValueError, match="one MEE kind per population"):
-        population_objective([base, dataclasses.replace(base, loss="ew_tmee")])
-    scaled = dataclasses.replace(base, match_gradient_scale=True)
+        population_objective([base, base.override({"objective.loss": "ew_tmee"})])
+    scaled = base.override({"objective.match_gradient_scale": True})
     with pytest.raises(ValueError, match="match_gradient_scale members"):
-        population_objective([scaled, dataclasses.replace(scaled, seed=1, alpha=1.0)])
+        population_objective([scaled, scaled.override({"seed": 1, "objective.alpha": 1.0})])
     with pytest.raises(ValueError, match="at least one member"):
         population_objective([])
     # MSE joins a T-MEE population; the objective run is T-MEE's.
-    assert population_objective([dataclasses.replace(base, loss="mse"), base]).loss == "tmee"
+    assert population_objective([base.override({"objective.loss": "mse"}), base]).loss == "tmee"
 
 
 def test_member_weights_compile_shared_numbers_and_stack_varying_ones(dataset_dir):
@@ -142,7 +144,7 @@ def _population_process(dataset_dir, workdir: pathlib.Path, resume: bool = False
     flags = ["--dataset-dir", str(dataset_dir), "--observation", "low_dim", "--model-preset", "tiny",
              "--image-size", "16", "--batch-size", "8", "--steps", "8", "--log-every", "1", "--validate-every", "4",
              "--validation-windows", "16", "--checkpoint-every", "2", "--keep-checkpoints", "2",
-             "--eval-trials", "0", "--alpha", "0.5"]
+             "--eval-trials", "0", "--objective.alpha", "0.5"]
     command = [sys.executable, "train.py", "--population-seeds", "0,1", "--workdir", str(workdir), *flags]
     return subprocess.Popen(command + (["--resume"] if resume else []), cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from mee_jax.data.regimes import DataRegime
 from mee_jax.study.report import summarise
 from mee_jax.study.spec import (
     StudySpec,
@@ -65,15 +66,16 @@ def test_regime_tokens_set_the_config_fields_of_every_cell():
     cells = {cell.key: cell for cell in spec.runs()}
     assert len(cells) == 2 * 4 * 2
     few_shot = cells["few_shot=0.2+action_noise=cauchy/tmee/seed3"].config
-    assert (few_shot.few_shot_fraction, few_shot.action_noise, few_shot.seed, few_shot.loss) == (0.2, "cauchy", 3, "tmee")
-    assert few_shot.data_seed == 0 and few_shot.eval_trials == 0  # the data stays fixed; the study evaluates
+    assert (few_shot.data.few_shot_fraction, few_shot.data.action_noise) == (0.2, "cauchy")
+    assert (few_shot.seed, few_shot.objective.loss) == (3, "tmee")
+    assert few_shot.data.seed == 0 and few_shot.eval_trials == 0  # the data stays fixed; the study evaluates
     standard = cells["standard/mse/seed0"].config
-    assert standard.few_shot_fraction is None and standard.action_noise is None and standard.loss == "mse"
-    assert cells["imbalance=10/mse/seed0"].config.imbalance_minority_demos == 10
+    assert standard.data == DataRegime() and standard.objective.loss == "mse"
+    assert cells["imbalance=10/mse/seed0"].config.data.imbalance_minority_demos == 10
     assert cells["imbalance=10/mse/seed0"].regime.imbalanced
     assert cells["image_noise=gaussian/mse/seed0"].regime.image_noise == "gaussian"
     varied = StudySpec(base=base, arms=spec.arms, regimes=regimes[:1], seeds=(0, 3), vary_data_seed=True)
-    assert [cell.config.data_seed for cell in varied.runs()] == [0, 0, 3, 3]
+    assert [cell.config.data.seed for cell in varied.runs()] == [0, 0, 3, 3]
 
 
 @pytest.mark.parametrize("parse, tokens, named", [
@@ -102,7 +104,7 @@ def test_a_value_out_of_range_is_refused_for_the_whole_study_up_front():
     with pytest.raises(StudySpecError):
         parse_seeds("0")
     assert base_config("demo", ["steps=77", "learning_rate=0.01"]).steps == 77
-    with pytest.raises(StudySpecError):
+    with pytest.raises(StudySpecError, match="'stepz'; did you mean steps"):
         base_config("demo", ["stepz=77"])
 
 
@@ -281,7 +283,7 @@ def test_protocol_options_are_study_tokens():
     regime = parse_regimes(["imbalance=10+imbalance_tasks=authors"])[0]
     assert regime.overrides() == {"imbalance_minority_demos": 10, "imbalance_tasks": "authors"}
     spec = StudySpec(base=PRESETS["demo"], arms=arms, regimes=(regime,), seeds=(0,))
-    assert spec.runs()[0].config.imbalance_tasks == "authors"
+    assert spec.runs()[0].config.data.imbalance_tasks == "authors"
     regime = parse_regimes(["action_noise=cauchy+action_noise_draw=per_batch"])[0]
     assert regime.overrides() == {"action_noise": "cauchy", "action_noise_draw": "per_batch"}
     with pytest.raises(StudySpecError, match="action_noise_draw"):
@@ -301,7 +303,7 @@ def test_cells_are_packed_into_populations_of_one_kind_with_mse():
     # the Ew-TMEE cells and the 2 MSE cells that come after that group 1, the last 2 T-MEE cells group 2.
     assert sorted(key for group in keys for key in group) == sorted(cell.key for cell in spec.runs())
     assert [len(group) for group in groups] == [8, 8, 2]
-    losses = [sorted(cell.config.loss for cell in group) for group in groups]
+    losses = [sorted(cell.config.objective.loss for cell in group) for group in groups]
     assert losses == [["mse"] * 4 + ["tmee"] * 4, ["ew_tmee"] * 6 + ["mse"] * 2, ["tmee"] * 2]
     assert pack_cells(spec.runs(), population_size=1) == [[cell] for cell in spec.runs()]
     # A run of epochs (no fixed step count: its length depends on its regime's dataset) runs alone.
@@ -327,12 +329,13 @@ def test_compact_results_of_hand_made_cells(tmp_path):
     results = compact_results(spec, tmp_path, trials=5, eval_seed=None, primary=primary, command="python -m x")
     assert results["schema"] == SCHEMA and len(results["runs"]) == 3  # seed 1 of the control has not finished
     control = next(run for run in results["runs"] if run["arm"] != "mse")
-    # The flags that differ from the base config (seed 0 and data seed 0 are the base's).
-    assert control["config"] == {"match_gradient_scale": True, "few_shot_fraction": 0.2, "eval_trials": 0}
+    # The fields that differ from the base config, by dotted name (seed 0 and data seed 0 are the base's).
+    assert control["config"] == {"objective.match_gradient_scale": True, "data.few_shot_fraction": 0.2,
+                                 "eval_trials": 0}
     assert control["task_successes"] == [2, 2] and control["task_trials"] == [5, 5]
     assert control["held_out"] == {"val_mse": 0.02, "val_entropy": -3.5}  # training metrics left out
     assert control["gradient_scale"] == 2.5 and control["commit"] == "commit-of-seed0"
     mse_seed1 = next(run for run in results["runs"] if run["arm"] == "mse" and run["seed"] == 1)
     assert mse_seed1["gradient_scale"] is None
-    assert (mse_seed1["config"]["loss"], mse_seed1["config"]["seed"], mse_seed1["config"]["data_seed"]) == ("mse", 1, 1)
+    assert [mse_seed1["config"][name] for name in ("objective.loss", "seed", "data.seed")] == ["mse", 1, 1]
     json.dumps(results, allow_nan=False)  # plain JSON

@@ -23,7 +23,7 @@ from mee_jax.evaluation.policy import load_run
 from mee_jax.losses import Objective, error_samples
 from mee_jax.models import example_batch, make_policy
 from mee_jax.training import checkpoint
-from mee_jax.training.config import PRESETS, TrainConfig, parse_args
+from mee_jax.training.config import FLAT_LAYOUT_NAMES, PRESETS, TrainConfig, demo, paper_small, parse_args
 from mee_jax.training.loop import NonFiniteTrainingError, train
 from mee_jax.training.metrics import plot_curves, read_metrics
 from mee_jax.training.step import AXIS, StepOptions, init_state, make_train_step, optimizer_for, train_step_fn
@@ -81,60 +81,69 @@ def test_one_device_and_four_devices_take_the_same_step():
 
 
 def test_config_round_trip_and_flags(tmp_path):
-    config, _ = parse_args(["--preset", "paper-small", "--loss", "cw_tmee", "--alpha", "1.0", "--steps", "none"])
-    assert config.loss == "cw_tmee" and config.alpha == 1.0 and config.steps is None
+    config, _ = parse_args(["--preset", "paper-small", "--objective.loss", "cw_tmee", "--objective.alpha", "1.0",
+                            "--steps", "none"])
+    assert config.objective.loss == "cw_tmee" and config.objective.alpha == 1.0 and config.steps is None
     assert config.learning_rate == 1e-4 and config.batch_size == 128 and config.epochs == 50
     path = tmp_path / "config.json"
     config.save(path)
     assert TrainConfig.load(path) == config
-    assert parse_args([])[0] == PRESETS["demo"]
+    assert parse_args([])[0] == PRESETS["demo"] == demo()
     with pytest.raises(ValueError, match="unknown config keys"):
         TrainConfig.from_dict({**config.to_dict(), "lr": 1.0})
     with pytest.raises(ValueError, match="loss must be"):
-        TrainConfig(loss="huber")
+        TrainConfig().override({"objective.loss": "huber"})
     with pytest.raises(SystemExit):
         parse_args(["--batch-size", "many"])
 
 
 @pytest.mark.parametrize("suite, alpha", [("spatial", 1.0), ("goal", 1.0), ("long", 1.0), ("object", 0.1)])
 def test_paper_small_alpha_follows_the_suite(suite, alpha):
-    assert parse_args(["--preset", "paper-small", "--suite", suite])[0].alpha == alpha
-    explicit = ["--preset", "paper-small", "--suite", suite, "--alpha", "0.01"]
-    assert parse_args(explicit)[0].alpha == 0.01  # an explicit --alpha wins
-    assert parse_args(["--suite", suite])[0].alpha == PRESETS["demo"].alpha  # other presets keep theirs
+    config = parse_args(["--preset", "paper-small", "--suite", suite])[0]
+    assert config == paper_small(suite) and config.objective.alpha == alpha  # the library's α is the CLI's
+    explicit = ["--preset", "paper-small", "--suite", suite, "--objective.alpha", "0.01"]
+    assert parse_args(explicit)[0].objective.alpha == 0.01  # an explicit --objective.alpha wins
+    assert parse_args(["--suite", suite])[0].objective.alpha == PRESETS["demo"].objective.alpha  # others keep theirs
 
 
 def test_paper_small_alpha_of_the_preset_and_of_bc_dp():
-    assert parse_args(["--preset", "paper-small"])[0] == PRESETS["paper-small"]  # Spatial's α, 1.0
+    assert parse_args(["--preset", "paper-small"])[0] == PRESETS["paper-small"] == paper_small()  # Spatial's α, 1.0
     # BC-DP's row of the appendix: 0.01 for spatial and object, 0.1 for goal and long.
     bc_dp = ["--preset", "paper-small", "--policy", "bc_diffusion"]
-    assert [parse_args([*bc_dp, "--suite", s])[0].alpha for s in ("spatial", "object", "goal", "long")] == [
-        0.01, 0.01, 0.1, 0.1]
+    suites = ("spatial", "object", "goal", "long")
+    assert [parse_args([*bc_dp, "--suite", s])[0].objective.alpha for s in suites] == [0.01, 0.01, 0.1, 0.1]
+    assert [paper_small(s, "bc_diffusion").objective.alpha for s in suites] == [0.01, 0.01, 0.1, 0.1]
+    assert parse_args([*bc_dp, "--suite", "goal"])[0] == paper_small("goal", "bc_diffusion")
     # flow matching has no α in the appendix: the preset's.
     flow = ["--preset", "paper-small", "--policy", "flow_matching", "--suite", "object"]
-    assert parse_args(flow)[0].alpha == PRESETS["paper-small"].alpha == 1.0
+    assert parse_args(flow)[0].objective.alpha == PRESETS["paper-small"].objective.alpha == 1.0
+    # A policy without a paper-sized preset takes its own (the factory's model_preset).
+    vla = parse_args(["--preset", "paper-small", "--policy", "vla_gr00t", "--model-preset", "tiny"])[0]
+    assert vla == paper_small(policy="vla_gr00t", model_preset="tiny")
 
 
 def test_protocol_options_flags_and_old_configs():
     config, _ = parse_args([
-        "--loss", "cw_tmee", "--granularity", "window", "--adaptive-sigma-w", "true",
-        "--imbalance-minority-demos", "10", "--imbalance-tasks", "authors",
-        "--action-noise", "impulse_element",
+        "--objective.loss", "cw_tmee", "--objective.granularity", "window", "--objective.adaptive-sigma-w", "true",
+        "--data.imbalance-minority-demos", "10", "--data.imbalance-tasks", "authors",
+        "--data.action-noise", "impulse_element",
     ])
-    assert config.objective == Objective(loss="cw_tmee", alpha=config.alpha, granularity="window",
+    assert config.objective == Objective(loss="cw_tmee", alpha=config.objective.alpha, granularity="window",
                                          adaptive_sigma_w=True)
     regime = config.data
     assert regime.imbalance_tasks == "authors" and regime.action_noise == "impulse_element"
-    refused = (["--granularity", "episode"], ["--imbalance-tasks", "first"], ["--action-noise", "impulses"],
-               ["--loss", "tmee", "--adaptive-sigma-w", "true"], ["--imbalance-tasks", "authors"])
+    refused = (["--objective.granularity", "episode"], ["--data.imbalance-tasks", "first"],
+               ["--data.action-noise", "impulses"], ["--objective.loss", "tmee", "--objective.adaptive-sigma-w", "true"],
+               ["--data.imbalance-tasks", "authors"])
     for flags in refused:
         with pytest.raises(SystemExit) as exit_info:
             parse_args(flags)
         assert exit_info.value.code == 2, flags
-    # A config.json written before these fields existed (flat, as before the nesting) loads to today's
-    # behaviour, equal to the defaults.
+    # A config.json written before these fields existed (flat) loads to today's behaviour, equal to the defaults.
+    flat_names = {dotted: flat for flat, dotted in FLAT_LAYOUT_NAMES.items()}
     for preset in PRESETS.values():
-        old = {k: v for k, v in preset.flags().items() if k not in ("imbalance_tasks", "adaptive_sigma_w")}
+        old = {flat_names.get(name, name): value for name, value in preset.flat().items()
+               if name not in ("data.imbalance_tasks", "objective.adaptive_sigma_w")}
         assert TrainConfig.from_dict(json.loads(json.dumps(old))) == preset
 
 
@@ -210,18 +219,19 @@ def test_a_run_reading_array_record_trains_on_the_batches_of_one_reading_memory(
 
 
 @pytest.mark.parametrize("field, value", [
-    ("learning_rate", float("nan")), ("learning_rate", 0.0), ("learning_rate", -1e-3), ("sigma", float("nan")),
-    ("sigma_w", 0.0), ("alpha", float("nan")), ("alpha", -1.0), ("b1", 1.0), ("b2", -0.1),
+    ("learning_rate", float("nan")), ("learning_rate", 0.0), ("learning_rate", -1e-3),
+    ("objective.sigma", float("nan")), ("objective.sigma_w", 0.0), ("objective.alpha", float("nan")),
+    ("objective.alpha", -1.0), ("b1", 1.0), ("b2", -0.1),
     ("weight_decay", float("inf")), ("grad_clip", -1.0), ("color_jitter", float("nan")),
     ("validation_fraction", 1.0), ("steps", 0), ("steps", -5), ("demos_per_task", 0), ("batch_size", 0),
     ("image_size", 4), ("eval_trials", -1), ("suite", "kitchen"), ("policy", "bc_mlp"), ("model_preset", "huge"),
-    ("observation", "depth"), ("granularity", "nope"), ("warmup_fraction", float("nan")),
-    ("imbalance_tasks", "nope"), ("adaptive_sigma_w", "maybe"), ("data_source", "disk"),
+    ("observation", "depth"), ("objective.granularity", "nope"), ("objective.warmup_fraction", float("nan")),
+    ("data.imbalance_tasks", "nope"), ("objective.adaptive_sigma_w", "maybe"), ("data_source", "disk"),
     ("data_cache_episodes", 0), ("physics", "bullet"),
 ])
 def test_config_refuses_out_of_range_values(field, value):
-    with pytest.raises(ValueError, match=field):
-        dataclasses.replace(PRESETS["demo"], **{field: value})
+    with pytest.raises(ValueError, match=field.rpartition(".")[2]):
+        PRESETS["demo"].override({field: value})
     flag = "--" + field.replace("_", "-")
     with pytest.raises(SystemExit) as exit_info:  # the command line refuses it at parsing: exit code 2
         parse_args([flag, str(value)])
@@ -240,7 +250,7 @@ def test_refuses_to_overwrite_a_run(dataset_dir, tmp_path):
     with pytest.raises(FileExistsError, match="--resume"):
         train(tiny_config(dataset_dir, steps=3), tmp_path / "run")
     with pytest.raises(ValueError, match="differs"):
-        train(tiny_config(dataset_dir, steps=4, alpha=0.3), tmp_path / "run", resume=True)
+        train(tiny_config(dataset_dir, steps=4).override({"objective.alpha": 0.3}), tmp_path / "run", resume=True)
     # Resuming a finished run changes nothing (its summary keeps the final metrics).
     summary = (tmp_path / "run" / "summary.json").read_text()
     assert json.loads(summary)["final"]["loss"] > 0
@@ -329,7 +339,7 @@ def test_train_cli_help_runs():
     out = subprocess.run(
         [sys.executable, "train.py", "--help"], cwd=REPO, capture_output=True, text=True, check=False
     )
-    assert out.returncode == 0 and "--loss" in out.stdout and "--resume" in out.stdout
+    assert out.returncode == 0 and "--objective.loss" in out.stdout and "--resume" in out.stdout
     assert json.dumps(PRESETS["demo"].to_dict())
 
 

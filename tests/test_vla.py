@@ -278,7 +278,8 @@ def test_family_defaults_follow_the_anchors():
     config, _ = parse_args(["--preset", "vla-demo", "--policy", "vla_pi0"])
     assert (config.policy, config.model_preset, config.suite, config.observation) == ("vla_pi0", "tiny", "spatial",
                                                                                       "low_dim")
-    assert config.alpha == 0.01 and config.warmup_fraction == pytest.approx(1 / 3) and config.loss == "tmee"
+    objective = config.objective
+    assert objective.alpha == 0.01 and objective.warmup_fraction == pytest.approx(1 / 3) and objective.loss == "tmee"
 
 
 def test_configs_refuse_what_the_families_cannot_do():

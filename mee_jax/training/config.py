@@ -243,7 +243,7 @@ class TrainConfig:
         if "rgb" in self.observation:
             return
         given = {"augment_shift": self.augment_shift, "color_jitter": self.color_jitter,
-                 "image_noise": self.data.image_noise}
+                 "data.image_noise": self.data.image_noise}
         given = {name: value for name, value in given.items() if value not in (0, 0.0, None)}
         if given:
             options = ", ".join(f"{name} {value!r}" for name, value in given.items())
