@@ -49,7 +49,7 @@ if has_stage train; then
   for arm in $arms; do
     # shellcheck disable=SC2086  # TRAIN_FLAGS is a list of flags
     XLA_PYTHON_CLIENT_MEM_FRACTION=$fraction timeout --signal=TERM "$train_budget" \
-      "$py" train.py --preset "$preset" --loss "${arm%%:*}" --seed "${arm##*:}" --alpha "$alpha" --steps "$steps" \
+      "$py" train.py --preset "$preset" --objective.loss "${arm%%:*}" --seed "${arm##*:}" --objective.alpha "$alpha" --steps "$steps" \
         --image-size "$size" --demos-per-task "$demos" --checkpoint-every 500 --log-every 50 --eval-trials 0 \
         $flags $( [ -d "$out/runs/$(name_of "$arm")/checkpoints" ] && echo --resume ) \
         --workdir "$out/runs/$(name_of "$arm")" > "$out/train_$(name_of "$arm").log" 2>&1 &

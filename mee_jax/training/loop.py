@@ -98,8 +98,8 @@ def _stop_if_not_finite(step: int, metrics: dict, checkpoints) -> None:
     kept = f"the last good checkpoint is step {latest}" if latest is not None else "no checkpoint was written"
     raise NonFiniteTrainingError(
         f"training stopped at step {step}: non-finite {bad or 'loss'} ({kept}, in {checkpoints.directory}). "
-        "Common causes: a learning rate too high for the batch, a very small --sigma, or NaN in the dataset or "
-        "its normalization.json."
+        "Common causes: a learning rate too high for the batch, a very small --objective.sigma, or NaN in the "
+        "dataset or its normalization.json."
     )
 
 
