@@ -4,16 +4,14 @@ import itertools
 
 import jax
 import numpy as np
-import optax
 import pytest
 from flax import jax_utils
+from tiny_steps import tiny_sgd_setup
 
-from mee_jax.batch import synthetic_batch
 from mee_jax.data.loader import split_for_devices
 from mee_jax.losses import Objective
-from mee_jax.models import make_policy
 from mee_jax.training.augment import apply_color_factors, augment_observation, color_jitter, random_shift
-from mee_jax.training.step import StepOptions, init_state, make_train_step
+from mee_jax.training.step import StepOptions, make_train_step
 
 
 def random_images(seed: int, shape: tuple[int, ...]) -> np.ndarray:
@@ -116,10 +114,7 @@ def test_augment_observation_off_or_without_cameras():
 
 @pytest.mark.slow
 def test_the_train_step_augments_only_when_asked():
-    policy = make_policy("bc_transformer", "tiny", image_size=16)
-    batch = synthetic_batch(0, batch_size=4, history=policy.history, chunk=policy.chunk, image_size=16)
-    optimizer = optax.sgd(0.1)
-    state = init_state(policy, optimizer, jax.random.key(0), batch)
+    policy, batch, optimizer, state = tiny_sgd_setup(batch_size=4)
     devices = jax.local_devices()[:1]
 
     def loss(**augment) -> float:

@@ -339,3 +339,19 @@ def test_compact_results_of_hand_made_cells(tmp_path):
     assert mse_seed1["gradient_scale"] is None
     assert [mse_seed1["config"][name] for name in ("objective.loss", "seed", "data.seed")] == ["mse", 1, 1]
     json.dumps(results, allow_nan=False)  # plain JSON
+
+
+def test_results_only_writes_the_raw_results_of_finished_runs_and_no_statistics(tmp_path):
+    """``--results-only`` on a study with one of its two runs finished: results.json holds that run, and no
+    report, study.json or figure is written (the analysis of a pre-registered study waits for all its runs)."""
+    out = tmp_path / "study"
+    _fake_cell(out / "runs" / "standard" / "mse" / "seed0", [3, 4], 5, final={"val_mse": 0.02})
+    command = [sys.executable, "-m", "mee_jax.study", "--out", str(out), "--objectives", "mse", "tmee",
+               "--seeds", "1", "--trials", "5", "--results-only"]
+    result = subprocess.run(command, check=False, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "1 of 2 runs finished" in result.stdout
+    results = json.loads((out / "results.json").read_text())
+    assert [(run["arm"], run["seed"], run["task_successes"]) for run in results["runs"]] == [("mse", 0, [3, 4])]
+    assert results["command"].endswith("--trials 5 --results-only") and "--out OUT" in results["command"]
+    assert sorted(path.name for path in out.iterdir()) == ["results.json", "runs"]

@@ -14,6 +14,7 @@ import optax
 import pytest
 from flax import jax_utils
 from run_processes import finish, sigkill_once_exists
+from tiny_steps import tiny_sgd_setup
 
 from mee_jax.batch import synthetic_batch
 from mee_jax.data.loader import save_dataset_statistics, split_for_devices
@@ -58,12 +59,7 @@ def tiny_config(dataset_dir, **changes) -> TrainConfig:
 
 @pytest.mark.slow
 def test_one_device_and_four_devices_take_the_same_step():
-    policy = make_policy("bc_transformer", "tiny", image_size=16)
-    batch = synthetic_batch(0, batch_size=8, history=policy.history, chunk=policy.chunk, image_size=16)
-    # Plain SGD: the update is linear in the gradient, so float reassociation across devices stays at 1e-7
-    # (Adam's normalisation would blow up differences of near-zero gradients).
-    optimizer = optax.sgd(0.1)
-    state = init_state(policy, optimizer, jax.random.key(0), batch)
+    policy, batch, optimizer, state = tiny_sgd_setup(batch_size=8)  # SGD: reassociation stays at 1e-7
     objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
     results = []
     for devices in (jax.local_devices()[:1], jax.local_devices()[:4]):

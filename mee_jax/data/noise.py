@@ -106,26 +106,27 @@ def gaussian_noise_jax(images: jax.Array, key: jax.Array, sigma: float = GAUSSIA
     return jnp.clip(jnp.rint(noisy), 0, 255).astype(jnp.uint8)
 
 
+# The image noises by name, each (images, random source) -> images: a NumPy Generator or a JAX key.
+_NUMPY_IMAGE_NOISES = {"motion_blur": lambda images, rng: motion_blur(images), "salt_and_pepper": salt_and_pepper,
+                       "gaussian": gaussian_noise}
+_JAX_IMAGE_NOISES = {"motion_blur": lambda images, key: motion_blur_jax(images),
+                     "salt_and_pepper": salt_and_pepper_jax, "gaussian": gaussian_noise_jax}
+
+
+def _image_noise(table: dict, kind: str):
+    if kind not in table:
+        raise ValueError(f"unknown image noise {kind!r}; expected one of {IMAGE_NOISES}")
+    return table[kind]
+
+
 def corrupt_images(kind: str, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The image noise ``kind`` (one of ``IMAGE_NOISES``) with the paper's parameters, in NumPy."""
-    if kind == "motion_blur":
-        return motion_blur(images)
-    if kind == "salt_and_pepper":
-        return salt_and_pepper(images, rng)
-    if kind == "gaussian":
-        return gaussian_noise(images, rng)
-    raise ValueError(f"unknown image noise {kind!r}; expected one of {IMAGE_NOISES}")
+    return _image_noise(_NUMPY_IMAGE_NOISES, kind)(images, rng)
 
 
 def corrupt_images_jax(kind: str, images: jax.Array, key: jax.Array) -> jax.Array:
     """The image noise ``kind`` with the paper's parameters, in jax.numpy (``kind`` is static under jit)."""
-    if kind == "motion_blur":
-        return motion_blur_jax(images)
-    if kind == "salt_and_pepper":
-        return salt_and_pepper_jax(images, key)
-    if kind == "gaussian":
-        return gaussian_noise_jax(images, key)
-    raise ValueError(f"unknown image noise {kind!r}; expected one of {IMAGE_NOISES}")
+    return _image_noise(_JAX_IMAGE_NOISES, kind)(images, key)
 
 
 def cauchy_noise(

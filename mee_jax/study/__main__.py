@@ -15,18 +15,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import pathlib
 import shlex
 import sys
 
 from mee_jax import watchdog
-from mee_jax.study.spec import (
-    StudySpec,
-    StudySpecError,
-    base_config,
-    parse_objectives,
-    parse_regimes,
-    parse_seeds,
-)
+from mee_jax.study import spec as study_spec
+from mee_jax.study.spec import StudySpecError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,7 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--population-size", type=int, default=16,
                         help="cells trained and evaluated together as one program, at most (same preset, policy, "
                              "dataset and loss kind; MSE joins any kind); 1: every run alone (default 16)")
-    parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished runs")
+    finished = parser.add_mutually_exclusive_group()
+    finished.add_argument("--report-only", action="store_true", help="rewrite the report from the finished runs")
+    finished.add_argument("--results-only", action="store_true",
+                          help="write OUT/results.json of the finished runs and nothing else (no statistics): "
+                               "the raw data of a study still running, to publish before its analysis")
     watchdog.add_timeout_flag(parser)
     parser.add_argument("--primary", nargs="+", default=None, metavar="TREATMENT:REFERENCE",
                         help="the plan's primary comparisons, arm names, Holm-corrected together by "
@@ -69,22 +68,31 @@ def main(argv: list[str] | None = None) -> None:
     platform.configure(compilation_cache=compilation_cache)
     from mee_jax.study.files import RUNS_DIR
     from mee_jax.study.report import write_report
-    from mee_jax.study.results import check_primary
+    from mee_jax.study.results import RESULTS_FILE, check_primary, write_results
     from mee_jax.study.runner import run_study
 
     try:
-        spec = StudySpec(base=base_config(args.preset, args.assignments), arms=parse_objectives(args.objectives),
-                         regimes=parse_regimes(args.regimes), seeds=parse_seeds(args.seeds),
-                         vary_data_seed=args.vary_data_seed)
+        spec = study_spec.StudySpec(
+            base=study_spec.base_config(args.preset, args.assignments),
+            arms=study_spec.parse_objectives(args.objectives), regimes=study_spec.parse_regimes(args.regimes),
+            seeds=study_spec.parse_seeds(args.seeds), vary_data_seed=args.vary_data_seed)
         primary = None if args.primary is None else [_comparison(text) for text in args.primary]
         if primary is not None:
             check_primary(spec, primary)
         recorded = {"primary": primary, "command": _command(argv if argv is not None else sys.argv[1:])}
-        if args.report_only:
+        if args.report_only or args.results_only:
             runs = os.path.join(args.out, RUNS_DIR)
+            flag = "--report-only" if args.report_only else "--results-only"
             if not os.path.isdir(runs):  # before a report file is written there
-                raise StudySpecError(f"--report-only: {args.out} holds no study (no {runs}/): run the study "
+                raise StudySpecError(f"{flag}: {args.out} holds no study (no {runs}/): run the study "
                                      "there first, or pass the --out of one")
+        if args.results_only:
+            content = write_results(spec, pathlib.Path(args.out), trials=args.trials, eval_seed=args.eval_seed,
+                                    **recorded)
+            print(f"{len(content['runs'])} of {len(spec.runs())} runs finished; raw results: "
+                  f"{os.path.join(args.out, RESULTS_FILE)}")
+            return
+        if args.report_only:
             study = write_report(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, **recorded)
         else:
             study = run_study(spec, args.out, trials=args.trials, eval_seed=args.eval_seed, jobs=args.jobs,

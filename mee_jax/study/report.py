@@ -368,9 +368,7 @@ def write_report(spec: StudySpec, out_dir: str | pathlib.Path, *, trials: int, e
     study = summarise(spec, out_dir)
     study["trials"], study["eval_seed"] = trials, eval_seed
     write_json(out_dir / "study.json", study)
-    primary = results.default_primary(spec) if primary is None else primary
-    write_json(out_dir / results.RESULTS_FILE, results.compact_results(
-        spec, out_dir, trials=trials, eval_seed=eval_seed, primary=primary, command=command))
+    results.write_results(spec, out_dir, trials=trials, eval_seed=eval_seed, primary=primary, command=command)
     made = _figures(study, spec, out_dir) if study["finished_runs"] else {}
     (out_dir / "study.md").write_text(_markdown(study, spec, trials, eval_seed, made))
     return study

@@ -30,7 +30,7 @@ import json
 import pathlib
 import subprocess
 
-from mee_jax.study.files import RUNS_DIR
+from mee_jax.study.files import RUNS_DIR, write_json
 from mee_jax.study.spec import RunSpec, StudySpec
 from mee_jax.training.config import FLAT_LAYOUT_NAMES, TrainConfig
 
@@ -95,6 +95,17 @@ def compact_results(spec: StudySpec, out_dir: pathlib.Path, *, trials: int, eval
             "eval_seed": eval_seed, "base_config": spec.base.to_dict(), "arms": [arm.name for arm in spec.arms],
             "regimes": [regime.name for regime in spec.regimes], "primary": [list(pair) for pair in primary],
             "runs": runs}
+
+
+def write_results(spec: StudySpec, out_dir: pathlib.Path, *, trials: int, eval_seed: int | None,
+                  primary: list[tuple[str, str]] | None, command: str) -> dict:
+    """Writes ``out_dir/results.json`` (:func:`compact_results`; ``primary`` None: every arm against MSE) and
+    returns its content. It holds the finished runs' raw results only, no statistics, so that the runs of a
+    pre-registered study can be published while it is still running without looking at its tests."""
+    primary = default_primary(spec) if primary is None else primary
+    content = compact_results(spec, out_dir, trials=trials, eval_seed=eval_seed, primary=primary, command=command)
+    write_json(out_dir / RESULTS_FILE, content)
+    return content
 
 
 def default_primary(spec: StudySpec) -> list[tuple[str, str]]:
