@@ -203,12 +203,7 @@ def _expert():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", [
-    0, 1,
-    pytest.param(2, marks=pytest.mark.xfail(
-        strict=True, reason="Stack Cube: grid episode 13 (a diagonal of the 10 cm square) fails under MuJoCo C, "
-                            "not diagnosed (docs/bridge.md)")),
-    3])
+@pytest.mark.parametrize("task", [0, 1, 2, 3])
 def test_expert_succeeds_under_mujoco_c(task):
     """The scripted expert, MuJoCo C physics: two grid episodes and two fresh layouts (seed 1) of the task in one
     batch, each ending in SimplerEnv's success within the 120-step limit."""

@@ -211,10 +211,12 @@ def _layout(task_id: jax.Array, source_xy: jax.Array, source_yaw: jax.Array, tar
     sink_position = jnp.array([*SINK_CENTRE, 0.0])
     fixtures = fixtures.at[SINK].set(jnp.where(sink_task, sink_position, fixtures[SINK]))
     fixtures = fixtures.at[BASKET].set(jnp.where(sink_task, sink_position, fixtures[BASKET]))
-    # The fingers close along the green cube's local x; a cube is the same under quarter turns, so turning it keeps
-    # the fingers off a yellow cube that stands beside it along x (5 cm apart on the small grid).
+    # The fingers close along the green cube's local x. A cube is the same under quarter turns, so the layout turns
+    # it whenever the move is at least as long along x as along y (diagonals included): the fingers then stay off
+    # a yellow cube beside it along x (5 cm apart on the small grid), and on the 10 cm square's diagonals the cube
+    # carried unturned slipped out of the grasp in the last centimetres of the place descent (docs/bridge.md).
     offset = jnp.abs(target_xy - source_xy)
-    source_yaw = jnp.where(cube_task & (offset[0] > offset[1] + 1e-3), source_yaw + np.pi / 2, source_yaw)
+    source_yaw = jnp.where(cube_task & (offset[0] > offset[1] - 1e-3), source_yaw + np.pi / 2, source_yaw)
     yaw = jnp.zeros(len(OBJECTS)).at[source].set(source_yaw)
     return Layout(objects, yaw, fixtures)
 
