@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 import tensorflow_datasets as tfds
 
+from mee_jax.data.rlds import rlds_step_features
+
 F = tfds.features
 INSTRUCTIONS = ("put the bowl on the plate", "open the top drawer")
 
@@ -39,19 +41,9 @@ def step_features(layout: str, size: int, image_feature: str = "tensor") -> F.Fe
                        "joint_state": F.Tensor(shape=(7,), dtype=np.float32)}
     else:
         observation = {"image_0": camera(), "image_1": camera(), "state": F.Tensor(shape=(7,), dtype=np.float32)}
-    return F.FeaturesDict({
-        "steps": F.Dataset({
-            "observation": observation,
-            "action": F.Tensor(shape=(7,), dtype=np.float32),
-            "reward": np.float32,
-            "discount": np.float32,
-            "is_first": np.bool_,
-            "is_last": np.bool_,
-            "is_terminal": np.bool_,
-            "language_instruction": F.Text(),
-        }),
-        "episode_metadata": {"file_path": F.Text()},
-    })
+    # The RLDS step keys are the standard's (ours write the same); the observation keys are the release's.
+    return F.FeaturesDict({"steps": F.Dataset(rlds_step_features(observation, action_dim=7)),
+                           "episode_metadata": {"file_path": F.Text()}})
 
 
 def release_episodes(layout: str, size: int, *, num_episodes: int = 4, steps: int = 6, seed: int = 0):

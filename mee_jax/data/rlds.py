@@ -142,23 +142,23 @@ def episode_features(
     if image_size:
         for key in ("image", "wrist_image"):
             observation[key] = F.Tensor(shape=(image_size, image_size, 3), dtype=np.uint8, encoding=F.Encoding.ZLIB)
-    return F.FeaturesDict(
-        {
-            "steps": F.Dataset(
-                {
-                    "observation": observation,
-                    "action": F.Tensor(shape=(action_dim,), dtype=np.float32),
-                    "reward": np.float32,
-                    "discount": np.float32,
-                    "is_first": np.bool_,
-                    "is_last": np.bool_,
-                    "is_terminal": np.bool_,
-                    "language_instruction": F.Text(),
-                }
-            ),
-            "episode_metadata": METADATA_FEATURES,
-        }
-    )
+    return F.FeaturesDict({"steps": F.Dataset(rlds_step_features(observation, action_dim)),
+                           "episode_metadata": METADATA_FEATURES})
+
+
+def rlds_step_features(observation: dict, action_dim: int) -> dict:
+    """The features of one RLDS step around ``observation``'s (the RLDS step keys, as LIBERO's and Bridge's
+    releases and ours store them): the action, reward, discount, the three episode flags and the instruction."""
+    return {
+        "observation": observation,
+        "action": F.Tensor(shape=(action_dim,), dtype=np.float32),
+        "reward": np.float32,
+        "discount": np.float32,
+        "is_first": np.bool_,
+        "is_last": np.bool_,
+        "is_terminal": np.bool_,
+        "language_instruction": F.Text(),
+    }
 
 
 def validate_episode(
