@@ -266,6 +266,9 @@ def test_a_killed_study_resumes_to_the_same_study_json(tmp_path):
     got = json.loads((killed_out / "study.json").read_text())
     assert got == expected
     assert got["progress"] == "2/2 runs finished"
+    # Each packed member records the commit that trained it, as a run alone does.
+    commits = {run["commit"] for run in json.loads((killed_out / "results.json").read_text())["runs"]}
+    assert len(commits) == 1 and "unknown" not in commits, commits
     for arm in ("mse", "tmee"):
         whole_metrics = (tmp_path / "whole" / "runs" / "standard" / arm / "seed0" / "metrics.jsonl").read_text()
         resumed_rows = [json.loads(line) for line in

@@ -109,12 +109,15 @@ def run_population_cells(cells: list[RunSpec], run_dirs: list[pathlib.Path], *, 
     """:func:`run_cell` for cells packed into one population: trains those not finished together (resuming
     the population if it started), then evaluates, per condition, every cell missing it in one rollout."""
     from mee_jax.evaluation.population import evaluate_population
+    from mee_jax.study.results import record_provenance
     from mee_jax.training.loop import CONFIG_FILE
     from mee_jax.training.population import train_population
 
     for cell, run_dir in zip(cells, run_dirs):
         check_cell_config(cell, run_dir)
     training = [(cell, run_dir) for cell, run_dir in zip(cells, run_dirs) if not (run_dir / "summary.json").exists()]
+    for _, run_dir in training:
+        record_provenance(run_dir)
     if training:
         # A population writes every member's config before its first step: all or none of them have one.
         resume = all((run_dir / CONFIG_FILE).exists() for _, run_dir in training)
