@@ -88,3 +88,20 @@ def test_merging_refuses_conflicting_runs_and_other_studies(tmp_path):
     assert len(merge_results(tables.results_files(tmp_path))["runs"]) == len(first["runs"])
     with pytest.raises(FileNotFoundError, match="no study"):
         tables.results_files(tmp_path / "missing")
+
+
+def test_code_commit_outside_a_checkout_is_the_senders(monkeypatch):
+    """A copy of the tree without .git (the package run on another machine) records the commit its sender names
+    in MEE_JAX_COMMIT, and "unknown" when none is named."""
+    import subprocess
+
+    from mee_jax.study import results
+
+    def no_checkout(*args, **kwargs):
+        raise subprocess.CalledProcessError(128, args[0], stderr="fatal: not a git repository")
+
+    monkeypatch.setattr(results.subprocess, "run", no_checkout)
+    monkeypatch.delenv("MEE_JAX_COMMIT", raising=False)
+    assert results.code_commit() == "unknown"
+    monkeypatch.setenv("MEE_JAX_COMMIT", "0123abc")
+    assert results.code_commit() == "0123abc"

@@ -27,6 +27,7 @@ resumed study writes the same file.
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import subprocess
 
@@ -42,8 +43,9 @@ _SHARED_KEYS = ("suite", "trials", "eval_seed", "base_config")
 
 
 def code_commit() -> str:
-    """The commit of the checkout this package runs from, with ``-dirty`` if tracked files changed; "unknown"
-    outside a git checkout."""
+    """The commit of the checkout this package runs from, with ``-dirty`` if tracked files changed. Outside a git
+    checkout (a copy of the tree on another machine) it is the ``MEE_JAX_COMMIT`` environment variable, which the
+    copy's sender sets to the commit it copied, or "unknown"."""
     root = pathlib.Path(__file__).resolve().parents[2]
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -51,7 +53,7 @@ def code_commit() -> str:
         changed = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
                                  capture_output=True, text=True, check=True, timeout=30).stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return os.environ.get("MEE_JAX_COMMIT", "unknown")
     return head + ("-dirty" if changed else "")
 
 
