@@ -358,3 +358,36 @@ def test_results_only_writes_the_raw_results_of_finished_runs_and_no_statistics(
     assert [(run["arm"], run["seed"], run["task_successes"]) for run in results["runs"]] == [("mse", 0, [3, 4])]
     assert results["command"].endswith("--trials 5 --results-only") and "--out OUT" in results["command"]
     assert sorted(path.name for path in out.iterdir()) == ["results.json", "runs"]
+
+
+def test_a_study_continued_elsewhere_skips_the_runs_of_its_first_results_file(tmp_path):
+    """The first directory finished the MSE run of seed 0 and was lost but for its results.json; a fresh
+    directory given that file with --finished-in neither runs nor reports that cell, and refuses a file of
+    another study (other trials) or a run recorded with another config than its cell's."""
+    first = tmp_path / "first"
+    _fake_cell(first / "runs" / "standard" / "mse" / "seed0", [3, 4], 5, final={"val_mse": 0.02})
+    flags = ["--objectives", "mse", "tmee", "--seeds", "2", "--trials", "5"]
+    done = subprocess.run([sys.executable, "-m", "mee_jax.study", "--out", str(first), *flags, "--results-only"],
+                          check=False, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    second = tmp_path / "second"
+    _fake_cell(second / "runs" / "standard" / "tmee" / "seed1", [5, 5], 5, final={"val_mse": 0.01})
+
+    def continue_with(path, *extra):
+        command = [sys.executable, "-m", "mee_jax.study", "--out", str(second), *flags, *extra,
+                   "--finished-in", str(path), "--results-only"]
+        return subprocess.run(command, check=False, cwd=REPO, capture_output=True, text=True, timeout=300)
+
+    result = continue_with(first / "results.json")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "1 runs finished in" in result.stdout and "1 of 3 runs finished" in result.stdout
+    runs = json.loads((second / "results.json").read_text())["runs"]
+    assert [(run["arm"], run["seed"], run["task_successes"]) for run in runs] == [("tmee", 1, [5, 5])]
+    other_trials = continue_with(first / "results.json", "--trials", "20")
+    assert other_trials.returncode != 0 and "trials is 5 there and 20 in this study" in other_trials.stderr
+    recorded = json.loads((first / "results.json").read_text())
+    recorded["runs"][0]["config"]["objective.alpha"] = 1.0  # as if trained with another α
+    changed = tmp_path / "changed.json"
+    changed.write_text(json.dumps(recorded))
+    refused = continue_with(changed)
+    assert refused.returncode != 0 and "run standard/mse/seed0 was trained with" in refused.stderr

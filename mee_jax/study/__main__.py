@@ -14,6 +14,7 @@ Started again with the same flags, a study skips the runs it finished and resume
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import pathlib
 import shlex
@@ -52,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     finished.add_argument("--results-only", action="store_true",
                           help="write OUT/results.json of the finished runs and nothing else (no statistics): "
                                "the raw data of a study still running, to publish before its analysis")
+    parser.add_argument("--finished-in", nargs="+", default=[], metavar="RESULTS_JSON",
+                        help="results files (another directory's results.json) of this same study: the runs "
+                             "they hold are skipped here, and python -m mee_jax.study.tables merges both")
     watchdog.add_timeout_flag(parser)
     parser.add_argument("--primary", nargs="+", default=None, metavar="TREATMENT:REFERENCE",
                         help="the plan's primary comparisons, arm names, Holm-corrected together by "
@@ -68,7 +72,7 @@ def main(argv: list[str] | None = None) -> None:
     platform.configure(compilation_cache=compilation_cache)
     from mee_jax.study.files import RUNS_DIR
     from mee_jax.study.report import write_report
-    from mee_jax.study.results import RESULTS_FILE, check_primary, write_results
+    from mee_jax.study.results import RESULTS_FILE, check_primary, finished_elsewhere, write_results
     from mee_jax.study.runner import run_study
 
     try:
@@ -76,6 +80,11 @@ def main(argv: list[str] | None = None) -> None:
             base=study_spec.base_config(args.preset, args.assignments),
             arms=study_spec.parse_objectives(args.objectives), regimes=study_spec.parse_regimes(args.regimes),
             seeds=study_spec.parse_seeds(args.seeds), vary_data_seed=args.vary_data_seed)
+        if args.finished_in:
+            elsewhere = finished_elsewhere(spec, [pathlib.Path(path) for path in args.finished_in],
+                                           trials=args.trials, eval_seed=args.eval_seed)
+            spec = dataclasses.replace(spec, finished_elsewhere=elsewhere)
+            print(f"{len(elsewhere)} runs finished in {', '.join(args.finished_in)}: not run here", flush=True)
         primary = None if args.primary is None else [_comparison(text) for text in args.primary]
         if primary is not None:
             check_primary(spec, primary)

@@ -32,7 +32,7 @@ import pathlib
 import subprocess
 
 from mee_jax.study.files import RUNS_DIR, write_json
-from mee_jax.study.spec import RunSpec, StudySpec
+from mee_jax.study.spec import RunSpec, StudySpec, StudySpecError
 from mee_jax.training.config import FLAT_LAYOUT_NAMES, TrainConfig
 
 SCHEMA = "mee_jax.study.results/1"
@@ -126,6 +126,51 @@ def check_primary(spec: StudySpec, primary: list[tuple[str, str]]) -> None:
                                  f"(the study's: {', '.join(names)})")
 
 
+def finished_elsewhere(spec: StudySpec, files: list[pathlib.Path], *, trials: int,
+                       eval_seed: int | None) -> frozenset[str]:
+    """Keys (``regime/arm/seedN``) of ``spec``'s cells whose runs the :data:`SCHEMA` ``files`` hold: a study
+    continued in a fresh directory (another machine, a lost disk) skips them, and the tables merge both files.
+    Refuses a file of another study (its suite, trials, evaluation seed or base config differ) and a run whose
+    config is not its cell's, naming the file, the key and both values."""
+    cells = {cell.key: cell for cell in spec.runs()}
+    expected = _as_json({"suite": spec.base.suite, "trials": trials, "eval_seed": eval_seed,
+                         "base_config": spec.base.to_dict()})
+    keys = set()
+    for path in files:
+        content = _read_results(path)
+        for name, value in expected.items():
+            if content.get(name) != value:
+                raise StudySpecError(f"{path}: {name} is {content.get(name)!r} there and {value!r} in this study, "
+                                     "so its runs belong to another study")
+        for run in content["runs"]:
+            key = f"{run['regime']}/{run['arm']}/seed{run['seed']}"
+            if key not in cells:
+                continue
+            recorded = {FLAT_LAYOUT_NAMES.get(name, name): value for name, value in run["config"].items()}
+            wanted = _as_json({flag: value for flag, (value, _) in cells[key].config.differences(spec.base).items()})
+            if recorded != wanted:
+                raise StudySpecError(f"{path}: run {key} was trained with {recorded}, this study's cell is {wanted}")
+            keys.add(key)
+    return frozenset(keys)
+
+
+def _as_json(value: object) -> object:
+    """``value`` as a results file holds it (tuples as lists)."""
+    return json.loads(json.dumps(value))
+
+
+def _read_results(path: pathlib.Path) -> dict:
+    """A :data:`SCHEMA` file's content; a ValueError naming the file if it is not one."""
+    try:
+        content = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not a readable results file ({error})") from None
+    if not isinstance(content, dict) or content.get("schema") != SCHEMA:
+        schema = content.get("schema") if isinstance(content, dict) else None
+        raise ValueError(f"{path}: schema {schema!r}, expected {SCHEMA!r}")
+    return content
+
+
 def merge_results(files: list[pathlib.Path]) -> dict:
     """One results dict of several :data:`SCHEMA` files of the same study: their runs, each (regime, arm, seed)
     once. A run present in two files must be the same record; the files must agree on the suite, trials,
@@ -135,9 +180,7 @@ def merge_results(files: list[pathlib.Path]) -> dict:
         raise ValueError("no results files to merge")
     merged, seen = None, {}
     for path in files:
-        content = json.loads(path.read_text())
-        if content.get("schema") != SCHEMA:
-            raise ValueError(f"{path}: schema {content.get('schema')!r}, expected {SCHEMA!r}")
+        content = _read_results(path)
         if merged is None:
             merged = {**content, "runs": [], "sources": []}
         for key in (*_SHARED_KEYS, "primary"):

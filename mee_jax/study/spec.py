@@ -136,6 +136,9 @@ class StudySpec:
     regimes: tuple[Regime, ...]
     seeds: tuple[int, ...]
     vary_data_seed: bool = False
+    finished_elsewhere: frozenset[str] = frozenset()
+    """Keys (``regime/arm/seedN``) of cells whose results another study directory holds (a study continued on
+    another machine, :func:`mee_jax.study.results.finished_elsewhere`): this one neither runs nor reports them."""
 
     def __post_init__(self):
         if not self.arms or not self.regimes or not self.seeds:
@@ -149,9 +152,12 @@ class StudySpec:
         self.runs()  # every cell's TrainConfig validates before anything is trained
 
     def runs(self) -> list[RunSpec]:
-        """Every cell, regime-major then seed then arm, so that a partial study has whole seed pairs first."""
+        """Every cell, regime-major then seed then arm, so that a partial study has whole seed pairs first; none of
+        :attr:`finished_elsewhere`."""
         cells = []
         for regime, seed, arm in itertools.product(self.regimes, self.seeds, self.arms):
+            if f"{regime.name}/{arm.name}/seed{seed}" in self.finished_elsewhere:
+                continue
             changes = {**{f"objective.{name}": value for name, value in arm.overrides().items()},
                        **{f"data.{name}": value for name, value in regime.overrides().items()},
                        "seed": seed, "eval_trials": 0}
@@ -176,6 +182,7 @@ class StudySpec:
             "regimes": [{"name": r.name, **r.overrides()} for r in self.regimes],
             "seeds": list(self.seeds),
             "vary_data_seed": self.vary_data_seed,
+            **({"finished_elsewhere": sorted(self.finished_elsewhere)} if self.finished_elsewhere else {}),
         }
 
 
