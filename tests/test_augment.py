@@ -63,24 +63,25 @@ def test_shift_and_jitter_zero_are_the_identity():
     np.testing.assert_array_equal(np.asarray(unchanged), images)
 
 
-def test_contrast_on_a_two_pixel_image_matches_hand_arithmetic():
-    image = np.array([[10, 20, 30], [50, 60, 70]], np.uint8).reshape(1, 1, 1, 2, 3)
-    # Luma: 0.299·10 + 0.587·20 + 0.114·30 = 18.15 and 58.15; the frame's mean luma is 38.15.
-    doubled = apply_color_factors(image, np.array([[1.0, 2.0, 1.0]], np.float32))
+# Two-pixel images, the (brightness, contrast, saturation) factors, and the result worked out by hand.
+HAND_CASES = {
+    # Luma 0.299·10 + 0.587·20 + 0.114·30 = 18.15 and 58.15, the frame's mean 38.15; contrast 2 gives
     # 38.15 + 2·(x - 38.15) = 2x - 38.15: (-18.15 -> 0, 1.85, 21.85), (61.85, 81.85, 101.85).
-    np.testing.assert_array_equal(np.asarray(doubled).reshape(2, 3), [[0, 2, 22], [62, 82, 102]])
-    halved = apply_color_factors(image, np.array([[1.0, 0.5, 1.0]], np.float32))
-    # 38.15 + 0.5·(x - 38.15) = x/2 + 19.075.
-    np.testing.assert_array_equal(np.asarray(halved).reshape(2, 3), [[24, 29, 34], [44, 49, 54]])
-
-
-def test_brightness_and_saturation_match_hand_arithmetic():
-    image = np.array([[100, 200, 250], [10, 20, 30]], np.uint8).reshape(1, 1, 1, 2, 3)
-    brighter = apply_color_factors(image, np.array([[1.5, 1.0, 1.0]], np.float32))
-    np.testing.assert_array_equal(np.asarray(brighter).reshape(2, 3), [[150, 255, 255], [15, 30, 45]])
-    gray = apply_color_factors(image, np.array([[1.0, 1.0, 0.0]], np.float32))
+    "contrast 2": ([[10, 20, 30], [50, 60, 70]], [1.0, 2.0, 1.0], [[0, 2, 22], [62, 82, 102]]),
+    # Contrast 0.5: 38.15 + 0.5·(x - 38.15) = x/2 + 19.075.
+    "contrast 0.5": ([[10, 20, 30], [50, 60, 70]], [1.0, 0.5, 1.0], [[24, 29, 34], [44, 49, 54]]),
+    # Brightness 1.5 scales and saturates at 255.
+    "brightness 1.5": ([[100, 200, 250], [10, 20, 30]], [1.5, 1.0, 1.0], [[150, 255, 255], [15, 30, 45]]),
     # Saturation 0: every pixel becomes its luma, 0.299·100 + 0.587·200 + 0.114·250 = 175.8 and 18.15.
-    np.testing.assert_array_equal(np.asarray(gray).reshape(2, 3), [[176, 176, 176], [18, 18, 18]])
+    "saturation 0": ([[100, 200, 250], [10, 20, 30]], [1.0, 1.0, 0.0], [[176, 176, 176], [18, 18, 18]]),
+}
+
+
+@pytest.mark.parametrize("pixels, factors, expected", HAND_CASES.values(), ids=HAND_CASES.keys())
+def test_color_factors_on_a_two_pixel_image_match_hand_arithmetic(pixels, factors, expected):
+    image = np.array(pixels, np.uint8).reshape(1, 1, 1, 2, 3)
+    result = apply_color_factors(image, np.array([factors], np.float32))
+    np.testing.assert_array_equal(np.asarray(result).reshape(2, 3), expected)
 
 
 def test_color_jitter_draws_per_window_in_range_and_shares_it_over_time():

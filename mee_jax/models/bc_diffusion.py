@@ -111,10 +111,8 @@ class BCDiffusion(HistoryBackbone):
 
     config: BCDiffusionConfig
 
-    def setup(self):
-        super().setup()
-        c = self.config
-        self.denoiser = NoisePredictor(c.denoiser_width, c.denoiser_depth, c.denoiser_heads)
+    head_module = NoisePredictor
+    head_name = "denoiser"
 
     def predict_noise(
         self, features: jax.Array, noisy: jax.Array, time: jax.Array, chunk_mask: jax.Array

@@ -9,6 +9,8 @@ leak into others).
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
@@ -156,14 +158,21 @@ class HistoryBackbone(nn.Module):
     """BC-Transformer's backbone, the base of the generative heads' modules (BC-DP, flow matching): the
     observation encoder (``observation``) and the causal temporal transformer over its steps (``backbone``). A
     subclass adds its action head in ``setup`` after ``super().setup()``; the submodule names, and so the
-    parameter trees of checkpoints, stay those of the modules that set the two up themselves."""
+    parameter trees of checkpoints, stay those of the modules that set the two up themselves.
+
+    A subclass names its action head: ``head_module`` is built as ``head_module(width, depth, heads)`` of the
+    config's ``denoiser_*`` fields into the attribute ``head_name`` (its name in the parameter tree)."""
 
     config: GenerativeConfig
+    head_module: ClassVar[type[nn.Module] | None] = None
+    head_name: ClassVar[str] = "head"
 
     def setup(self):
         c = self.config
         self.observation = ObservationEncoder(c)
         self.backbone = TemporalTransformer(c.width, c.depth, c.heads)
+        if self.head_module is not None:
+            setattr(self, self.head_name, self.head_module(c.denoiser_width, c.denoiser_depth, c.denoiser_heads))
 
     def encode(self, observation: Batch) -> jax.Array:
         """Observation -> per-step features (B, T, width); the feature at t reads steps <= t."""

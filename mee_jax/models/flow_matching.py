@@ -104,10 +104,8 @@ class FlowMatching(HistoryBackbone):
 
     config: FlowMatchingConfig
 
-    def setup(self):
-        super().setup()
-        c = self.config
-        self.expert = ActionExpert(c.denoiser_width, c.denoiser_depth, c.denoiser_heads)
+    head_module = ActionExpert
+    head_name = "expert"
 
     def predict_velocity(
         self,
