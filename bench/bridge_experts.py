@@ -63,7 +63,7 @@ def main() -> None:
     if args.fresh_seed == EVALUATION_SEED:
         parser.error(f"--fresh-seed must differ from the evaluation seed {EVALUATION_SEED}")
 
-    env = envs.make("bridge", render=False)
+    env = envs.make("bridge", render=False, training_tasks=True)  # the four evaluated tasks, then the distractors
     policy = experts.expert_policy(env)
     timing: dict = {}
     rows = []
@@ -75,7 +75,9 @@ def main() -> None:
                          physics.initial_states(env, task, args.fresh, args.fresh_seed, physics=args.physics)))
         for label, states in sets:
             success, length = run_episodes(env, policy, states, args.batch, timing, args.physics)
-            rows.append((task, env.instructions[task], label, int(success.sum()), success.size,
+            instruction = env.instructions[task] + (" (distractor)" if task >= len(envs.suite_instructions("bridge"))
+                                                    else "")
+            rows.append((task, instruction, label, int(success.sum()), success.size,
                          float(np.mean(length[success])) if success.any() else float("nan")))
             print(f"task {task} {label}: {int(success.sum())}/{success.size}", flush=True)
 

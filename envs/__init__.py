@@ -19,23 +19,36 @@ from envs.bridge_env import BridgeEnv
 from envs.core import Env, State
 from envs.suites import SUITES as _SUITE_SPECS
 from envs.suites import bridge as _bridge
+from envs.suites.base import SuiteSpec
 
 # The LIBERO-style suites (floating gripper, `envs.core.Env`) and Bridge (the WidowX-like arm, `envs.bridge_env`).
 SUITES: tuple[str, ...] = (*_SUITE_SPECS, "bridge")
 
 
-def make(suite: str, *, image_size: int = 64, render: bool = True) -> Env:
-    """The environment of ``suite`` (one of `SUITES`); ``render=False`` skips the cameras (black images)."""
+def make(suite: str, *, image_size: int = 64, render: bool = True, training_tasks: bool = False) -> Env:
+    """The environment of ``suite`` (one of `SUITES`); ``render=False`` skips the cameras (black images).
+    ``training_tasks``: with the tasks its datasets hold (`suite_spec`), as the dataset builder makes it."""
+    spec = suite_spec(suite, training_tasks=training_tasks)
     if suite == "bridge":
-        return BridgeEnv(image_size=image_size, render=render)
+        return BridgeEnv(spec, image_size=image_size, render=render)
+    return Env(spec, image_size=image_size, render=render)
+
+
+def suite_spec(suite: str, *, training_tasks: bool = False) -> SuiteSpec:
+    """The definition of ``suite`` (one of `SUITES`): its tasks, time limit and scene, without building its
+    environment. ``training_tasks``: the definition its datasets are built from, which for Bridge adds
+    distractor tasks after the four evaluated ones, in a long-tailed mix (`envs.suites.bridge.TRAINING_SUITE`);
+    the other suites train on the tasks they evaluate."""
+    if suite == "bridge":
+        return _bridge.TRAINING_SUITE if training_tasks else _bridge.SUITE
     if suite not in _SUITE_SPECS:
         raise ValueError(f"unknown suite {suite!r}; choose from {SUITES}")
-    return Env(_SUITE_SPECS[suite], image_size=image_size, render=render)
+    return _SUITE_SPECS[suite]
 
 
 def suite_instructions(suite: str) -> list[str]:
     """The suite's instructions; the list index is the task id."""
-    return (_bridge.SUITE if suite == "bridge" else _SUITE_SPECS[suite]).instructions
+    return suite_spec(suite).instructions
 
 
-__all__ = ["SUITES", "Env", "State", "make", "suite_instructions"]
+__all__ = ["SUITES", "Env", "State", "make", "suite_instructions", "suite_spec"]

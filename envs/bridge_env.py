@@ -5,7 +5,8 @@ What differs from the LIBERO-style suites, and why:
 * Robot: the arm's joint servos take the inverse kinematics of the commanded TCP pose (`envs.widowx`); the action
   is the same 7-D delta end-effector + absolute gripper convention, at Bridge's 5 Hz (``control_dt`` 0.2 s).
 * Observations: ``image`` (the ``third_person`` camera; Bridge has no wrist camera), ``state`` (8,)
-  as in `envs.robot.proprioception` (TCP position, orientation, fingers), ``object_state``.
+  as in `envs.robot.proprioception` (TCP position, orientation, fingers), ``object_state`` (what is parked off
+  the table reads as standing unrotated at the workspace centre, `BridgeEnv.object_state`).
 * Evaluation episodes: ``initial_states(task, n, seed=EVALUATION_SEED)`` are SimplerEnv's grid episodes 0..n-1
   of the task (24 per task, `envs.suites.bridge.evaluation_layout`); other seeds give fresh random layouts.
 * Success (SimplerEnv's ``PutOnInScene`` rule, `simpler_success`): the source's bounding-box centre within the
@@ -33,6 +34,10 @@ from envs.tables import HandIndices
 
 SIMPLER_XY_MARGIN = 0.003  # SimplerEnv: xy offset <= the target's half diagonal + 3 mm
 SIMPLER_Z_MARGIN = 0.02  # SimplerEnv: the gap between the bounding boxes <= 2 cm
+# The observed position of what is parked off the table (`BridgeEnv.object_state`): the workspace centre, table
+# height. Parked things stand at x >= PARK_X; nothing on the table is beyond half that.
+ABSENT_POSITION = (*bridge.WORKSPACE_CENTRE, 0.0)
+PARKED_BEYOND_X = bridge.PARK_X / 2
 
 
 def simpler_success(source_position: jax.Array, source_half: jax.Array, target_centre: jax.Array,
@@ -128,6 +133,22 @@ class BridgeEnv(Env):
             raise ValueError(f"the bridge suite has {bridge.EPISODES_PER_TASK} evaluation episodes per task, "
                              f"asked for {num} (another seed gives any number of fresh layouts)")
         return jnp.arange(num, dtype=jnp.int32)
+
+    def object_state(self, data: mjx.Data) -> jax.Array:
+        """`Env.object_state`, with every object and fixture parked off the table reported at `ABSENT_POSITION`
+        (objects unrotated). A camera sees nothing of them; and since most things are parked in most tasks, their
+        true position 2-3 m away would dominate the state's normalisation statistics, leaving the few centimetres
+        that tell where the task's objects stand on the table a sliver of a normalised unit (a low-dim policy
+        trained on the true positions grasped 6 cm beside the object)."""
+        state = super().object_state(data)
+        num_objects, num_fixtures = len(self.suite.objects), len(self.suite.fixtures)
+        objects = state[:7 * num_objects].reshape(num_objects, 7)
+        fixtures = state[7 * num_objects:7 * num_objects + 3 * num_fixtures].reshape(num_fixtures, 3)
+        absent = jnp.asarray(ABSENT_POSITION, state.dtype)
+        unrotated = jnp.concatenate([absent, jnp.asarray([1.0, 0.0, 0.0, 0.0], state.dtype)])
+        objects = jnp.where((objects[:, 0] > PARKED_BEYOND_X)[:, None], unrotated, objects)
+        fixtures = jnp.where((fixtures[:, 0] > PARKED_BEYOND_X)[:, None], absent, fixtures)
+        return jnp.concatenate([objects.reshape(-1), fixtures.reshape(-1), state[7 * num_objects + 3 * num_fixtures:]])
 
     def goal_reached(self, data: mjx.Data, task_id: jax.Array) -> jax.Array:
         """SimplerEnv's success rule (`simpler_success`) for the task's source and target."""

@@ -79,6 +79,49 @@ def test_unused_objects_and_fixtures_are_parked_off_the_table():
             assert (abs(float(layout.fixture_position[k, 0])) < 0.5) == (k in used_fixtures)
 
 
+def test_the_datasets_add_three_distractor_tasks_in_a_long_tailed_mix():
+    """The training definition keeps the four evaluated tasks as tasks 0-3 and adds three distractors; each
+    task's demonstrations are its share of --demos-per-task (hand-computed), at least 2; a distractor's layout
+    places its own source and target and parks the rest."""
+    training = envs.suite_spec("bridge", training_tasks=True)
+    assert training.instructions[:4] == envs.suite_instructions("bridge")
+    assert training.instructions[4:] == ["put the carrot on the towel", "put the spoon on the plate",
+                                         "put the eggplant on the towel"]
+    # Shares 0.5, 0.6, 0.25, 0.35, 1, 0.8, 0.3.
+    assert [training.demos_of_task(t, 100) for t in range(7)] == [50, 60, 25, 35, 100, 80, 30]
+    assert [training.demos_of_task(t, 4) for t in range(7)] == [2, 2, 2, 2, 4, 3, 2]  # 1.0, 1.4, 1.2 -> 2
+    assert envs.suite_spec("bridge").demo_shares is None and envs.make("bridge", render=False).num_tasks == 4
+    for task, source, fixture in ((4, bridge.CARROT, bridge.TOWEL), (5, bridge.SPOON, bridge.PLATE),
+                                  (6, bridge.EGGPLANT, bridge.TOWEL)):
+        layout = bridge.sample_layout(jax.random.key(task), jnp.int32(task))
+        on_table_objects = [k for k in range(len(bridge.OBJECTS)) if abs(float(layout.object_position[k, 0])) < 0.5]
+        on_table_fixtures = [k for k in range(len(bridge.FIXTURES))
+                             if abs(float(layout.fixture_position[k, 0])) < 0.5]
+        assert on_table_objects == [source] and on_table_fixtures == [fixture]
+
+
+def test_parked_things_are_observed_at_the_workspace_centre_and_the_rest_where_they_are():
+    """object_state: the carrot and the plate of Put Carrot where MuJoCo puts them (mj_forward on the same
+    qpos), everything parked at (-0.12, 0, 0) with the identity quaternion."""
+    env = _bridge_env()
+    state = env.initial_states(1, 1)
+    model, data = env.mj_model, mujoco.MjData(env.mj_model)
+    data.qpos[:] = np.asarray(state.data.qpos[0])
+    data.mocap_pos[:] = np.asarray(state.data.mocap_pos[0])
+    data.mocap_quat[:] = np.asarray(state.data.mocap_quat[0])
+    mujoco.mj_forward(model, data)
+    observed = dict(zip([name for name, _ in env.object_state_layout],
+                        np.split(np.asarray(state.obs["object_state"][0]),
+                                 np.cumsum([size for _, size in env.object_state_layout])[:-1])))
+    np.testing.assert_allclose(observed["carrot/position"], data.body("carrot").xpos, atol=1e-5)
+    np.testing.assert_allclose(observed["plate/position"], data.body("plate").xpos, atol=1e-5)
+    for name in ("spoon", "green_cube", "yellow_cube", "eggplant"):
+        np.testing.assert_allclose(observed[f"{name}/position"], [-0.12, 0.0, 0.0], atol=1e-7)
+        np.testing.assert_array_equal(observed[f"{name}/quaternion"], [1.0, 0.0, 0.0, 0.0])
+    for name in ("towel", "sink", "basket"):
+        np.testing.assert_allclose(observed[f"{name}/position"], [-0.12, 0.0, 0.0], atol=1e-7)
+
+
 # ------------------------------------------------------------------------------------------- success rule
 CARROT = np.array(bridge.CARROT_HALF)
 PLATE = np.array([bridge.PLATE_RADIUS, bridge.PLATE_RADIUS, bridge.PLATE_HALF_HEIGHT])
@@ -143,8 +186,8 @@ CLOSE_SECONDS = 1.0  # the expert's close wait (envs.primitives.CLOSE_STEPS cont
 
 
 @functools.cache
-def _bridge_env():
-    return envs.make("bridge", render=False)
+def _bridge_env(training_tasks: bool = False):
+    return envs.make("bridge", render=False, training_tasks=training_tasks)
 
 
 _solve_ik = jax.jit(functools.partial(widowx.solve_ik, iterations=100))
@@ -195,18 +238,20 @@ EXPERT_FRESH_EPISODES = 2
 
 @functools.cache
 def _expert():
-    """The bridge env and its scripted expert, built once so the C rollout's jitted steps compile once."""
+    """The bridge env of the training tasks (the four evaluated, then the distractors) and its scripted expert,
+    built once so the C rollout's jitted steps compile once."""
     from envs import experts
 
-    env = _bridge_env()
+    env = _bridge_env(training_tasks=True)
     return env, experts.expert_policy(env)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", [0, 1, 2, 3])
+@pytest.mark.parametrize("task", range(7))
 def test_expert_succeeds_under_mujoco_c(task):
-    """The scripted expert, MuJoCo C physics: two grid episodes and two fresh layouts (seed 1) of the task in one
-    batch, each ending in SimplerEnv's success within the 120-step limit."""
+    """The scripted expert, MuJoCo C physics: two grid episodes and two fresh layouts (seed 1) of the task (the
+    four evaluated ones and the three distractors the datasets add) in one batch, each ending in SimplerEnv's
+    success within the 120-step limit."""
     from envs import physics
 
     env, policy = _expert()

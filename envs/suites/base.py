@@ -204,6 +204,21 @@ class SuiteSpec:
     tasks: tuple[Task, ...]
     sample_layout: Callable[[jax.Array, jax.Array], Layout]
     object_regions: tuple[Region, ...] = ()  # regions of free bodies (the inside of a bowl)
+    # Each task's demonstrations in a dataset as a share of ``demos_per_task`` (None: every task alike).
+    demo_shares: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        if self.demo_shares is not None and (len(self.demo_shares) != len(self.tasks)
+                                             or not all(0 < share <= 1 for share in self.demo_shares)):
+            raise ValueError(f"suite {self.name!r}: demo_shares must give one share in (0, 1] per task "
+                             f"({len(self.tasks)}), got {self.demo_shares}")
+
+    def demos_of_task(self, task_id: int, demos_per_task: int) -> int:
+        """The demonstrations of task ``task_id`` in a dataset of ``demos_per_task`` (the most frequent task's):
+        its share of them, rounded, at least 2 (one to train on, one held out)."""
+        if self.demo_shares is None:
+            return demos_per_task
+        return max(min(2, demos_per_task), round(self.demo_shares[task_id] * demos_per_task))
 
     @property
     def instructions(self) -> list[str]:

@@ -2,7 +2,9 @@
 
 Tasks (SimplerEnv's instructions): put the spoon on the towel, put the carrot on the plate, stack the green block on
 the yellow block (3 cm cubes), put the eggplant into the yellow basket (a sink scene). All four share one model;
-what a task does not use is parked off the table.
+what a task does not use is parked off the table. The datasets (`TRAINING_SUITE`) add three distractor tasks that
+are trained on and never evaluated (the carrot to the towel, the spoon to the plate, the eggplant to the towel), in
+a long-tailed mix (`DEMO_SHARES`).
 
 Evaluation episodes (`evaluation_layout`): SimplerEnv's grids, 24 per task.
 * spoon → towel, carrot → plate: the four corners of a square of side 15 cm (±7.5 cm around the workspace centre);
@@ -18,6 +20,8 @@ Object shapes are primitives (collision boxes, visual cylinders/spheres); their 
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -157,8 +161,10 @@ OBJECTS = (_spoon(), _carrot(),
 SPOON, CARROT, GREEN_CUBE, YELLOW_CUBE, EGGPLANT = range(len(OBJECTS))
 TOWEL, PLATE, SINK, BASKET = range(len(FIXTURES))
 
-# Task -> (source object, target: ("object", index) or ("fixture", index)).
-TASK_SOURCE = np.array([SPOON, CARROT, GREEN_CUBE, EGGPLANT], np.int32)
+# Task -> source object, and the fixture it goes to (-1: the yellow cube, or the basket in the sink).
+# Tasks 0-3 are SimplerEnv's evaluation tasks; 4-6 are distractor tasks (`TRAINING_SUITE`).
+TASK_SOURCE = np.array([SPOON, CARROT, GREEN_CUBE, EGGPLANT, CARROT, SPOON, EGGPLANT], np.int32)
+TASK_TARGET_FIXTURE = np.array([TOWEL, PLATE, -1, -1, TOWEL, PLATE, TOWEL], np.int32)
 TASKS = (
     Task("put the spoon on the towel",
          (Goal(ON, "spoon", "towel", place_height=2 * TOWEL_HALF[2] + CLEARANCE),)),
@@ -169,13 +175,32 @@ TASKS = (
     Task("put eggplant into yellow basket",
          (Goal(IN, "eggplant", "basket_inside", place_height=scene.BASKET_FLOOR_THICKNESS + 0.01),)),
 )
+# Trained on, never evaluated (as the paper's Bridge training data holds many tasks besides the four evaluated):
+# the evaluation tasks' objects moved to the other targets, on the spoon/carrot corner grid.
+DISTRACTOR_TASKS = (
+    Task("put the carrot on the towel",
+         (Goal(ON, "carrot", "towel", place_height=2 * TOWEL_HALF[2] + CLEARANCE),)),
+    Task("put the spoon on the plate",
+         (Goal(ON, "spoon", "plate", place_height=2 * PLATE_HALF_HEIGHT + CLEARANCE),)),
+    Task("put the eggplant on the towel",
+         (Goal(ON, "eggplant", "towel", place_height=2 * TOWEL_HALF[2] + CLEARANCE),)),
+)
+# The long-tailed task mix of the training datasets (`TRAINING_SUITE.demo_shares`): each task's demonstrations
+# as a share of the most frequent task's (``--demos-per-task``). Bridge's tasks are long-tailed; these shares are
+# this suite's choice, not Bridge's counts: the head is a distractor task, and the evaluated tasks sit from
+# 60% down to the tail (Stack Cube, 25%), where the paper's argument for MEE (reliability on rare data) bites.
+DEMO_SHARES = (0.5, 0.6, 0.25, 0.35, 1.0, 0.8, 0.3)
 
 # SimplerEnv's success rule reads bounding boxes: each task's source half extents, and its target's half extents
 # and bounding-box centre height above the target body's origin.
-SOURCE_HALF = np.array([SPOON_HALF, CARROT_HALF, (CUBE_HALF,) * 3, EGGPLANT_HALF], np.float32)
-TARGET_HALF = np.array([TOWEL_HALF, (PLATE_RADIUS, PLATE_RADIUS, PLATE_HALF_HEIGHT), (CUBE_HALF,) * 3,
-                        (BASKET_INNER_HALF, BASKET_INNER_HALF, BASKET_WALL_HEIGHT / 2)], np.float32)
-TARGET_CENTRE_HEIGHT = np.array([TOWEL_HALF[2], PLATE_HALF_HEIGHT, 0.0, BASKET_WALL_HEIGHT / 2], np.float32)
+_PLATE_BOX = (PLATE_RADIUS, PLATE_RADIUS, PLATE_HALF_HEIGHT)
+_BASKET_BOX = (BASKET_INNER_HALF, BASKET_INNER_HALF, BASKET_WALL_HEIGHT / 2)
+SOURCE_HALF = np.array([SPOON_HALF, CARROT_HALF, (CUBE_HALF,) * 3, EGGPLANT_HALF, CARROT_HALF, SPOON_HALF,
+                        EGGPLANT_HALF], np.float32)
+TARGET_HALF = np.array([TOWEL_HALF, _PLATE_BOX, (CUBE_HALF,) * 3, _BASKET_BOX, TOWEL_HALF, _PLATE_BOX, TOWEL_HALF],
+                       np.float32)
+TARGET_CENTRE_HEIGHT = np.array([TOWEL_HALF[2], PLATE_HALF_HEIGHT, 0.0, BASKET_WALL_HEIGHT / 2, TOWEL_HALF[2],
+                                 PLATE_HALF_HEIGHT, TOWEL_HALF[2]], np.float32)
 
 _CORNERS = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], np.float32)
 _PAIRS = np.array([(i, j) for i in range(4) for j in range(4) if i != j], np.int32)  # 12 ordered pairs
@@ -204,7 +229,7 @@ def _layout(task_id: jax.Array, source_xy: jax.Array, source_yaw: jax.Array, tar
     yellow = jnp.where(cube_task, jnp.concatenate([target_xy, jnp.array([CUBE_HALF + 0.001])]),
                        objects[YELLOW_CUBE])
     objects = objects.at[YELLOW_CUBE].set(yellow)
-    target_fixture = jnp.asarray([TOWEL, PLATE, -1, -1])[task_id]
+    target_fixture = jnp.asarray(TASK_TARGET_FIXTURE)[task_id]
     on_table = jnp.concatenate([target_xy, jnp.zeros(1)])
     fixtures = jnp.where((jnp.arange(len(FIXTURES)) == target_fixture)[:, None], on_table, fixtures)
     sink_task = task_id == 3
@@ -276,3 +301,6 @@ SUITE = SuiteSpec(
     tasks=TASKS,
     sample_layout=sample_layout,
 )
+# What the suite's datasets hold: the four evaluation tasks (the same task ids) and the distractor tasks, in the
+# long-tailed mix `DEMO_SHARES`. Evaluation (`envs.make("bridge")`) runs the four.
+TRAINING_SUITE = dataclasses.replace(SUITE, tasks=TASKS + DISTRACTOR_TASKS, demo_shares=DEMO_SHARES)

@@ -79,11 +79,23 @@ class BuildConfig:
 
     @property
     def validation_demos(self) -> int:
-        """Demos per task held out from training (``split`` = "validation"), at least 1 when the fraction is > 0
-        and a task has 2 demos or more."""
-        if self.validation_fraction == 0 or self.demos_per_task < 2:
+        """Demos per task held out from training (``split`` = "validation"): :meth:`held_out_of` of
+        ``demos_per_task``."""
+        return self.held_out_of(self.demos_per_task)
+
+    def held_out_of(self, demos: int) -> int:
+        """Of a task's ``demos``, those held out from training: at least 1 when the fraction is > 0 and the task
+        has 2 demos or more."""
+        if self.validation_fraction == 0 or demos < 2:
             return 0
-        return min(self.demos_per_task - 1, max(1, round(self.validation_fraction * self.demos_per_task)))
+        return min(demos - 1, max(1, round(self.validation_fraction * demos)))
+
+
+def task_demos(suite: Any, task_id: int, demos_per_task: int) -> int:
+    """The demonstrations of task ``task_id`` in a dataset of ``demos_per_task``: the suite's long-tailed share of
+    them where it has one (`envs.suites.base.SuiteSpec.demo_shares`, Bridge), else all of them."""
+    shares = getattr(suite, "demo_shares", None)
+    return demos_per_task if shares is None else suite.demos_of_task(task_id, demos_per_task)
 
 
 @dataclasses.dataclass
@@ -135,9 +147,10 @@ def _task_episodes(
 
     physics = physics_engines.resolve(config.physics)
 
-    num_states = int(np.ceil(config.demos_per_task * config.attempts_factor))
+    wanted = task_demos(getattr(env, "suite", None), task_id, config.demos_per_task)
+    num_states = int(np.ceil(wanted * config.attempts_factor))
     # The experts rarely fail: roll out about as many episodes as are needed, then more only if some failed.
-    batch_size = min(config.rollout_batch, config.demos_per_task + config.demos_per_task % 2)
+    batch_size = min(config.rollout_batch, wanted + wanted % 2)
     initial = (physics_engines.initial_states(env, task_id, num_states, config.seed, physics)
                if isinstance(env, Env) else env.initial_states(task_id, num_states, config.seed))
     instruction = env.instructions[task_id]
@@ -191,8 +204,7 @@ def _task_episodes(
                     "initial_qpos": qpos,
                     "initial_qvel": qvel,
                     "image_size": config.image_size if config.cameras else 0,
-                    "split": SPLIT_TRAIN if kept <= config.demos_per_task - config.validation_demos
-                    else SPLIT_VALIDATION,
+                    "split": SPLIT_TRAIN if kept <= wanted - config.held_out_of(wanted) else SPLIT_VALIDATION,
                     "rollout_seed": rollout_seed,
                     "expert_noise_scale": config.expert_noise_scale,
                     "expert_timing_jitter": config.expert_timing_jitter,
@@ -200,11 +212,11 @@ def _task_episodes(
                     "physics": physics,
                 },
             )
-            if kept == config.demos_per_task:
+            if kept == wanted:
                 return
     raise DatasetError(
         f"dataset {config.name!r}: task {task_id} ({instruction!r}) gave {kept} successful episodes out of "
-        f"{num_states} attempts, fewer than the {config.demos_per_task} asked for; raise --attempts-factor"
+        f"{num_states} attempts, fewer than the {wanted} asked for; raise --attempts-factor"
     )
 
 
@@ -220,8 +232,10 @@ def generate_episodes(
     """
     policy = expert_policy(env, config.expert_noise_scale, config.expert_timing_jitter)
     num_tasks = len(env.instructions)
+    suite = getattr(env, "suite", None)
     with tqdm.tqdm(
-        total=num_tasks * config.demos_per_task, desc=f"{config.name} demos", unit="ep"
+        total=sum(task_demos(suite, task, config.demos_per_task) for task in range(num_tasks)),
+        desc=f"{config.name} demos", unit="ep"
     ) as progress:
         for task_id in range(num_tasks):
             yield from _task_episodes(env, rollout, policy, task_id, config, counts, progress)
@@ -246,9 +260,9 @@ def build_dataset(
         return complete_dataset(config, existing)
     _remove_empty_incomplete_directories(pathlib.Path(out) / config.name)
     if env is None:
-        from envs.suites import SUITES as SUITE_SPECS  # the suite's sizes, without building its environment
+        from envs import suite_spec  # the suite's sizes, without building its environment
 
-        sizes = SUITE_SPECS[config.suite]
+        sizes = suite_spec(config.suite, training_tasks=True)
     else:
         sizes = env
     memory.check_fits(
@@ -264,7 +278,7 @@ def build_dataset(
         import envs.physics
 
         env = env if env is not None else envs.make(config.suite, image_size=config.image_size,
-                                                     render=config.cameras)
+                                                     render=config.cameras, training_tasks=True)
         expert_policy = expert_policy or envs.experts.expert_policy
         rollout = rollout or envs.physics.rollout_function(config.physics)
     counts = BuildCounts()
@@ -325,19 +339,28 @@ def complete_dataset(config: BuildConfig, dataset_dir: pathlib.Path) -> tuple[pa
                     f"not {value!r}: remove that directory to rebuild it"
                 )
     tasks = sorted({episode.task_id for episode in episodes})
+    suite = _known_suite(config.suite)
     for task in tasks:
         splits = [episode.split for episode in episodes if episode.task_id == task]
-        held_out = splits.count(SPLIT_VALIDATION)
-        if len(splits) != config.demos_per_task or held_out != config.validation_demos:
+        held_out, wanted = splits.count(SPLIT_VALIDATION), task_demos(suite, task, config.demos_per_task)
+        if len(splits) != wanted or held_out != config.held_out_of(wanted):
             raise DatasetError(
                 f"{dataset_dir} lacks its statistics and holds {len(splits)} demos of task {task} "
-                f"({held_out} held out), not {config.demos_per_task} ({config.validation_demos} held out): remove "
+                f"({held_out} held out), not {wanted} ({config.held_out_of(wanted)} held out): remove "
                 "that directory to rebuild it"
             )
     training = [dataclasses.replace(episode, image=None, wrist_image=None)
                 for episode in episodes if episode.split == SPLIT_TRAIN]
     save_dataset_statistics(dataset_dir, training)
     return dataset_dir, BuildCounts(kept=len(episodes))
+
+
+def _known_suite(name: str) -> Any:
+    """The datasets' definition of suite ``name`` (`envs.suite_spec`), None for a name it does not know (a test's
+    stand-in suite)."""
+    import envs
+
+    return envs.suite_spec(name, training_tasks=True) if name in envs.SUITES else None
 
 
 def _directory_size(path: pathlib.Path) -> int:

@@ -459,6 +459,13 @@ def demo_rgb() -> TrainConfig:
                                augment_shift=2, checkpoint_every=2500, keep_checkpoints=8)
 
 
+def demo_bridge() -> TrainConfig:
+    """CPU, minutes: the demo's recipe on the Bridge suite (low-dim), its dataset's long-tailed mix of the four
+    evaluated and three distractor tasks (200 demos of the most frequent task, 760 in all; docs/bridge.md),
+    20,000 steps, evaluated on each task's 24 grid episodes."""
+    return dataclasses.replace(demo(), suite="bridge", demos_per_task=200, steps=20000, eval_trials=24)
+
+
 def vla_demo() -> TrainConfig:
     """The VLA families on the demo's data with the paper's large-model setting: MEE weight 1e-2 from a third of
     training (the authors' VLA-TMEE), chunk 8 (the families' presets), the tiny presets. Pick the family with
@@ -496,6 +503,7 @@ PRESET_FACTORIES: dict[str, Callable[..., TrainConfig]] = {
     "paper-small": paper_small,
     "demo": demo,
     "demo-rgb": demo_rgb,
+    "demo-bridge": demo_bridge,
     "vla-demo": vla_demo,
 }
 # Each preset's config with its factory's defaults.
