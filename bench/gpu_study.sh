@@ -12,7 +12,7 @@
 # `python -m mee_jax.study.tables DIR`, so seeds accumulate: give each call a new FIRST_SEED. Cells that do not
 # finish within the budget are left out of the file (a partial call still gives whole cells).
 #
-# Environment (defaults in brackets): PRESET [paper-small], STEPS [2000], DEMOS [50], IMAGE_SIZE [64],
+# Environment (defaults in brackets): PRESET [paper-small], SUITE [spatial], STEPS [2000], DEMOS [50], IMAGE_SIZE [64],
 # TRIALS [50], SEEDS_PER_CALL [1], JOBS [4 processes on the card], POPULATION_SIZE [16 cells per program],
 # REGIMES [standard],
 # ARMS [mse tmee variance tmee:match_gradient_scale=true], PRIMARY [tmee:mse tmee:variance
@@ -50,7 +50,7 @@ arms=(${ARMS:-mse tmee variance tmee:match_gradient_scale=true})
 regimes=(${REGIMES:-standard})
 # shellcheck disable=SC2206
 primary=(${PRIMARY:-tmee:mse tmee:variance tmee:tmee_match_gradient_scaleTrue})
-sets=(--set "suite=spatial" --set "demos_per_task=${DEMOS:-50}" --set "steps=${STEPS:-2000}")
+sets=(--set "suite=${SUITE:-spatial}" --set "demos_per_task=${DEMOS:-50}" --set "steps=${STEPS:-2000}")
 # IMAGE_SIZE=none leaves the preset's observation as it is (the low-dimensional demo preset has no cameras)
 [ "${IMAGE_SIZE:-64}" = none ] || sets+=(--set "image_size=${IMAGE_SIZE:-64}")
 for assignment in ${EXTRA_SETS:-}; do sets+=(--set "$assignment"); done
