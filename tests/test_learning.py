@@ -77,7 +77,7 @@ def test_low_dim_dataset_build_makes_its_env_without_cameras(monkeypatch, tmp_pa
     monkeypatch.setattr(envs, "make", refuse_to_build)
     with pytest.raises(RuntimeError, match="stop"):
         build.build_dataset(build.BuildConfig(suite="spatial", demos_per_task=2, cameras=False), tmp_path)
-    assert made == [{"image_size": 64, "render": False}]
+    assert made == [{"image_size": 64, "render": False, "training_tasks": True}]
     assert build.BuildConfig(suite="spatial", demos_per_task=2, cameras=False).name == "spatial_lowdim"
 
 

@@ -255,15 +255,10 @@ def default_member_dirs(configs: Sequence[TrainConfig], workdir: str | pathlib.P
     return [pathlib.Path(workdir) / f"member{index:02d}_seed{config.seed}" for index, config in enumerate(configs)]
 
 
-def train_population(
-    configs: Sequence[TrainConfig],
-    workdirs: Sequence[str | pathlib.Path] | None = None,
-    resume: bool = False,
-) -> list[pathlib.Path]:
-    """Trains every config as one member of a population (one program); returns the member run directories,
-    each what :func:`mee_jax.training.loop.train` writes for one run (plus :data:`STOPPED_FILE` for a member
-    stopped on a non-finite step)."""
-    objective = population_objective(configs)
+def _member_run_dirs(configs: Sequence[TrainConfig], workdirs: Sequence[str | pathlib.Path] | None,
+                     resume: bool) -> list[pathlib.Path]:
+    """The members' run directories, checked against their configs (as :func:`mee_jax.training.loop.train`
+    checks one) and created."""
     if workdirs is None and resume:
         raise ValueError("--resume needs the --workdir of the population to continue")
     workdirs = default_member_dirs(configs, None) if workdirs is None else [pathlib.Path(w) for w in workdirs]
@@ -273,6 +268,57 @@ def train_population(
     run_dirs = [single._checked_run_dir(config, workdir, resume) for config, workdir in zip(configs, workdirs)]
     for run_dir in run_dirs:
         single._make_run_dir(run_dir)
+    return run_dirs
+
+
+def _resumed_states(states: list[TrainState], managers: Sequence, active: np.ndarray,
+                    resume: bool) -> tuple[list[TrainState], int]:
+    """(the members' states, the step to start at): the initial ``states`` at step 0, or with ``resume`` every
+    active member restored at its members' latest common checkpoint. A stopped member keeps its initial state,
+    masked: it is never saved again."""
+    start_step = _resume_step([m for m, alive in zip(managers, active) if alive]) if resume and active.any() else 0
+    if start_step == 0:
+        return states, 0
+    print(f"resuming the population of {len(states)} at step {start_step}")
+    return [checkpoint.restore(manager, state, step=start_step)[0] if alive else state
+            for manager, state, alive in zip(managers, states, active)], start_step
+
+
+def _validate_members(validator: Callable, state: TrainState, active: np.ndarray, run_dirs: Sequence[pathlib.Path],
+                      final: bool) -> list[dict]:
+    """Each active member's held-out metrics (empty for the others); at the ``final`` step each also saves its
+    held-out error vectors, as a single run does."""
+    held_out = [{} for _ in run_dirs]
+    for index in np.flatnonzero(active):
+        params = jax.tree.map(lambda leaf, i=index: leaf[i], deployed_params(state))
+        vectors = [] if final else None
+        held_out[index] = validator(params, vectors)
+        if vectors:
+            np.save(run_dirs[index] / single.HELD_OUT_ERRORS_FILE, vectors[0].astype(np.float32))
+    return held_out
+
+
+def _log_members(writers: Sequence[MetricsWriter], logged: list[dict], metrics: dict, held_out: list[dict],
+                 active: np.ndarray, step: int, examples_per_s: float) -> None:
+    """Writes each active member's row of the host ``metrics`` (and its held-out metrics) at ``step`` − 1, and
+    keeps it in ``logged`` for the run's summary."""
+    for index in np.flatnonzero(active):
+        row = {key: float(value[index]) for key, value in metrics.items() if key != "finite"}
+        row["examples_per_s"] = examples_per_s
+        logged[index] = row | held_out[index]
+        writers[index].write(step - 1, logged[index])
+
+
+def train_population(
+    configs: Sequence[TrainConfig],
+    workdirs: Sequence[str | pathlib.Path] | None = None,
+    resume: bool = False,
+) -> list[pathlib.Path]:
+    """Trains every config as one member of a population (one program); returns the member run directories,
+    each what :func:`mee_jax.training.loop.train` writes for one run (plus :data:`STOPPED_FILE` for a member
+    stopped on a non-finite step)."""
+    objective = population_objective(configs)
+    run_dirs = _member_run_dirs(configs, workdirs, resume)
     dataset_dir, datas, policy, validator, total_steps, mesh = _prepare_members(configs)
     first = configs[0]
     for config, data, run_dir in zip(configs, datas, run_dirs):
@@ -288,15 +334,10 @@ def train_population(
     states = [initialise(key, {k: v[:1] for k, v in next(data.loader.from_batch(0)).items()})
               for key, data in zip(base_keys, datas)]
     active = np.array([not _stopped(run_dir) for run_dir in run_dirs])
-    # A stopped member keeps its initial state, masked: it is never saved again.
-    start_step = _resume_step([m for m, alive in zip(managers, active) if alive]) if resume and active.any() else 0
-    if start_step > 0:
-        states = [checkpoint.restore(manager, state, step=start_step)[0] if alive else state
-                  for manager, state, alive in zip(managers, states, active)]
-        if start_step >= total_steps:
-            print(f"the population of {len(configs)} finished all {total_steps} steps already: nothing to resume")
-            return run_dirs
-        print(f"resuming the population of {len(configs)} at step {start_step}")
+    states, start_step = _resumed_states(states, managers, active, resume)
+    if start_step >= total_steps:
+        print(f"the population of {len(configs)} finished all {total_steps} steps already: nothing to resume")
+        return run_dirs
     shared_weights, varying_weights = member_weights(configs, total_steps)
     options = StepOptions.for_run(first, total_steps, learning_rate,
                                   coupling_tasks=tuple(datas[0].regime_record.get("majority_tasks", ())))
@@ -351,21 +392,11 @@ def train_population(
             held_out = [{} for _ in configs]
             if validating:
                 check_finite(*unchecked)
-                for index in np.flatnonzero(active):
-                    params = jax.tree.map(lambda leaf, i=index: leaf[i], deployed_params(state))
-                    vectors = [] if step == total_steps else None
-                    held_out[index] = validator(params, vectors)
-                    if vectors:
-                        np.save(run_dirs[index] / single.HELD_OUT_ERRORS_FILE, vectors[0].astype(np.float32))
+                held_out = _validate_members(validator, state, active, run_dirs, final=step == total_steps)
             if step % first.log_every == 0 or step == total_steps:
                 check_finite(*unchecked)
-                host = jax.device_get(metrics)
-                elapsed = time.perf_counter() - window_start
-                for index in np.flatnonzero(active):
-                    row = {key: float(value[index]) for key, value in host.items() if key != "finite"}
-                    row["examples_per_s"] = window_steps * first.batch_size / elapsed
-                    logged[index] = row | held_out[index]
-                    writers[index].write(step - 1, logged[index])
+                rate = window_steps * first.batch_size / (time.perf_counter() - window_start)
+                _log_members(writers, logged, jax.device_get(metrics), held_out, active, step, rate)
                 window_start, window_steps = time.perf_counter(), 0
             elif validating:
                 for index in np.flatnonzero(active):
