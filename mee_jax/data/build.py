@@ -371,7 +371,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--suite", required=True, help="task suite: spatial, object, goal or long")
+    parser.add_argument("--suite", required=True, help="task suite: spatial, object, goal, long or bridge")
     parser.add_argument("--demos-per-task", type=int, default=50)
     parser.add_argument(
         "--out", type=pathlib.Path, default=cache_dir() / "datasets", help="dataset root directory"
