@@ -17,6 +17,9 @@
 # REGIMES [standard],
 # ARMS [mse tmee variance tmee:match_gradient_scale=true], PRIMARY [tmee:mse tmee:variance
 # tmee:tmee_match_gradient_scaleTrue], EXTRA_SETS [more --set FIELD=VALUE words], PYTHON [python3].
+# The copied tree has no .git: set MEE_JAX_COMMIT to the commit it was copied from, or the runs record
+# "unknown". EXTRA_SETS="physics=c" evaluates (and builds the dataset) with MuJoCo C on the host's cores, as a CPU
+# study does; the results then merge with a CPU study's (mee_jax.study.results).
 # Without nvidia-smi (a CPU) it runs with the current Python environment: a dry run, e.g.
 #   OUT=/some/dir PRESET=demo STEPS=20 DEMOS=10 TRIALS=1 JOBS=1 bash bench/gpu_study.sh 900
 set -u

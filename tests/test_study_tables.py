@@ -105,3 +105,29 @@ def test_code_commit_outside_a_checkout_is_the_senders(monkeypatch):
     assert results.code_commit() == "unknown"
     monkeypatch.setenv("MEE_JAX_COMMIT", "0123abc")
     assert results.code_commit() == "0123abc"
+
+
+def test_files_of_one_study_may_differ_in_the_engine_named_but_a_regime_has_one(tmp_path):
+    """A results file made on a GPU names physics c in its base config where a CPU's leaves it None (the
+    machine's default, C there): the files still merge. Runs of one regime that record different evaluation
+    engines are refused; a study's other fields (steps) still have to agree."""
+    first = json.loads((FIXTURE / "study.json").read_text())
+    gpu = json.loads(json.dumps(first))
+    gpu["base_config"]["physics"] = "c"
+    for run in gpu["runs"]:
+        run["seed"] += 100  # other seeds: new runs
+        run["physics"] = "c"
+    (tmp_path / "study.json").write_text(json.dumps(first))
+    (tmp_path / "study_gpu.json").write_text(json.dumps(gpu))
+    merged = merge_results(tables.results_files(tmp_path))
+    assert len(merged["runs"]) == 2 * len(first["runs"])
+    mixed = json.loads(json.dumps(gpu))
+    mixed["runs"][0]["physics"] = "mjx"
+    (tmp_path / "study_gpu.json").write_text(json.dumps(mixed))
+    with pytest.raises(ValueError, match="different physics engines"):
+        merge_results(tables.results_files(tmp_path))
+    other = json.loads(json.dumps(gpu))
+    other["base_config"]["steps"] = 1
+    (tmp_path / "study_gpu.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="base_config differs"):
+        merge_results(tables.results_files(tmp_path))

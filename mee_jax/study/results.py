@@ -16,12 +16,18 @@ so seeds accumulate. Schema :data:`SCHEMA`::
                "config": {"objective.loss": "tmee", "seed": 3, "data.seed": 3, ...},  # fields unlike base_config
                "task_successes": [3, 5, ...], "task_trials": [5, 5, ...],  # fixed initial states, per task
                "held_out": {"val_mse": 0.012, "val_entropy": -3.1},
-               "gradient_scale": 2.4}]}             # r of match_gradient_scale runs, else null
+               "gradient_scale": 2.4,               # r of match_gradient_scale runs, else null
+               "physics": "c"}]}                    # the evaluation's engine (absent in older files)
 
 A run's ``config`` names the fields that differ from ``base_config`` by their dotted names
 (:meth:`TrainConfig.differences`); files naming them in the flat layout of ``config.json`` (``loss``,
 ``data_seed``) are read as those dotted names. Nothing in it depends on wall time or on the machine's paths, so a
 resumed study writes the same file.
+
+Files of one study may differ in the base config's ``physics`` (None picks the machine's engine: MuJoCo C on a
+CPU, MJX on an accelerator; a GPU run names ``c`` to match a CPU one): that is where a run was made, not what it
+is, and each run records the engine it was evaluated with. Two runs of one regime evaluated with different
+engines are refused, since the regime's seed pairs would compare engines as well as objectives.
 """
 
 from __future__ import annotations
@@ -40,6 +46,8 @@ RESULTS_FILE = "results.json"
 PROVENANCE_FILE = "provenance.json"
 # The keys a merged file must agree on with the others (the runs may differ).
 _SHARED_KEYS = ("suite", "trials", "eval_seed", "base_config")
+# Base-config fields that say where a study ran rather than what it is (module docstring).
+_MACHINE_FIELDS = ("physics",)
 
 
 def code_commit() -> str:
@@ -72,7 +80,8 @@ def run_record(cell: RunSpec, run_dir: pathlib.Path, base: TrainConfig) -> dict 
     if not summary_path.exists() or not eval_path.exists():
         return None
     final = json.loads(summary_path.read_text())["final"]
-    tasks = json.loads(eval_path.read_text())["suites"][cell.config.suite]["tasks"]
+    evaluation = json.loads(eval_path.read_text())["suites"][cell.config.suite]
+    tasks = evaluation["tasks"]
     provenance = run_dir / PROVENANCE_FILE
     return {
         "regime": cell.regime.name,
@@ -84,6 +93,7 @@ def run_record(cell: RunSpec, run_dir: pathlib.Path, base: TrainConfig) -> dict 
         "task_trials": [task["trials"] for task in tasks],
         "held_out": {key: final[key] for key in ("val_mse", "val_entropy") if key in final},
         "gradient_scale": final.get("base_scale"),
+        **({"physics": evaluation["physics"]} if "physics" in evaluation else {}),
     }
 
 
@@ -134,10 +144,11 @@ def finished_elsewhere(spec: StudySpec, files: list[pathlib.Path], *, trials: in
     config is not its cell's, naming the file, the key and both values."""
     cells = {cell.key: cell for cell in spec.runs()}
     expected = _as_json({"suite": spec.base.suite, "trials": trials, "eval_seed": eval_seed,
-                         "base_config": spec.base.to_dict()})
+                         "base_config": _study_fields(spec.base.to_dict())})
     keys = set()
     for path in files:
         content = _read_results(path)
+        content = {**content, "base_config": _study_fields(content.get("base_config") or {})}
         for name, value in expected.items():
             if content.get(name) != value:
                 raise StudySpecError(f"{path}: {name} is {content.get(name)!r} there and {value!r} in this study, "
@@ -152,6 +163,11 @@ def finished_elsewhere(spec: StudySpec, files: list[pathlib.Path], *, trials: in
                 raise StudySpecError(f"{path}: run {key} was trained with {recorded}, this study's cell is {wanted}")
             keys.add(key)
     return frozenset(keys)
+
+
+def _study_fields(base_config: dict) -> dict:
+    """``base_config`` without :data:`_MACHINE_FIELDS`."""
+    return {name: value for name, value in base_config.items() if name not in _MACHINE_FIELDS}
 
 
 def _as_json(value: object) -> object:
@@ -184,7 +200,10 @@ def merge_results(files: list[pathlib.Path]) -> dict:
         if merged is None:
             merged = {**content, "runs": [], "sources": []}
         for key in (*_SHARED_KEYS, "primary"):
-            if content[key] != merged[key]:
+            mine, theirs = content[key], merged[key]
+            if key == "base_config":
+                mine, theirs = _study_fields(mine), _study_fields(theirs)
+            if mine != theirs:
                 raise ValueError(f"{path}: {key} differs from that of {files[0]}; results of different studies "
                                  "cannot be merged")
         merged["arms"] += [arm for arm in content["arms"] if arm not in merged["arms"]]
@@ -199,5 +218,18 @@ def merge_results(files: list[pathlib.Path]) -> dict:
                 continue
             seen[key] = run
             merged["runs"].append(run)
+    _check_one_engine_per_regime(merged["runs"])
     merged.pop("command")
     return merged
+
+
+def _check_one_engine_per_regime(runs: list[dict]) -> None:
+    """Refuses a regime whose runs record different evaluation engines (runs that record none are not checked)."""
+    engines: dict[str, set] = {}
+    for run in runs:
+        if "physics" in run:
+            engines.setdefault(run["regime"], set()).add(run["physics"])
+    for regime, found in engines.items():
+        if len(found) > 1:
+            raise ValueError(f"regime {regime}: runs evaluated with different physics engines ({sorted(found)}); "
+                             "its seed pairs would compare engines as well as objectives")
