@@ -131,3 +131,18 @@ def test_files_of_one_study_may_differ_in_the_engine_named_but_a_regime_has_one(
     (tmp_path / "study_gpu.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="base_config differs"):
         merge_results(tables.results_files(tmp_path))
+
+
+def test_counts_list_the_runs_per_regime_and_arm_without_their_outcomes(tmp_path, capsys):
+    """--counts on the fixture (2 seeds of 4 arms in 2 regimes, one commit): 2 runs per cell, 8 per regime,
+    and no success figure; it writes no file."""
+    shutil.copy(FIXTURE / "study.json", tmp_path / "study.json")
+    tables.main([str(tmp_path), "--counts"])
+    printed = capsys.readouterr().out.splitlines()
+    assert printed == [
+        "| regime | mse | tmee | tmee_match_gradient_scaleTrue | tmee_alpha1 | runs | commits |",
+        "|---|---|---|---|---|---|---|",
+        "| standard | 2 | 2 | 2 | 2 | 8 | 0123456 |",
+        "| few_shot=0.2 | 2 | 2 | 2 | 2 | 8 | 0123456 |",
+    ]
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["study.json"]

@@ -284,7 +284,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-figures", action="store_true", help="write the tables only")
     parser.add_argument("--check", action="store_true",
                         help="write nothing; fail if DIR/tables.md differs from what the results give")
+    parser.add_argument("--counts", action="store_true",
+                        help="print the finished runs per regime, arm and commit, and nothing of their outcomes "
+                             "(a pre-registered study's progress before its analysis)")
     return parser
+
+
+def run_counts(results: dict) -> str:
+    """A markdown table of the merged ``results``' runs per regime and arm, with the commits that made them; it
+    reads no outcome."""
+    arms = results["arms"]
+    lines = ["| regime | " + " | ".join(arms) + " | runs | commits |", "|---" * (len(arms) + 3) + "|"]
+    for regime in results["regimes"]:
+        runs = [run for run in results["runs"] if run["regime"] == regime]
+        counts = [sum(run["arm"] == arm for run in runs) for arm in arms]
+        commits = sorted({run["commit"][:7] for run in runs})
+        lines.append(f"| {regime} | " + " | ".join(map(str, counts)) + f" | {len(runs)} | {', '.join(commits)} |")
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -293,6 +309,9 @@ def main(argv: list[str] | None = None) -> None:
         results = merge_results(results_files(args.directory))
     except (ValueError, OSError, KeyError) as error:
         sys.exit(f"mee_jax.study.tables: error: {error}")
+    if args.counts:
+        print(run_counts(results))
+        return
     analysis = analyse(results)
     target = args.directory / TABLES_FILE
     if args.check:
