@@ -5,7 +5,8 @@ the two cameras, plus the cameras alone, compile times, and MuJoCo C stepping th
     python -m bench.envs --batches 1,64 --steps 10 --out /tmp/envs_cpu.md  # a small CPU run
     python -m bench.envs --suites goal,long --batches 1 --steps 5           # the articulated scenes only
 
-A control step is 0.05 s of simulated time = 10 physics steps; actions are uniform random in [-1, 1]^7.
+A control step is 0.05 s of simulated time = 10 physics steps (Bridge: 0.2 s = 40); actions are uniform random in
+[-1, 1]^7.
 Anchor (MuJoCo Playground, PandaPickCubeCartesian, RTX 4090, 1024 envs): ~64k env steps/s state-only, ~37k with
 64-px rendering.
 """
@@ -110,7 +111,7 @@ def main() -> None:
     device = jax.devices()[0]
     header = (f"Device: {device.platform} — {device.device_kind} (jax {jax.__version__}, mujoco {mujoco.__version__}, "
               f"{platform.processor() or platform.machine()}); {args.image_size}×{args.image_size} cameras; "
-              f"1 control step = 10 physics steps.\n")
+              f"1 control step = 10 physics steps (Bridge: 40, at its 5 Hz).\n")
     rows = ["| suite | what | batch | compile (s) | control steps/s | physics steps/s |",
             "|---|---|---:|---:|---:|---:|"]
 
@@ -125,7 +126,8 @@ def main() -> None:
         c_rate = bench_mujoco_c(state_only)
         emit(f"| {suite} | MuJoCo C, 1 thread | 1 | – | {c_rate / state_only.substeps:,.0f} | {c_rate:,.0f} |")
         for batch in map(int, args.batches.split(",")):
-            for label, env in (("physics + 2 cameras", rendered), ("physics only", state_only)):
+            cameras = f"{len(rendered.cameras)} camera{'s' if len(rendered.cameras) > 1 else ''}"
+            for label, env in ((f"physics + {cameras}", rendered), ("physics only", state_only)):
                 try:
                     compile_seconds, rate = bench_steps(env, batch, args.steps, args.repeats)
                     emit(f"| {suite} | MJX {label} | {batch} | {compile_seconds:.1f} | {rate:,.0f} | "
@@ -134,9 +136,9 @@ def main() -> None:
                     emit(f"| {suite} | MJX {label} | {batch} | – | failed: {type(error).__name__} | – |")
             try:
                 compile_seconds, frames = bench_cameras(rendered, batch, args.repeats)
-                emit(f"| {suite} | 2 cameras only (frames/s) | {batch} | {compile_seconds:.1f} | {frames:,.0f} | – |")
+                emit(f"| {suite} | {cameras} only (frames/s) | {batch} | {compile_seconds:.1f} | {frames:,.0f} | – |")
             except OUT_OF_MEMORY as error:
-                emit(f"| {suite} | 2 cameras only | {batch} | – | failed: {type(error).__name__} | – |")
+                emit(f"| {suite} | {cameras} only | {batch} | – | failed: {type(error).__name__} | – |")
     table = header + "\n" + "\n".join(rows) + "\n"
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
