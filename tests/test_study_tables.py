@@ -146,3 +146,8 @@ def test_counts_list_the_runs_per_regime_and_arm_without_their_outcomes(tmp_path
         "| few_shot=0.2 | 2 | 2 | 2 | 2 | 8 | 0123456 |",
     ]
     assert sorted(path.name for path in tmp_path.iterdir()) == ["study.json"]
+
+
+def test_the_committed_bridge_tables_are_what_its_results_give():
+    """docs/results/bridge/tables.md is generated from its study.json, not typed."""
+    tables.main([str(pathlib.Path(__file__).parents[1] / "docs" / "results" / "bridge"), "--check"])
