@@ -32,11 +32,11 @@ show_stage_log() { grep -v -i "warp\|warning" "$1" | tail -n 25; }
 for stage in "$@"; do
   case $stage in
     losses)
-      # Blocks of 2^24 to 2^28 pairs beside the default 2^22: a GPU may want larger ones than the CPU's 2^18.
+      # Blocks of 2^22, 2^24 and 2^28 pairs beside the default 2^26 (losses_gpu.md: 2^28 ran out of memory at N = 65,536).
       run_stage losses_a python3 bench/losses.py --sizes 3200,12800,65536 --repeats 5 --out "$out/losses_gpu.md" \
-        --block-pairs 16777216,67108864,268435456
+        --block-pairs 4194304,16777216,268435456
       run_stage losses_b python3 bench/losses.py --sizes 1000000 --repeats 1 --max-dense 65536 \
-        --block-pairs 67108864,268435456 --out "$out/losses_gpu.md";;
+        --block-pairs 4194304,268435456 --out "$out/losses_gpu.md";;
     envs)
       run_stage envs python3 -m bench.envs --suites spatial,object,goal,long --batches 1,1024,4096 --steps 20 \
         --repeats 2 --out "$out/envs_gpu.md";;

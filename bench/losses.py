@@ -148,16 +148,24 @@ def device_memory_bytes() -> float:
 
 def interleaved_medians(runs: dict, repeats: int) -> dict:
     """Median seconds of each warmed-up ``run`` over ``repeats`` rounds, one call of each per round, so that every
-    form sees the same machine load (this CPU is shared)."""
-    for run in runs.values():
-        run()  # warm up
+    form sees the same machine load (this CPU is shared). A form whose warm-up runs out of device memory (the
+    compiler's footprint can undercount what the allocator asks for) gets None, reported as "OOM"."""
+    out_of_memory = {}
+    for name, run in list(runs.items()):
+        try:
+            run()  # warm up
+        except jax.errors.JaxRuntimeError as error:
+            if "RESOURCE_EXHAUSTED" not in str(error):
+                raise
+            out_of_memory[name] = None
+            del runs[name]
     times = {name: [] for name in runs}
     for _ in range(repeats):
         for name, run in runs.items():
             start = time.perf_counter()
             run()
             times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(samples) for name, samples in times.items()}
+    return out_of_memory | {name: statistics.median(samples) for name, samples in times.items()}
 
 
 def compile_jax(loss, errors: np.ndarray, memory_limit: float, predicted: float):

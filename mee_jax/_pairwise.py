@@ -52,10 +52,12 @@ pair beyond float32's range (d = inf, P = 0) adds 0 to Σ P d, not 0 · inf. The
 products too: Σ_i r_i‖x_i‖² + Σ_j c_j‖y_j‖² − 2 Σ_i x_iᵀ(P y)_i, which is off by ~ε·Σ_i r_i‖x_i‖² (a large
 relative error of ∂L/∂σ where Σ P d is itself tiny, as when every pair but the self-pairs underflows).
 
-Block size: about 2²² pairs per block; on a CPU about 2¹⁸ (a (block, M) float32 matrix of 1 MiB stays in a core's
-cache; 2²² pairs was 1.4–2× slower there), in 32 to 128 rows (N = 512 in one block of 512 rows was ~1.3× slower
-than in blocks of 128, N = 32,768 in blocks of 8 rows ~1.2× slower than of 32; measured on the shared 2-core CPU,
-so these are coarse optima).
+Block size: about 2²⁶ pairs per block on an accelerator; on a CPU about 2¹⁸ (a (block, M) float32 matrix of
+1 MiB stays in a core's cache; 2²² pairs was 1.4–2× slower there), in 32 to 128 rows (N = 512 in one block of 512
+rows was ~1.3× slower than in blocks of 128, N = 32,768 in blocks of 8 rows ~1.2× slower than of 32; measured on the
+shared 2-core CPU, so these are coarse optima). On an H100, blocks of 2²⁶ pairs took the value and gradient 2.0×,
+1.2× and 2.2× faster than blocks of 2²² at N = 3,200, 12,800 and 10⁶ (``bench/results/losses_gpu.md``); 2²⁸
+pairs ran out of memory at N = 65,536.
 """
 
 from __future__ import annotations
@@ -69,9 +71,9 @@ import jax.numpy as jnp
 Method = Literal["auto", "dense", "blockwise", "gram"]
 METHODS: tuple[str, ...] = ("auto", "dense", "blockwise", "gram")
 
-# Pairs held in memory at once by a streamed form (rows × columns of one logit block): 2²² float32 = 16 MiB; on a
-# CPU about 2¹⁸ (1 MiB, which stays in a core's cache), in 32 to 128 rows (module docstring).
-_PAIRS_PER_BLOCK = 1 << 22
+# Pairs held in memory at once by a streamed form (rows × columns of one logit block): 2²⁶ float32 = 256 MiB on an
+# accelerator; on a CPU about 2¹⁸ (1 MiB, which stays in a core's cache), in 32 to 128 rows (module docstring).
+_PAIRS_PER_BLOCK = 1 << 26
 _PAIRS_PER_BLOCK_CPU = 1 << 18
 _ROWS_PER_BLOCK_CPU = (32, 128)
 
@@ -365,7 +367,7 @@ def resolve_method(method: Method) -> Method:
 
 
 def default_block_rows(n: int, m: int) -> int:
-    """Rows of x per block for N × M pairs: about 2²² pairs per block; on a CPU about 2¹⁸, in 32 to 128 rows."""
+    """Rows of x per block for N × M pairs: about 2²⁶ pairs per block; on a CPU about 2¹⁸, in 32 to 128 rows."""
     if jax.default_backend() == "cpu":
         fewest, most = _ROWS_PER_BLOCK_CPU
         return max(1, min(n, most, max(fewest, _PAIRS_PER_BLOCK_CPU // max(1, m))))
