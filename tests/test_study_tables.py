@@ -151,3 +151,25 @@ def test_counts_list_the_runs_per_regime_and_arm_without_their_outcomes(tmp_path
 def test_the_committed_bridge_tables_are_what_its_results_give():
     """docs/results/bridge/tables.md is generated from its study.json, not typed."""
     tables.main([str(pathlib.Path(__file__).parents[1] / "docs" / "results" / "bridge"), "--check"])
+
+
+def test_power_prints_the_stopping_rule_and_no_outcome(tmp_path, capsys):
+    """--power on the fixture: standard T-MEE − MSE has differences 2/8, 1/8, 1/8 (SD 0.0722 over 3 pairs); its
+    power for 10 points is the noncentral-t tail computed here with SciPy. No mean difference or p-value is
+    printed, the median of the four powers decides (below 0.8: add seeds), and no file is written."""
+    directory = tmp_path / "study"
+    shutil.copytree(FIXTURE, directory)
+    before = sorted(path.name for path in directory.iterdir())
+    tables.main([str(directory), "--power"])
+    printed = capsys.readouterr().out
+    std = np.std([2 / 8, 1 / 8, 1 / 8], ddof=1)
+    critical = stats.t.ppf(0.975, 2)
+    noncentrality = 0.10 / (std / np.sqrt(3))
+    power = stats.nct.sf(critical, 2, noncentrality) + stats.nct.cdf(-critical, 2, noncentrality)
+    assert f"| standard | tmee − mse | 3 | {power:.3g} |" in printed
+    assert "+16.7" not in printed and "p =" not in printed and "p (" not in printed
+    rows = [line for line in printed.splitlines() if line.startswith(("| standard", "| few_shot"))]
+    powers = [float(line.split("|")[-2]) for line in rows]
+    assert len(powers) == 4
+    assert f"Median power over 4 primary comparisons: {np.median(powers):.2f}, below 0.8: add 5 seeds" in printed
+    assert sorted(path.name for path in directory.iterdir()) == before

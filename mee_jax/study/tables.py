@@ -28,6 +28,8 @@ TABLES_FILE = "tables.md"
 # The difference the plan's power is computed for: 10 points of success rate.
 POWER_EFFECT = 0.10
 LEVEL = 0.05
+# The plan's stopping rule (docs/study_plan.md §5): below this median power, seeds are added once.
+POWER_TARGET = 0.8
 
 
 def results_files(directory: pathlib.Path) -> list[pathlib.Path]:
@@ -287,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--counts", action="store_true",
                         help="print the finished runs per regime, arm and commit, and nothing of their outcomes "
                              "(a pre-registered study's progress before its analysis)")
+    parser.add_argument("--power", action="store_true",
+                        help="print the stopping rule's check (each primary comparison's pairs and power for a "
+                             "10-point difference, their median, the decision) and no difference or p-value")
     return parser
 
 
@@ -303,6 +308,31 @@ def run_counts(results: dict) -> str:
     return "\n".join(lines)
 
 
+def stopping_rule(results: dict) -> str:
+    """The plan's §5 check (docs/study_plan.md): per primary comparison its pairs and the achieved power of a
+    two-sided paired t-test for a 10-point difference, their median, and the rule's decision. It shows no
+    difference, interval or p-value, so it can be read before the analysis it decides on."""
+    rates = success_by_seed(results)
+    lines = ["| regime | comparison | pairs | power, 10 points |", "|---|---|---:|---:|"]
+    powers = []
+    for regime in results["regimes"]:
+        arms = rates.get(regime, {})
+        for treatment, reference in results["primary"]:
+            treated, referred = arms.get(treatment, {}), arms.get(reference, {})
+            seeds = sorted(set(treated) & set(referred))
+            std = t_interval([treated[s] - referred[s] for s in seeds])["std"] if seeds else math.nan
+            power = paired_t_power(POWER_EFFECT, std, len(seeds), LEVEL)
+            if not math.isnan(power):
+                powers.append(power)
+            lines.append(f"| {regime} | {treatment} − {reference} | {len(seeds)} | {_p(power)} |")
+    if not powers:
+        return "\n".join(lines + ["", "No primary comparison has two pairs yet."])
+    median = float(np.median(powers))
+    decision = (f"below {POWER_TARGET}: add 5 seeds to every arm and regime, once (§5)" if median < POWER_TARGET
+                else f"at least {POWER_TARGET}: no seeds are added (§5)")
+    return "\n".join(lines + ["", f"Median power over {len(powers)} primary comparisons: {median:.2f}, {decision}."])
+
+
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
@@ -311,6 +341,9 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"mee_jax.study.tables: error: {error}")
     if args.counts:
         print(run_counts(results))
+        return
+    if args.power:
+        print(stopping_rule(results))
         return
     analysis = analyse(results)
     target = args.directory / TABLES_FILE
