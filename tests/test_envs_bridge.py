@@ -266,10 +266,10 @@ def test_expert_succeeds_under_mujoco_c(task):
 @pytest.mark.slow
 def test_experts_succeed_and_mjx_follows_mujoco_c_on_the_same_controls():
     """Expert episodes in MJX (grid episode 0 of Put Carrot, Stack Cube and Put Eggplant; Put Spoon is asserted
-    under MuJoCo C above, its MJX rate is not measured, docs/bridge.md); then MuJoCo C replays the first control
-    steps of each from the same initial state with the controller's own joint targets, and the TCP follows the
-    same path (before any contact, the two simulators differ only numerically). One episode per task keeps the
-    MJX batch, whose cost on a CPU grows with it, small."""
+    under MuJoCo C above; every grid episode of every task under MJX is in docs/bridge.md); then MuJoCo C replays
+    the first control steps of each from the same initial state with the controller's own joint targets, and the
+    TCP follows the same path (before any contact, the two simulators differ only numerically). One episode per
+    task keeps the MJX batch, whose cost on a CPU grows with it, small."""
     from envs import experts
     from envs.rollout import rollout
 
