@@ -10,6 +10,10 @@ The analysis is the one of docs/study_plan.md: success per run is the share of i
 two arms are compared by the per-seed difference (paired by seed, per regime), with its Student-t 95% interval, the
 paired t-test, Holm's correction over the *primary* comparisons (the results' ``primary`` pairs, in every
 regime), and beside it the exact sign test. Other comparisons against MSE are listed as secondary, uncorrected.
+
+Two flags read a study before its analysis without showing an outcome: ``--counts`` (the finished runs per regime,
+arm and commit) and ``--power`` (the plan's stopping rule: each primary comparison's power for a 10-point
+difference, their median, whether seeds are added).
 """
 
 from __future__ import annotations
