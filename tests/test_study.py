@@ -391,3 +391,18 @@ def test_a_study_continued_elsewhere_skips_the_runs_of_its_first_results_file(tm
     changed.write_text(json.dumps(recorded))
     refused = continue_with(changed)
     assert refused.returncode != 0 and "run standard/mse/seed0 was trained with" in refused.stderr
+
+
+def test_the_recorded_command_names_no_machine_path(tmp_path, monkeypatch):
+    """--out becomes OUT; an absolute --finished-in path reads from the working directory, or by its file name
+    when it lies elsewhere; relative paths and other words are kept."""
+    from mee_jax.study.__main__ import _command
+
+    monkeypatch.chdir(tmp_path)
+    inside = str(tmp_path / "docs" / "results" / "study_a.json")
+    outside = "/elsewhere/results/study_b.json"
+    recorded = _command(["--out", str(tmp_path / "run"), "--seeds", "15", "--finished-in", inside, outside,
+                         "relative/study_c.json"])
+    assert recorded == ("python -m mee_jax.study --out OUT --seeds 15 --finished-in docs/results/study_a.json "
+                        "study_b.json relative/study_c.json")
+    assert _command(["--out=/x/y"]) == "python -m mee_jax.study --out=OUT"

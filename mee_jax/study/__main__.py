@@ -126,12 +126,25 @@ def _comparison(text: str) -> tuple[str, str]:
 
 
 def _command(argv: list[str]) -> str:
-    """The study's command line as the results record it: ``--out``'s directory (a machine's path) as OUT."""
+    """The study's command line as the results record it, naming no machine's path: ``--out``'s directory as OUT,
+    and any other absolute path (a ``--finished-in`` file) relative to the working directory, or by its file name
+    where it lies outside it."""
     shown, hide_next = [], False
     for word in argv:
-        shown.append("OUT" if hide_next else word if not word.startswith("--out=") else "--out=OUT")
+        shown.append("OUT" if hide_next else "--out=OUT" if word.startswith("--out=") else _portable(word))
         hide_next = word == "--out"
     return " ".join(["python -m mee_jax.study", *(shlex.quote(word) for word in shown)])
+
+
+def _portable(word: str) -> str:
+    """An absolute path as it reads from the working directory (its file name if outside); other words as they are."""
+    if not os.path.isabs(word):
+        return word
+    path = pathlib.Path(word)
+    try:
+        return str(path.relative_to(pathlib.Path.cwd()))
+    except ValueError:
+        return path.name
 
 
 if __name__ == "__main__":
