@@ -322,13 +322,11 @@ def stopping_rule(results: dict) -> str:
     for regime in results["regimes"]:
         arms = rates.get(regime, {})
         for treatment, reference in results["primary"]:
-            treated, referred = arms.get(treatment, {}), arms.get(reference, {})
-            seeds = sorted(set(treated) & set(referred))
-            std = t_interval([treated[s] - referred[s] for s in seeds])["std"] if seeds else math.nan
-            power = paired_t_power(POWER_EFFECT, std, len(seeds), LEVEL)
+            comparison = compare(arms.get(treatment, {}), arms.get(reference, {}))  # its outcome is not shown
+            pairs, power = (len(comparison["seeds"]), comparison["power"]) if comparison else (0, math.nan)
             if not math.isnan(power):
                 powers.append(power)
-            lines.append(f"| {regime} | {treatment} − {reference} | {len(seeds)} | {_p(power)} |")
+            lines.append(f"| {regime} | {treatment} − {reference} | {pairs} | {_p(power)} |")
     if not powers:
         return "\n".join(lines + ["", "No primary comparison has two pairs yet."])
     median = float(np.median(powers))
