@@ -18,6 +18,7 @@ import pytest
 from mee_jax.batch import TOKEN_LENGTH, synthetic_batch
 from mee_jax.losses import Objective
 from mee_jax.models import VLA_POLICIES, example_batch, make_policy, parameter_count
+from mee_jax.models.policy import observation_of
 from mee_jax.models.vla import backbone, flow, oft, pi0
 from mee_jax.training.config import TrainConfig, parse_args
 from mee_jax.training.step import with_l1_base
@@ -302,6 +303,20 @@ def test_masked_chunk_steps_do_not_reach_the_kept_errors():
     changed_errors, _ = policy.errors(params, changed, KEY)
     kept = np.asarray(kept)
     np.testing.assert_allclose(np.asarray(changed_errors)[kept], np.asarray(errors)[kept], atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["vla_gr00t", "vla_pi0", "vla_dual"])
+def test_flow_heads_tell_chunk_steps_apart(name):
+    """The same noisy action at every chunk step: the velocities of the steps differ. The action tokens attend
+    to each other bidirectionally, so a head without per-step positions would give every step the same one."""
+    policy = miniature(name)
+    batch = batch_of(policy)
+    params = policy.init(KEY, batch)
+    c = policy.config
+    noisy = jnp.broadcast_to(jax.random.normal(KEY, (c.repeats, 3, 1, c.model_action_dim)),
+                             (c.repeats, 3, c.chunk, c.model_action_dim))
+    velocity = np.asarray(policy.module.apply(params, observation_of(batch), noisy, jnp.full((c.repeats, 3), 0.5)))
+    assert np.abs(velocity[:, :, 0] - velocity[:, :, 1]).max() > 1e-4
 
 
 # --- learning ---------------------------------------------------------------------------------------------------

@@ -6,7 +6,9 @@ values of backbone layer i over the image/object and instruction tokens together
 run as one transformer of two weight sets. The blocks follow openpi: [observation | instruction] is block 0 (it
 attends among itself only, so the backbone runs once and its keys and values serve every Euler step), the state
 token block 1, the K action tokens block 2 (they see everything). Each action token is the noisy action mixed
-with the flow time by an MLP. Actions are zero-padded to ``action_pad_dim`` (openpi pads to 32); the velocity
+with the flow time by an MLP, plus a learned position per chunk step: the action tokens attend to each other
+bidirectionally, so without positions the expert could not tell chunk step k from any other (openpi's tokens
+carry their sequence positions through RoPE). Actions are zero-padded to ``action_pad_dim`` (openpi pads to 32); the velocity
 error the loss sees covers the real ``action_dim`` only. ``act`` takes 10 Euler steps from t = 1 (noise) to 0.
 """
 
@@ -102,6 +104,8 @@ class Pi0(FlowModule):
         self.state_projection = nn.Dense(c.expert_width)
         self.action_in = nn.Dense(c.expert_width)
         self.action_time = MLP((c.expert_width, c.expert_width))
+        self.action_positions = self.param("action_positions", nn.initializers.normal(0.02),
+                                           (c.chunk, c.expert_width))
         self.final_norm = nn.LayerNorm()
         self.action_out = nn.Dense(c.action_pad_dim)
 
@@ -114,7 +118,7 @@ class Pi0(FlowModule):
         c = self.config
         n, k, _ = noisy.shape
         tau = jnp.broadcast_to(timestep_embedding(1000.0 * time, c.expert_width)[:, None], (n, k, c.expert_width))
-        actions = self.action_time(jnp.concatenate([self.action_in(noisy), tau], axis=-1))
+        actions = self.action_time(jnp.concatenate([self.action_in(noisy), tau], axis=-1)) + self.action_positions
         x = jnp.concatenate([self.state_projection(context["state"])[:, None], actions], axis=1)
         mask = expert_mask(context["valid"], k)
         for layer, keys, values in zip(self.layers, context["keys"], context["values"], strict=True):
