@@ -29,9 +29,20 @@ def make(suite: str, *, image_size: int = 64, render: bool = True, training_task
     """The environment of ``suite`` (one of `SUITES`); ``render=False`` skips the cameras (black images).
     ``training_tasks``: with the tasks its datasets hold (`suite_spec`), as the dataset builder makes it."""
     spec = suite_spec(suite, training_tasks=training_tasks)
-    if suite == "bridge":
-        return BridgeEnv(spec, image_size=image_size, render=render)
-    return Env(spec, image_size=image_size, render=render)
+    return _env_class(suite)(spec, image_size=image_size, render=render)
+
+
+def _env_class(suite: str) -> type[Env]:
+    """The environment class of ``suite``: Bridge's arm, or the floating gripper of the LIBERO-style suites."""
+    return BridgeEnv if suite == "bridge" else Env
+
+
+def suite_cameras(suite: str) -> tuple[str, ...]:
+    """The observation keys of the cameras of ``suite``'s environment, without building it: ``("image",
+    "wrist_image")`` (agent view and wrist) for the LIBERO-style suites, ``("image",)`` for Bridge (one
+    third-person camera). Its datasets store these cameras and its image policies encode them."""
+    suite_spec(suite)  # an unknown suite is an error naming the suites
+    return tuple(_env_class(suite).camera_names)
 
 
 def suite_spec(suite: str, *, training_tasks: bool = False) -> SuiteSpec:
@@ -51,4 +62,4 @@ def suite_instructions(suite: str) -> list[str]:
     return suite_spec(suite).instructions
 
 
-__all__ = ["SUITES", "Env", "State", "make", "suite_instructions", "suite_spec"]
+__all__ = ["SUITES", "Env", "State", "make", "suite_cameras", "suite_instructions", "suite_spec"]

@@ -9,7 +9,8 @@ length):
 key                 dtype    shape             meaning
 ==================  =======  ================  ===========================================================
 image               uint8    (B, T, H, W, 3)   agent-view camera (absent in low-dim batches)
-wrist_image         uint8    (B, T, H, W, 3)   wrist (eye-in-hand) camera (absent in low-dim batches)
+wrist_image         uint8    (B, T, H, W, 3)   wrist (eye-in-hand) camera (absent in low-dim batches and where
+                                               the suite has none: Bridge's one camera is ``image``)
 state               float32  (B, T, S)         proprioception, normalised (S = 8: eef pos 3, eef axis-angle
                                                3, gripper finger positions 2)
 object_state        float32  (B, T, O)         object poses, fixture positions and joint positions,
@@ -32,17 +33,27 @@ from __future__ import annotations
 import numpy as np
 
 OBSERVATION_KEYS = ("image", "wrist_image", "state", "object_state", "obs_mask", "instruction_tokens")
+# Every camera a batch may hold, in the order policies encode them. A suite's environment has the first or both
+# (`envs.suite_cameras`); its datasets and image policies have the same ones.
 CAMERA_KEYS = ("image", "wrist_image")
-# What a policy observes, besides proprioception, the instruction and the masks: "rgb" the two cameras (the paper's
+# What a policy observes, besides proprioception, the instruction and the masks: "rgb" the cameras (the paper's
 # policies), "low_dim" the object state (robomimic's low_dim datasets), "rgb_low_dim" both.
 OBSERVATION_MODES = ("rgb", "low_dim", "rgb_low_dim")
 
 
-def observation_keys(mode: str) -> tuple[str, ...]:
-    """The per-step observation keys (with a history axis) a policy of observation ``mode`` reads."""
+def check_cameras(cameras: tuple[str, ...]) -> None:
+    """Refuses a camera set that is not a non-empty tuple, a subsequence of ``CAMERA_KEYS`` (the order fixes the
+    order of the policies' camera features)."""
+    if not isinstance(cameras, tuple) or not cameras or tuple(key for key in CAMERA_KEYS if key in cameras) != cameras:
+        raise ValueError(f"cameras must be a non-empty subsequence of {CAMERA_KEYS}, got {cameras!r}")
+
+
+def observation_keys(mode: str, cameras: tuple[str, ...]) -> tuple[str, ...]:
+    """The per-step observation keys (with a history axis) a policy of observation ``mode`` reads, when it
+    sees ``cameras`` (of ``CAMERA_KEYS``; unused without ``rgb``)."""
     if mode not in OBSERVATION_MODES:
         raise ValueError(f"unknown observation mode {mode!r}; expected one of {OBSERVATION_MODES}")
-    cameras = CAMERA_KEYS if "rgb" in mode else ()
+    cameras = tuple(cameras) if "rgb" in mode else ()
     objects = ("object_state",) if "low_dim" in mode else ()
     return (*cameras, "state", *objects)
 
@@ -63,8 +74,10 @@ def synthetic_batch(
     image_size: int = 32,
     vocab_size: int = 32,
     object_state_dim: int = 12,
+    cameras: tuple[str, ...] = CAMERA_KEYS,
 ) -> dict[str, np.ndarray]:
-    """A random batch that follows the contract, for tests and benchmarks of models and train steps.
+    """A random batch that follows the contract, for tests and benchmarks of models and train steps, with the
+    images of ``cameras`` (``("image",)``: a Bridge batch).
 
     The first history step of the last window is padded (masked), as at an episode start, so that code paths
     for padding are exercised.
@@ -78,9 +91,9 @@ def synthetic_batch(
     action_mask[-1, -1, k // 2 :] = False
     tokens = rng.integers(1, vocab_size, size=(b, TOKEN_LENGTH)).astype(np.int32)
     tokens[:, 12:] = 0
+    images = {key: rng.integers(0, 256, size=image_shape, dtype=np.uint8) for key in CAMERA_KEYS}
     return {
-        "image": rng.integers(0, 256, size=image_shape, dtype=np.uint8),
-        "wrist_image": rng.integers(0, 256, size=image_shape, dtype=np.uint8),
+        **{key: images[key] for key in cameras},
         "state": rng.normal(size=(b, t, STATE_DIM)).astype(np.float32),
         "object_state": rng.normal(size=(b, t, object_state_dim)).astype(np.float32),
         "obs_mask": obs_mask,

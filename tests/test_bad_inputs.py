@@ -151,12 +151,13 @@ def test_memory_floors_are_the_arrays_that_must_exist_at_once():
 
     # One rollout batch of 64 episodes of 300 steps, two 64-px RGB cameras in uint8, plus 10 × 50 × 300 steps of
     # state (8) and action (7) in float32.
-    assert memory.build_bytes(num_tasks=10, demos_per_task=50, max_steps=300, image_size=64, cameras=True,
+    assert memory.build_bytes(num_tasks=10, demos_per_task=50, max_steps=300, image_size=64, cameras=2,
                               rollout_batch=64) == 64 * 300 * 2 * 64 * 64 * 3 + 10 * 50 * 300 * 15 * 4
-    assert memory.build_bytes(num_tasks=10, demos_per_task=50, max_steps=300, image_size=64, cameras=False,
+    assert memory.build_bytes(num_tasks=10, demos_per_task=50, max_steps=300, image_size=64, cameras=0,
                               rollout_batch=64) == 10 * 50 * 300 * 15 * 4
-    assert memory.training_bytes(batch_size=8, history=4, image_size=16, images=True) == 8 * 4 * 2 * 16 * 16 * 3 * 4
-    assert memory.training_bytes(batch_size=8, history=4, image_size=16, images=False) == 0
+    assert memory.training_bytes(batch_size=8, history=4, image_size=16, cameras=2) == 8 * 4 * 2 * 16 * 16 * 3 * 4
+    assert memory.training_bytes(batch_size=8, history=4, image_size=16, cameras=1) == 8 * 4 * 16 * 16 * 3 * 4
+    assert memory.training_bytes(batch_size=8, history=4, image_size=16, cameras=0) == 0
     memory.check_fits(10, "a small thing", available=10)
     with pytest.raises(memory.InsufficientMemoryError, match=r"a big thing needs at least 2\.0 GiB, but 1\.0 GiB"):
         memory.check_fits(2 * 2**30, "a big thing", available=2**30)

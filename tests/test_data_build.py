@@ -3,7 +3,7 @@ files)."""
 
 import hashlib
 import types
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import numpy as np
@@ -27,6 +27,7 @@ class _FakeEnv:
     instructions = ("pick up the cup", "open the drawer")
     max_steps = 6
     object_state_dim = 3
+    camera_names: ClassVar[dict[str, str]] = {"image": "agentview", "wrist_image": "wrist"}
 
     def initial_states(self, task_id, num, seed):
         """qpos = (success marker, initial-state index, random); success iff the marker > 0.3."""

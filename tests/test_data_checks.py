@@ -74,7 +74,8 @@ def test_the_description_a_run_records(tmp_path):
     cameras = describe_dataset(_write(tmp_path / "rgb"))
     low_dim = describe_dataset(_write(tmp_path / "low", image_size=0))
     assert cameras["suite"] == low_dim["suite"] == "spatial"
-    assert (cameras["cameras"], cameras["image_size"], low_dim["cameras"], low_dim["image_size"]) == (True, 16, False, 0)
+    assert (cameras["cameras"], cameras["image_size"]) == (["image", "wrist_image"], 16)
+    assert (low_dim["cameras"], low_dim["image_size"]) == ([], 0)
     assert cameras["step_shapes"]["observation/image"] == cameras["step_shapes"]["observation/wrist_image"] == [16, 16, 3]
     assert cameras["step_shapes"]["action"] == [7] and cameras["step_shapes"]["observation/state"] == [8]
     assert cameras["step_shapes"]["observation/object_state"] == [SYNTHETIC_OBJECT_STATE_DIM]

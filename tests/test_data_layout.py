@@ -80,10 +80,12 @@ def test_our_layout_reads_a_libero_release_unresized(libero_dir):
 def test_a_camera_policy_refuses_a_dataset_without_a_wrist_camera(bridge_dir, libero_dir):
     directory, _ = bridge_dir
     with pytest.raises(ValueError, match=r"has no wrist_image camera \(dataset layout 'bridge'\), but the run's "
-                                         r"observation needs both cameras"):
+                                         r"observation needs the cameras of suite 'spatial', image, wrist_image"):
         check_dataset_matches(directory, suite="spatial", image_size=16, needs_cameras=True,
                               layout=LAYOUTS["bridge"])
     check_dataset_matches(directory, suite="spatial", image_size=16, needs_cameras=False, layout=LAYOUTS["bridge"])
+    # The Bridge suite has one camera, the one a Bridge release holds.
+    check_dataset_matches(directory, suite="bridge", image_size=16, needs_cameras=True, layout=LAYOUTS["bridge"])
     # A LIBERO release at 256 px fits a 16-px run: its images are resized, not compared.
     check_dataset_matches(libero_dir[0], suite="spatial", image_size=16, needs_cameras=True,
                           layout=LAYOUTS["libero"])

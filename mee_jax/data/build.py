@@ -25,6 +25,7 @@ import numpy as np
 import tqdm
 
 from mee_jax import watchdog
+from mee_jax.batch import CAMERA_KEYS
 from mee_jax.data import memory
 from mee_jax.data.cache import cache_dir
 from mee_jax.data.loader import TOKENIZER_FILENAME, save_dataset_statistics
@@ -47,7 +48,8 @@ class BuildConfig:
     filter_noops: bool = False
     attempts_factor: float = 2.0  # initial states drawn per task, as a multiple of demos_per_task
     rollout_batch: int = 64
-    cameras: bool = True  # False: a low-dimensional dataset (object state, no images; the renderer never runs)
+    cameras: bool = True  # the environment's cameras (envs.suite_cameras); False: a low-dimensional dataset
+    # (object state, no images; the renderer never runs)
     validation_fraction: float = 0.1  # the last round(fraction * demos_per_task) demos of each task are held out
     physics: str | None = None  # envs.physics: "mjx" or "c"; None: c on a CPU, mjx on an accelerator
 
@@ -146,6 +148,7 @@ def _task_episodes(
     from envs.rollout import spread_over_devices
 
     physics = physics_engines.resolve(config.physics)
+    cameras = recorded_cameras(env, config)
 
     wanted = task_demos(getattr(env, "suite", None), task_id, config.demos_per_task)
     num_states = int(np.ceil(wanted * config.attempts_factor))
@@ -181,12 +184,10 @@ def _task_episodes(
             kept += 1
             counts.kept += 1
             progress.update()
-            image, wrist_image = (
-                (trajectory[key][row, steps].astype(np.uint8) for key in ("image", "wrist_image"))
-                if config.cameras else (None, None))
+            images = {key: trajectory[key][row, steps].astype(np.uint8) if key in cameras else None
+                      for key in CAMERA_KEYS}
             yield Episode(
-                image=image,
-                wrist_image=wrist_image,
+                **images,
                 state=trajectory["state"][row, steps].astype(np.float32),
                 object_state=trajectory["object_state"][row, steps].astype(np.float32),
                 action=trajectory["action"][row, steps].astype(np.float32),
@@ -220,6 +221,12 @@ def _task_episodes(
     )
 
 
+def recorded_cameras(env: Any, config: BuildConfig) -> tuple[str, ...]:
+    """The observation keys of the cameras a build stores: those of ``env`` (its ``camera_names``: the agent
+    view and the wrist view, or Bridge's one camera), none for a low-dimensional build."""
+    return tuple(env.camera_names) if config.cameras else ()
+
+
 def generate_episodes(
     env: Any, expert_policy: Callable, rollout: Callable, config: BuildConfig, counts: BuildCounts
 ) -> Iterator[Episode]:
@@ -227,8 +234,8 @@ def generate_episodes(
 
     ``expert_policy(env, noise_scale, timing_jitter)`` and ``rollout(env, policy, initial_states, max_steps,
     rng, record=True)`` are ``envs.experts.expert_policy`` and ``envs.rollout.rollout``; the rollout result
-    has ``success`` (B,), ``length`` (B,) and ``trajectory`` with ``image``, ``wrist_image`` (B, T, H, W, 3),
-    ``state`` (B, T, S) and ``action`` (B, T, D).
+    has ``success`` (B,), ``length`` (B,) and ``trajectory`` with the cameras of ``env.camera_names`` (``image``
+    and ``wrist_image``, or ``image`` alone; (B, T, H, W, 3)), ``state`` (B, T, S) and ``action`` (B, T, D).
     """
     policy = expert_policy(env, config.expert_noise_scale, config.expert_timing_jitter)
     num_tasks = len(env.instructions)
@@ -260,14 +267,15 @@ def build_dataset(
         return complete_dataset(config, existing)
     _remove_empty_incomplete_directories(pathlib.Path(out) / config.name)
     if env is None:
-        from envs import suite_spec  # the suite's sizes, without building its environment
+        from envs import suite_cameras, suite_spec  # the suite's sizes, without building its environment
 
         sizes = suite_spec(config.suite, training_tasks=True)
+        cameras = suite_cameras(config.suite) if config.cameras else ()
     else:
-        sizes = env
+        sizes, cameras = env, recorded_cameras(env, config)
     memory.check_fits(
         memory.build_bytes(num_tasks=len(sizes.instructions), demos_per_task=config.demos_per_task,
-                           max_steps=sizes.max_steps, image_size=config.image_size, cameras=config.cameras,
+                           max_steps=sizes.max_steps, image_size=config.image_size, cameras=len(cameras),
                            rollout_batch=config.rollout_batch),
         f"building {config.name} ({config.demos_per_task} demos per task, one rollout batch of "
         f"{config.rollout_batch} recorded episodes)",
@@ -294,7 +302,7 @@ def build_dataset(
     episodes = generate_episodes(env, expert_policy, rollout, config, counts)
     dataset_dir = write_dataset(
         keep_light(episodes), root=out, name=config.name, image_size=config.image_size if config.cameras else 0,
-        object_state_dim=env.object_state_dim,
+        object_state_dim=env.object_state_dim, cameras=recorded_cameras(env, config),
     )
     save_dataset_statistics(dataset_dir, stored)
     return dataset_dir, counts

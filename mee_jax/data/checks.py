@@ -13,9 +13,10 @@ from typing import Any
 
 import tensorflow_datasets as tfds
 
-from envs import SUITES
+from envs import SUITES, suite_cameras
+from mee_jax.batch import CAMERA_KEYS
 from mee_jax.data.layout import OURS, DatasetLayout
-from mee_jax.data.rlds import CAMERA_STEP_KEYS, first_episode_metadata, open_builder, step_feature
+from mee_jax.data.rlds import first_episode_metadata, open_builder, step_feature
 
 
 def describe_dataset(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
@@ -23,9 +24,10 @@ def describe_dataset(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
     metadata without decoding any step:
 
     * ``suite``: ``episode_metadata/suite``, or None where the dataset records none (an external RLDS dataset);
-    * ``cameras``: whether both ``observation/image`` and ``observation/wrist_image`` are stored;
+    * ``cameras``: the cameras stored (``["image", "wrist_image"]``; ``["image"]`` for Bridge's one camera;
+      ``[]`` for a low-dim dataset), each as ``observation/<camera>``;
     * ``image_size``: the side of the square camera images (``episode_metadata/image_size``, else the declared
-      shape), 0 without cameras, None where unknown (undeclared or non-square sizes);
+      shape of the first camera), 0 without cameras, None where unknown (undeclared or non-square sizes);
     * ``step_shapes``: the declared per-step shape of every step feature that has one (``{"action": [7], ...}``,
       None for an unknown dimension).
     """
@@ -43,14 +45,14 @@ def describe_dataset(dataset_dir: str | pathlib.Path) -> dict[str, Any]:
             step_shapes[prefix[:-1]] = list(feature.shape)
 
     walk(steps, "")
-    cameras = all(step_feature(features, key) is not None for key in CAMERA_STEP_KEYS)
+    cameras = [key for key in CAMERA_KEYS if step_feature(features, f"observation/{key}") is not None]
     image_size = None
     if not cameras:
         image_size = 0
     elif int(metadata.get("image_size") or 0):
         image_size = int(metadata["image_size"])
     else:
-        shape = tuple(step_feature(features, "observation/image").shape)
+        shape = tuple(step_feature(features, f"observation/{cameras[0]}").shape)
         if len(shape) == 3 and shape[0] == shape[1] and shape[0] is not None:
             image_size = shape[0]
     suite = metadata.get("suite")
@@ -68,21 +70,23 @@ def check_dataset_matches(
     * ``suite`` is compared with the first episode's ``episode_metadata/suite`` where that names one of the MJX
       suites; a dataset that records none (an external RLDS dataset) or another (a synthetic test dataset) is
       not compared.
-    * With ``needs_cameras``, the dataset must have both cameras (a low-dim dataset has none) of
-      ``image_size`` x ``image_size`` pixels (``episode_metadata/image_size``, else the shape in
-      ``features.json``; not compared where neither tells). Without it the image size is not compared: a
-      camera-less run reads no image.
+    * With ``needs_cameras``, the dataset must have the suite's cameras (``envs.suite_cameras``: both for the
+      LIBERO-style suites, ``image`` for Bridge; a low-dim dataset has none) of ``image_size`` x ``image_size``
+      pixels (``episode_metadata/image_size``, else the shape in ``features.json``; not compared where neither
+      tells). Without it the image size is not compared: a camera-less run reads no image.
     * An external ``layout`` (a LIBERO or Bridge release) names the cameras: with ``needs_cameras`` it must
-      have both, and their size is not compared, since the reader resizes them to ``image_size``.
+      have the suite's, and their size is not compared, since the reader resizes them to ``image_size``.
     """
     where = f"dataset {pathlib.Path(dataset_dir)}"
+    cameras = suite_cameras(suite)
     if layout.external:
-        missing = [part for part in ("image", "wrist_image") if part not in layout.camera_keys]
+        missing = [part for part in cameras if part not in layout.camera_keys]
         if needs_cameras and missing:
             raise ValueError(
                 f"{where} has no {' or '.join(missing)} camera (dataset layout {layout.name!r}), but the run's "
-                "observation needs both cameras (--observation rgb or rgb_low_dim); train a camera-less policy "
-                "(--observation low_dim) on a dataset with an object state, or use a dataset with both cameras"
+                f"observation needs the cameras of suite {suite!r}, {', '.join(cameras)} (--observation rgb or "
+                "rgb_low_dim); train a camera-less policy (--observation low_dim) on a dataset with an object "
+                "state, or use a dataset with those cameras"
             )
         return
     dataset = describe_dataset(dataset_dir)
@@ -90,16 +94,16 @@ def check_dataset_matches(
         raise ValueError(f"{where} has suite {dataset['suite']!r}, but the run asks for --suite {suite}")
     if not needs_cameras:
         return
-    if not dataset["cameras"]:
-        missing = [f"steps/{key}" for key in CAMERA_STEP_KEYS if key not in dataset["step_shapes"]]
-        kind = ("no cameras (a low-dim dataset)" if len(missing) == len(CAMERA_STEP_KEYS)
-                else f"no {missing[0]!r} camera")
+    missing = [f"steps/observation/{key}" for key in cameras if key not in dataset["cameras"]]
+    if missing:
+        kind = "no cameras (a low-dim dataset)" if not dataset["cameras"] else f"no {missing[0]!r} camera"
         raise ValueError(
-            f"{where} has {kind}, but the run's observation needs cameras (--observation rgb or rgb_low_dim); "
-            "train a camera-less policy (--observation low_dim) or use a dataset with cameras"
+            f"{where} has {kind}, but the run's observation needs cameras (--observation rgb or rgb_low_dim), "
+            f"those of suite {suite!r}: {', '.join(cameras)}; train a camera-less policy (--observation low_dim) "
+            "or use a dataset with those cameras"
         )
     if dataset["image_size"] is None:
-        shape = dataset["step_shapes"]["observation/image"]
+        shape = dataset["step_shapes"][f"observation/{cameras[0]}"]
         if None not in shape[:2]:
             raise ValueError(f"{where} has images of shape {tuple(shape)}, but the run asks for --image-size "
                              f"{image_size} ({image_size}x{image_size})")

@@ -26,7 +26,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mee_jax.batch import TOKEN_LENGTH
+from mee_jax.batch import CAMERA_KEYS, TOKEN_LENGTH
 from mee_jax.data.layout import OURS, DatasetLayout
 from mee_jax.data.regimes import DataRegime, corrupt_episode, select_regime
 from mee_jax.data.rlds import DatasetError
@@ -39,7 +39,6 @@ from mee_jax.data.windows import window_times
 # Where a run's batches come from: ``memory`` (``loader.EpisodeStore``) or ``array_record`` (this module).
 DATA_SOURCES = ("memory", "array_record")
 DEFAULT_MAX_CACHED_EPISODES = 32
-CAMERAS = ("image", "wrist_image")
 
 
 class DiskEpisodeStore:
@@ -79,7 +78,7 @@ class DiskEpisodeStore:
                          "actions": normalize_actions(joined("action"), stats)}  # float32 (N, D)
         if "object_state" in steps.arrays and stats.object_state_mean is not None:  # else not offered (as in memory)
             self._low_dim["object_state"] = normalize_object_state(joined("object_state"), stats)  # (N, O)
-        self._cameras = [key for key in CAMERAS if key in steps.arrays]
+        self._cameras = [key for key in CAMERA_KEYS if key in steps.arrays]
         self._image_noise = regime is not None and regime.image_noise is not None
         self.max_cached_episodes = max_cached_episodes
         self._cache: collections.OrderedDict[int, dict[str, np.ndarray]] = collections.OrderedDict()
@@ -178,10 +177,9 @@ def open_disk_stores(dataset_dir: str | pathlib.Path, *, regime: DataRegime | No
     stats, tokenizer = saved_statistics(dataset_dir, [episodes[position] for position in training])
     regime = regime or DataRegime()
     kept, record = select_regime([episodes[position] for position in training], regime, dataset=str(dataset_dir))
-    if regime.image_noise is not None and not {"image", "wrist_image"} <= set(steps.arrays):
-        raise DatasetError(f"dataset {str(dataset_dir)!r}: image_noise {regime.image_noise!r} needs both "
-                           f"cameras, episode {episodes[training[kept[0]]].episode_id!r} lacks one "
-                           "(a low-dim dataset?)")
+    if regime.image_noise is not None and not set(CAMERA_KEYS) & set(steps.arrays):
+        raise DatasetError(f"dataset {str(dataset_dir)!r}: image_noise {regime.image_noise!r} needs cameras, "
+                           f"episode {episodes[training[kept[0]]].episode_id!r} has none (a low-dim dataset?)")
     common = {"stats": stats, "tokenizer": tokenizer, "dataset": str(dataset_dir),
               "max_cached_episodes": max_cached_episodes}
     store = DiskEpisodeStore(steps, [training[position] for position in kept], regime=regime, positions=kept,

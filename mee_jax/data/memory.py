@@ -12,7 +12,6 @@ import os
 
 from mee_jax.batch import ACTION_DIM, STATE_DIM
 
-CAMERAS = 2  # agent view and wrist
 CHANNELS = 3
 FLOAT_BYTES = 4
 
@@ -43,15 +42,17 @@ def check_fits(needed: int, what: str, available: int | None = None) -> None:
         )
 
 
-def build_bytes(*, num_tasks: int, demos_per_task: int, max_steps: int, image_size: int, cameras: bool,
+def build_bytes(*, num_tasks: int, demos_per_task: int, max_steps: int, image_size: int, cameras: int,
                 rollout_batch: int) -> int:
-    """A build's floor: one rollout batch of recorded camera frames (uint8) plus the state and action of every
-    kept step, which the build holds for its statistics."""
-    frames = rollout_batch * max_steps * CAMERAS * image_size**2 * CHANNELS if cameras else 0
+    """A build's floor: one rollout batch of recorded frames (uint8) of its ``cameras`` (how many: 2 for agent
+    view and wrist, 1 for Bridge, 0 for a low-dim build) plus the state and action of every kept step, which
+    the build holds for its statistics."""
+    frames = rollout_batch * max_steps * cameras * image_size**2 * CHANNELS
     light = num_tasks * demos_per_task * max_steps * (STATE_DIM + ACTION_DIM) * FLOAT_BYTES
     return frames + light
 
 
-def training_bytes(*, batch_size: int, history: int, image_size: int, images: bool) -> int:
-    """A run's floor: one training batch of its camera images as float32 (the input the policy is given)."""
-    return batch_size * history * CAMERAS * image_size**2 * CHANNELS * FLOAT_BYTES if images else 0
+def training_bytes(*, batch_size: int, history: int, image_size: int, cameras: int) -> int:
+    """A run's floor: one training batch of the images of its ``cameras`` (how many; 0 for a camera-less
+    policy) as float32 (the input the policy is given)."""
+    return batch_size * history * cameras * image_size**2 * CHANNELS * FLOAT_BYTES

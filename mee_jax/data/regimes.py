@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mee_jax.batch import CAMERA_KEYS
 from mee_jax.data import noise
 from mee_jax.data.rlds import DatasetError, Episode
 
@@ -202,12 +203,13 @@ def corrupt_episode(episode: Episode, position: int, regime: DataRegime, *, data
     (the on-disk store) gives the same arrays as corrupting all of them up front (``apply_regime``)."""
     changes = {}
     if regime.image_noise is not None:
-        if episode.image is None or episode.wrist_image is None:
-            raise DatasetError(f"dataset {dataset!r}: image_noise {regime.image_noise!r} needs both cameras, "
-                               f"episode {episode.episode_id!r} lacks one (a low-dim dataset?)")
+        cameras = [key for key in CAMERA_KEYS if getattr(episode, key) is not None]
+        if not cameras:
+            raise DatasetError(f"dataset {dataset!r}: image_noise {regime.image_noise!r} needs cameras, "
+                               f"episode {episode.episode_id!r} has none (a low-dim dataset?)")
         rng = np.random.default_rng([regime.seed, _IMAGE_NOISE, position])
-        changes["image"] = noise.corrupt_images(regime.image_noise, episode.image, rng)
-        changes["wrist_image"] = noise.corrupt_images(regime.image_noise, episode.wrist_image, rng)
+        for key in cameras:  # in CAMERA_KEYS order, from one stream
+            changes[key] = noise.corrupt_images(regime.image_noise, getattr(episode, key), rng)
     if regime.action_noise is not None and regime.action_noise_draw == "once":
         rng = np.random.default_rng([regime.seed, _ACTION_NOISE, position])
         changes["action"] = noise.corrupt_actions(regime.action_noise, episode.action, rng)

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import tensorflow_datasets as tfds
 
-from mee_jax.batch import ACTION_DIM, STATE_DIM
+from mee_jax.batch import ACTION_DIM, CAMERA_KEYS, STATE_DIM
 from mee_jax.data.layout import OURS, DatasetLayout, pad_state, resize_images
 
 # 1.1.0: ``observation/object_state``, optional cameras, ``episode_metadata/split``.
@@ -131,16 +131,17 @@ OPTIONAL_STEP_KEYS = ("observation/image", "observation/wrist_image", "observati
 
 
 def episode_features(
-    image_size: int, object_state_dim: int, state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM
+    image_size: int, object_state_dim: int, state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
+    cameras: tuple[str, ...] = CAMERA_KEYS,
 ) -> F.FeaturesDict:
-    """The TFDS feature spec of our datasets: square ``image_size`` images (none for ``image_size`` 0) and the
-    ``object_state_dim`` object state."""
+    """The TFDS feature spec of our datasets: square ``image_size`` images of ``cameras`` (the suite's, of
+    ``CAMERA_KEYS``; none for ``image_size`` 0) and the ``object_state_dim`` object state."""
     observation = {
         "state": F.Tensor(shape=(state_dim,), dtype=np.float32),
         "object_state": F.Tensor(shape=(object_state_dim,), dtype=np.float32),
     }
     if image_size:
-        for key in ("image", "wrist_image"):
+        for key in cameras:
             observation[key] = F.Tensor(shape=(image_size, image_size, 3), dtype=np.uint8, encoding=F.Encoding.ZLIB)
     return F.FeaturesDict({"steps": F.Dataset(rlds_step_features(observation, action_dim)),
                            "episode_metadata": METADATA_FEATURES})
@@ -239,12 +240,13 @@ class _EpisodeWriter(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     # would also import ``importlib_resources``, which the base install lacks.)
     code_path = None
 
-    def __init__(self, *, name: str, image_size: int, object_state_dim: int, episodes: Iterable[Episode],
-                 data_dir: pathlib.Path):
+    def __init__(self, *, name: str, image_size: int, object_state_dim: int, cameras: tuple[str, ...],
+                 episodes: Iterable[Episode], data_dir: pathlib.Path):
         self.name = name
         self.VERSION = tfds.core.Version(VERSION)
         self._image_size = image_size
         self._object_state_dim = object_state_dim
+        self._cameras = cameras if image_size else ()
         self._episodes = episodes
         super().__init__(data_dir=str(data_dir), file_format="array_record")
 
@@ -252,7 +254,7 @@ class _EpisodeWriter(tfds.core.GeneratorBasedBuilder, skip_registration=True):
         return tfds.core.DatasetInfo(
             builder=self,
             description="Scripted-expert demonstrations of the mee-jax MJX suites (successes only).",
-            features=episode_features(self._image_size, self._object_state_dim),
+            features=episode_features(self._image_size, self._object_state_dim, cameras=self._cameras),
             disable_shuffling=True,  # episodes stay in generation order: task by task, demo by demo
         )
 
@@ -269,9 +271,11 @@ class _EpisodeWriter(tfds.core.GeneratorBasedBuilder, skip_registration=True):
                 shape = None if episode.object_state is None else episode.object_state.shape
                 raise DatasetError(f"{where}: key 'observation/object_state' has shape {shape}, expected "
                                    f"(N, {self._object_state_dim})")
-            if (episode.image is None) != (self._image_size == 0):
-                raise DatasetError(f"{where}: key 'observation/image' is {'missing' if episode.image is None else 'present'}"
-                                   f" but the dataset's image_size is {self._image_size}")
+            for key in CAMERA_KEYS:
+                if (getattr(episode, key) is None) == (key in self._cameras):
+                    state = "missing" if key in self._cameras else "present"
+                    raise DatasetError(f"{where}: key 'observation/{key}' is {state} but the dataset's cameras are "
+                                       f"{list(self._cameras)} (image_size {self._image_size})")
             missing = sorted(set(METADATA_FEATURES) - set(episode.metadata))
             if missing:
                 raise DatasetError(
@@ -288,10 +292,12 @@ class _EpisodeWriter(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
 
 def write_dataset(
-    episodes: Iterable[Episode], *, root: str | pathlib.Path, name: str, image_size: int, object_state_dim: int
+    episodes: Iterable[Episode], *, root: str | pathlib.Path, name: str, image_size: int, object_state_dim: int,
+    cameras: tuple[str, ...] = CAMERA_KEYS,
 ) -> pathlib.Path:
     """Writes ``episodes`` (validated on the way) as the train split of ``root/name/VERSION``; returns that
-    dir. ``image_size`` 0: the episodes have no cameras. (Held-out episodes are marked by
+    dir. The episodes have the images of ``cameras`` (``("image",)``: Bridge's one camera); ``image_size`` 0:
+    they have no cameras. (Held-out episodes are marked by
     ``episode_metadata/split``, not stored as a TFDS split, so one stream writes them in generation order.)
 
     Identical episodes give identical files (no timestamps, episode order kept).
@@ -302,8 +308,8 @@ def write_dataset(
         raise FileExistsError(
             f"dataset {name!r} already exists at {dataset_dir}; remove that directory to write it again"
         )
-    writer = _EpisodeWriter(name=name, image_size=image_size, object_state_dim=object_state_dim, episodes=episodes,
-                            data_dir=root)
+    writer = _EpisodeWriter(name=name, image_size=image_size, object_state_dim=object_state_dim, cameras=cameras,
+                            episodes=episodes, data_dir=root)
     writer.download_and_prepare()
     return dataset_dir
 

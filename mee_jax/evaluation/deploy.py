@@ -38,7 +38,8 @@ class LoadedPolicy:
     """A trained run that maps a batch of raw observations to raw actions, keeping its own history.
 
     Call :meth:`reset` with one instruction per environment at the start of each episode, then call the object
-    once per control step with the environments' observation dict (``image``/``wrist_image`` uint8 (N, S, S, 3),
+    once per control step with the environments' observation dict (the cameras, ``image`` and, where the
+    suite has one, ``wrist_image``, uint8 (N, S, S, 3),
     ``state`` (N, 8), ``object_state`` (N, M): the keys the run's observation mode reads). Returns (N, 7)
     float32 actions.
     """
@@ -63,7 +64,8 @@ class LoadedPolicy:
     def observation_keys(self) -> tuple[str, ...]:
         from mee_jax.batch import observation_keys
 
-        return observation_keys(self.run.config.observation)
+        config = self.run.policy.config
+        return observation_keys(config.observation, config.cameras)
 
     def reset(self, instructions: Sequence[str]) -> None:
         """Starts new episodes, one per instruction (an empty history; the tokens of these instructions)."""

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mee_jax.batch import STATE_DIM, observation_keys
+from mee_jax.batch import CAMERA_KEYS, STATE_DIM, observation_keys
 from mee_jax.data import noise
 from mee_jax.data.stats import (
     NormalizationStats,
@@ -69,10 +69,10 @@ class CheckpointPolicy:
         """The parameters, an empty T-step history of the observation keys the policy reads, and the chunk
         execution's state."""
         t, s, config = self.policy.history, self.image_size, self.policy.config
-        shapes = {"image": ((s, s, 3), jnp.uint8), "wrist_image": ((s, s, 3), jnp.uint8),
+        shapes = {**{key: ((s, s, 3), jnp.uint8) for key in CAMERA_KEYS},
                   "state": ((STATE_DIM,), jnp.float32), "object_state": ((config.object_state_dim,), jnp.float32)}
         history = {key: jnp.zeros((num_envs, t, *shapes[key][0]), shapes[key][1])
-                   for key in observation_keys(config.observation)}
+                   for key in observation_keys(config.observation, config.cameras)}
         execution = self.chunk_execution().initial_carry(num_envs, self.stats.action_center.shape[0])
         return {"params": params, **history, "obs_mask": jnp.zeros((num_envs, t), bool),
                 "execution": execution}
@@ -81,7 +81,7 @@ class CheckpointPolicy:
         """Camera images must have the size the policy was trained at (shapes are static: checked at trace
         time, so a jitted step pays nothing)."""
         s = self.image_size
-        for key in ("image", "wrist_image"):
+        for key in CAMERA_KEYS:
             if key in observation and tuple(observation[key].shape[-3:-1]) != (s, s):
                 height, width = observation[key].shape[-3:-1]
                 raise ValueError(f"observation {key!r} is {height}x{width} px, but the policy was trained at "
@@ -92,16 +92,21 @@ class CheckpointPolicy:
 
     def step(self, carry: dict, state, rng: jax.Array) -> tuple[dict, jax.Array]:
         noise_rng, act_rng = jax.random.split(rng)
-        keys = observation_keys(self.policy.config.observation)
+        config = self.policy.config
+        keys = observation_keys(config.observation, config.cameras)
+        missing = [key for key in keys if key not in state.obs]
+        if missing:  # shapes and keys are static: checked at trace time
+            raise KeyError(f"the policy reads {list(keys)}, but the environment's observation has no {missing} "
+                           f"(it has {sorted(state.obs)}): was it trained on another suite's cameras?")
         current = {key: state.obs[key] for key in keys}
         self._check_resolution(current)
         current["state"] = normalize_state(current["state"], self.stats)
         if "object_state" in current:
             current["object_state"] = normalize_object_state(current["object_state"], self.stats)
-        if self.image_noise is not None:
-            image_rng, wrist_rng = jax.random.split(noise_rng)
-            current["image"] = noise.corrupt_images_jax(self.image_noise, current["image"], image_rng)
-            current["wrist_image"] = noise.corrupt_images_jax(self.image_noise, current["wrist_image"], wrist_rng)
+        if self.image_noise is not None:  # one draw per camera key, whichever of them the policy reads
+            for key, camera_rng in zip(CAMERA_KEYS, jax.random.split(noise_rng), strict=True):
+                if key in current:
+                    current[key] = noise.corrupt_images_jax(self.image_noise, current[key], camera_rng)
         started = carry["obs_mask"].any(axis=1)  # (N,): False at an episode's first step
         history = {}
         for key, value in current.items():

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from mee_jax.batch import CAMERA_KEYS, observation_keys
+from mee_jax.batch import observation_keys
 from mee_jax.models.language import LearnedInstructionEncoder
 from mee_jax.models.layers import TemporalTransformer
 from mee_jax.models.policy import Batch, GenerativeConfig, PolicyConfig
@@ -113,8 +113,9 @@ class ObjectStateEncoder(nn.Module):
 
 
 class ObservationEncoder(nn.Module):
-    """An observation -> per-step features (B, T, F): per step, the agent-view and wrist features (``rgb``; each
-    ``image_features`` wide, FiLM-conditioned on the instruction), the object-state features (``low_dim``;
+    """An observation -> per-step features (B, T, F): per step, the features of each of ``config.cameras``
+    (``rgb``; the agent view, and the wrist view where the suite has one; each ``image_features`` wide,
+    FiLM-conditioned on the instruction), the object-state features (``low_dim``;
     ``image_features`` wide), the proprioception features (``state_features``) and the instruction embedding
     (``language_features``), concatenated. Padded history steps (``obs_mask`` False) come out
     as zeros, so nothing downstream can depend on their content.
@@ -133,7 +134,7 @@ class ObservationEncoder(nn.Module):
         language = LearnedInstructionEncoder(c.vocab_size, c.language_features, name="language")(
             observation["instruction_tokens"]
         )
-        missing = [key for key in observation_keys(c.observation) if key not in observation]
+        missing = [key for key in observation_keys(c.observation, c.cameras) if key not in observation]
         if missing:
             raise ValueError(f"observation mode {c.observation!r} needs the keys {missing}, which the batch lacks "
                              f"(it has {sorted(observation)})")
@@ -143,9 +144,9 @@ class ObservationEncoder(nn.Module):
             parts += [
                 ImageEncoder(c, name=key)(observation[key].reshape(b * t, *observation[key].shape[2:]),
                                           condition).reshape(b, t, -1)
-                for key in CAMERA_KEYS
+                for key in c.cameras
             ]
-        if "object_state" in observation_keys(c.observation):
+        if "object_state" in observation_keys(c.observation, c.cameras):
             parts.append(ObjectStateEncoder(c.image_features, name="object_state")(observation["object_state"],
                                                                                  language))
         parts.append(nn.Dense(c.state_features)(nn.gelu(nn.Dense(c.state_features)(observation["state"]))))

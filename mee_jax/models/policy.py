@@ -20,7 +20,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from mee_jax.batch import OBSERVATION_KEYS, OBSERVATION_MODES, STATE_DIM, TOKEN_LENGTH
+from mee_jax.batch import (
+    CAMERA_KEYS,
+    OBSERVATION_KEYS,
+    OBSERVATION_MODES,
+    STATE_DIM,
+    TOKEN_LENGTH,
+    check_cameras,
+)
 
 Params = Any
 Batch = dict[str, jax.Array]
@@ -39,8 +46,11 @@ class WindowConfig:
         vocab_size: size of the word-id vocabulary of ``instruction_tokens`` (id 0 is padding). Ids outside
             ``[0, vocab_size)`` give NaN embeddings, so set it to the dataset tokenizer's vocabulary size.
         observation: what the policy sees besides proprioception and the instruction (``mee_jax.batch.
-            OBSERVATION_MODES``): ``"rgb"`` the two cameras, ``"low_dim"`` the object state, ``"rgb_low_dim"`` both.
+            OBSERVATION_MODES``): ``"rgb"`` the cameras, ``"low_dim"`` the object state, ``"rgb_low_dim"`` both.
         object_state_dim: size of the object state (the suite's; 0 when ``observation`` has no ``low_dim``).
+        cameras: the observation keys of the cameras it encodes with ``rgb``, a subsequence of ``mee_jax.batch.
+            CAMERA_KEYS``: the suite's (``envs.suite_cameras``), ``("image",)`` for Bridge. Each camera has its own
+            encoder parameters, named by its key; the presets have both.
     """
 
     history: int
@@ -50,10 +60,12 @@ class WindowConfig:
     vocab_size: int
     observation: str
     object_state_dim: int
+    cameras: tuple[str, ...]
 
     def __post_init__(self):
         if self.observation not in OBSERVATION_MODES:
             raise ValueError(f"observation must be one of {OBSERVATION_MODES}, got {self.observation!r}")
+        check_cameras(self.cameras)
         if ("low_dim" in self.observation) != (self.object_state_dim > 0):
             raise ValueError(f"observation {self.observation!r} needs object_state_dim > 0 exactly when it "
                              f"includes low_dim, got {self.object_state_dim}")
@@ -147,6 +159,7 @@ SHARED_PRESETS: dict[str, dict[str, Any]] = {
         "state_features": 64,
         "observation": "rgb",
         "object_state_dim": 0,
+        "cameras": CAMERA_KEYS,
     },
     # CPU demos that must learn in minutes: 4 steps of history, 8-step chunks, twice the tiny widths or more.
     "small": {
@@ -165,6 +178,7 @@ SHARED_PRESETS: dict[str, dict[str, Any]] = {
         "state_features": 64,
         "observation": "rgb",
         "object_state_dim": 0,
+        "cameras": CAMERA_KEYS,
     },
     "tiny": {
         "history": 2,
@@ -182,6 +196,7 @@ SHARED_PRESETS: dict[str, dict[str, Any]] = {
         "state_features": 16,
         "observation": "rgb",
         "object_state_dim": 0,
+        "cameras": CAMERA_KEYS,
     },
 }
 
@@ -221,10 +236,10 @@ def head_targets(batch: Batch, config: GenerativeConfig) -> tuple[jax.Array, jax
 
 
 def example_batch(config: WindowConfig, batch_size: int = 1) -> Batch:
-    """An abstract (``jax.ShapeDtypeStruct``) batch of the config's shapes, for ``jax.eval_shape`` and
-    counting."""
+    """An abstract (``jax.ShapeDtypeStruct``) batch of the config's shapes (its cameras, with ``rgb``), for
+    ``jax.eval_shape`` and counting."""
     b, t, k, s = batch_size, config.history, config.chunk, config.image_size
-    cameras = {"image": ((b, t, s, s, 3), jnp.uint8), "wrist_image": ((b, t, s, s, 3), jnp.uint8)}
+    cameras = {key: ((b, t, s, s, 3), jnp.uint8) for key in config.cameras}
     objects = {"object_state": ((b, t, config.object_state_dim), jnp.float32)}
     spec = {
         **(cameras if config.uses_cameras else {}),

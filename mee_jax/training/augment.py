@@ -11,7 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-IMAGE_KEYS = ("image", "wrist_image")
+from mee_jax.batch import CAMERA_KEYS
+
 # ITU-R 601 luma weights, as torchvision's rgb_to_grayscale. NumPy, not jnp: a jnp array made at import time
 # would start the JAX backend before an entry point has set its XLA flags (mee_jax.platform.configure).
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
@@ -72,7 +73,7 @@ def augment_observation(batch: dict, rng: jax.Array, shift: int, jitter: float) 
     if shift == 0 and jitter == 0:
         return batch
     augmented = dict(batch)
-    for index, key in enumerate(IMAGE_KEYS):
+    for index, key in enumerate(CAMERA_KEYS):
         if key in batch:
             shift_rng, jitter_rng = jax.random.split(jax.random.fold_in(rng, index))
             augmented[key] = color_jitter(random_shift(batch[key], shift_rng, shift), jitter_rng, jitter)

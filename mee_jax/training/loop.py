@@ -26,7 +26,9 @@ import optax
 import orbax.checkpoint as ocp
 import tqdm
 
+from envs import suite_cameras
 from mee_jax import watchdog
+from mee_jax.batch import CAMERA_KEYS
 from mee_jax.data import cache, memory
 from mee_jax.data.checks import check_dataset_matches, describe_dataset
 from mee_jax.data.layout import resolve_layout
@@ -137,7 +139,7 @@ class _StopFlag:
 def _check_training_resolution(store, config: TrainConfig, dataset_dir: pathlib.Path) -> None:
     """The images a run trains on must have the size it is evaluated at (``image_size``: the environment
     renders its cameras at that size), whatever the dataset declared."""
-    for key in ("image", "wrist_image"):
+    for key in CAMERA_KEYS:
         shape = store.frame_shape(key)  # (H, W, 3), None: no such camera
         if shape is not None and shape[:2] != (config.image_size, config.image_size):
             raise ValueError(f"dataset {dataset_dir}: key 'observation/{key}' holds {shape[0]}x"
@@ -202,10 +204,11 @@ def _checked_run_dir(config: TrainConfig, workdir: str | pathlib.Path | None, re
 def _check_memory(config: TrainConfig) -> None:
     """Refuses, before anything is built or written, a run whose camera batches alone exceed the free memory."""
     history = make_policy(config.policy, config.model_preset, **config.model_overrides()).config.history
+    cameras = len(suite_cameras(config.suite)) if "rgb" in config.observation else 0
     needed = memory.training_bytes(batch_size=config.batch_size, history=history, image_size=config.image_size,
-                                   images="rgb" in config.observation)
+                                   cameras=cameras)
     memory.check_fits(needed, f"training at image_size {config.image_size} (one batch of {config.batch_size} "
-                              f"windows of {history} steps, two cameras, float32)")
+                              f"windows of {history} steps, {cameras} camera(s), float32)")
 
 
 def _checkpoint_meta(config: TrainConfig, data, dataset_dir: pathlib.Path, total_steps: int) -> dict:

@@ -11,6 +11,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from envs import suite_cameras
 from mee_jax.data.stats import NormalizationStats
 from mee_jax.data.tokenizer import InstructionTokenizer
 from mee_jax.models import Policy, example_batch, make_policy
@@ -32,7 +33,8 @@ class TrainedRun:
 
 def policy_for(config: TrainConfig, tokenizer: InstructionTokenizer, stats: NormalizationStats) -> Policy:
     """The policy a run of ``config`` trains (its vocabulary comes from the dataset's tokenizer, the size of its
-    object state from the dataset's statistics)."""
+    object state from the dataset's statistics, its cameras from the suite's environment: both for the
+    LIBERO-style suites, Bridge's one camera for Bridge)."""
     object_state_dim = 0
     if "low_dim" in config.observation:
         if stats.object_state_mean is None:
@@ -41,7 +43,8 @@ def policy_for(config: TrainConfig, tokenizer: InstructionTokenizer, stats: Norm
         object_state_dim = len(stats.object_state_mean)
     return make_policy(config.policy, config.model_preset, vocab_size=tokenizer.vocab_size,
                        image_size=config.image_size, observation=config.observation,
-                       object_state_dim=object_state_dim, **config.model_overrides())
+                       object_state_dim=object_state_dim, cameras=suite_cameras(config.suite),
+                       **config.model_overrides())
 
 
 # Which parameters of a checkpoint load_run returns: what the run deployed (its average when trained with

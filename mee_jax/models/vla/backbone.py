@@ -1,8 +1,8 @@
 """The shared backbone of the VLA families: one small transformer, trained from scratch, over
 [observation tokens | instruction tokens], whose hidden states the action heads read.
 
-Observation tokens are the non-overlapping patches of both cameras (a ViT patch embedding, one learned position
-table per camera) for ``rgb``, and ``object_tokens`` learned projections of the object state in their place for
+Observation tokens are the non-overlapping patches of each of the config's cameras (a ViT patch embedding, one
+learned position table per camera) for ``rgb``, and ``object_tokens`` learned projections of the object state in their place for
 ``low_dim`` (both for ``rgb_low_dim``). Instruction tokens are the word ids of the instruction (at most
 ``mee_jax.batch.TOKEN_LENGTH`` = 25, the paper's maximum) with learned positions; padding ids (0) are never
 attended to. This stands in for the paper's pretrained VLMs: no pretrained vision or language weights are
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import linen as nn
 from flax import struct
 
-from mee_jax.batch import TOKEN_LENGTH
+from mee_jax.batch import CAMERA_KEYS, TOKEN_LENGTH
 from mee_jax.models.layers import MLP
 from mee_jax.models.policy import Batch, WindowConfig
 
@@ -66,10 +66,10 @@ class VLAConfig(WindowConfig):
 BACKBONE_PRESETS: dict[str, dict] = {
     # ~10-20M parameters per family with its head: GPU.
     "small": {"history": 1, "chunk": 8, "action_dim": 7, "image_size": 64, "vocab_size": 64, "observation": "rgb",
-              "object_state_dim": 0, "width": 256, "depth": 8, "heads": 4, "patch_size": 8, "object_tokens": 8},
+              "object_state_dim": 0, "cameras": CAMERA_KEYS, "width": 256, "depth": 8, "heads": 4, "patch_size": 8, "object_tokens": 8},
     # CPU, minutes.
     "tiny": {"history": 1, "chunk": 8, "action_dim": 7, "image_size": 32, "vocab_size": 32, "observation": "rgb",
-             "object_state_dim": 0, "width": 64, "depth": 2, "heads": 4, "patch_size": 8, "object_tokens": 4},
+             "object_state_dim": 0, "cameras": CAMERA_KEYS, "width": 64, "depth": 2, "heads": 4, "patch_size": 8, "object_tokens": 4},
 }
 
 
@@ -128,8 +128,8 @@ class Block(nn.Module):
 
 
 class ObservationTokens(nn.Module):
-    """The last observation of a window -> (B, N, W) tokens: camera patches (``rgb``) and object-state tokens
-    (``low_dim``), each source with its own learned positions."""
+    """The last observation of a window -> (B, N, W) tokens: the patches of each of ``config.cameras``
+    (``rgb``) and object-state tokens (``low_dim``), each source with its own learned positions."""
 
     config: VLAConfig
     width: int
@@ -139,7 +139,7 @@ class ObservationTokens(nn.Module):
         c = self.config
         parts = []
         if c.uses_cameras:
-            for camera in ("image", "wrist_image"):
+            for camera in c.cameras:
                 images = observation[camera][:, -1].astype(jnp.float32) / 127.5 - 1.0  # (B, H, W, 3)
                 patches = nn.Conv(self.width, (c.patch_size,) * 2, (c.patch_size,) * 2, padding="VALID",
                                   name=f"{camera}_patches")(images)
@@ -156,7 +156,8 @@ class ObservationTokens(nn.Module):
 
 def observation_token_count(config: VLAConfig) -> int:
     """N, the number of observation tokens of a config (camera patches and object-state tokens)."""
-    patches = 2 * (config.image_size // config.patch_size) ** 2 if config.uses_cameras else 0
+    per_camera = (config.image_size // config.patch_size) ** 2
+    patches = len(config.cameras) * per_camera if config.uses_cameras else 0
     return patches + (config.object_tokens if "low_dim" in config.observation else 0)
 
 
