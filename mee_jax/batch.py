@@ -45,7 +45,7 @@ def check_cameras(cameras: tuple[str, ...]) -> None:
     """Refuses a camera set that is not a non-empty tuple, a subsequence of ``CAMERA_KEYS`` (the order fixes the
     order of the policies' camera features)."""
     if not isinstance(cameras, tuple) or not cameras or tuple(key for key in CAMERA_KEYS if key in cameras) != cameras:
-        raise ValueError(f"cameras must be a non-empty subsequence of {CAMERA_KEYS}, got {cameras!r}")
+        raise ValueError(f"cameras must be a non-empty tuple, a subsequence of {CAMERA_KEYS}; got {cameras!r}")
 
 
 def observation_keys(mode: str, cameras: tuple[str, ...]) -> tuple[str, ...]:

@@ -2,6 +2,7 @@
 files)."""
 
 import hashlib
+import json
 import types
 from typing import ClassVar, NamedTuple
 
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 from mee_jax.data import build, rlds
-from mee_jax.data.loader import TOKENIZER_FILENAME
+from mee_jax.data.checks import check_dataset_matches, describe_dataset
+from mee_jax.data.loader import TOKENIZER_FILENAME, load_training_data
 from mee_jax.data.stats import STATS_FILENAME
 
 
@@ -168,6 +170,43 @@ def test_non_positive_counts_are_refused_naming_the_value(tmp_path, changes, mes
     with pytest.raises(ValueError, match=f"^{message}$"):
         _build(tmp_path, **changes)
     assert not any(tmp_path.iterdir())  # refused before anything was written
+
+
+class _OneCameraEnv(_FakeEnv):
+    """Bridge's observation: the third-person camera as ``image``, no wrist camera."""
+
+    camera_names: ClassVar[dict[str, str]] = {"image": "third_person"}
+
+
+def _one_camera_rollout(env, policy, states, max_steps, rng, record=True):
+    """The stand-in rollout, recording only the camera the environment has."""
+    result = _fake_rollout(env, policy, states, max_steps, rng, record)
+    del result.trajectory["wrist_image"]
+    return result
+
+
+def test_a_one_camera_environment_builds_a_dataset_of_that_camera_only(tmp_path):
+    config = build.BuildConfig(suite="fake", demos_per_task=3, image_size=8, rollout_batch=2, seed=0)
+    dataset_dir, counts = build.build_dataset(config, tmp_path, env=_OneCameraEnv(), expert_policy=_expert,
+                                              rollout=_one_camera_rollout)
+    assert counts.kept == 6
+    features = json.loads((dataset_dir / "features.json").read_text())
+    steps = features["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"]["features"]
+    assert sorted(steps["observation"]["featuresDict"]["features"]) == ["image", "object_state", "state"]
+    episodes = rlds.read_episodes(dataset_dir)
+    for episode in episodes:  # the frames the rollout recorded, step for step
+        assert episode.wrist_image is None
+        n = 3 + episode.metadata["initial_state_index"] % 4
+        marker = 10 * episode.metadata["initial_qpos"][0]
+        np.testing.assert_array_equal(episode.image[:, 0, 0, 0], (np.arange(n) + marker).astype(np.uint8))
+    assert describe_dataset(dataset_dir)["cameras"] == ["image"]
+    batch = next(iter(load_training_data(dataset_dir, batch_size=4, history=2, chunk=3).loader))
+    assert "wrist_image" not in batch and batch["image"].shape == (4, 2, 8, 8, 3)
+    # It feeds the camera runs of Bridge, whose one camera it is, and no suite with a wrist camera.
+    check_dataset_matches(dataset_dir, suite="bridge", image_size=8, needs_cameras=True)
+    with pytest.raises(ValueError, match=r"has no 'steps/observation/wrist_image' camera, but the run's observation "
+                                         r"needs cameras .*those of suite 'spatial': image, wrist_image"):
+        check_dataset_matches(dataset_dir, suite="spatial", image_size=8, needs_cameras=True)
 
 
 def test_a_low_dim_build_needs_no_image_size():
