@@ -21,8 +21,8 @@ from envs.core import Env, State
 class RolloutResult(NamedTuple):
     """Per-episode ``success`` (N,) bool, ``length`` (N,) int32 (control steps until done) and
     ``invalid_actions`` (N,) int32 (actions with a NaN/inf, executed as no-ops); with ``record``,
-    ``trajectory``: batch-major per-step arrays (N, max_steps, ...) — ``image``, ``wrist_image``, ``state`` (the
-    observation the action was chosen from), ``action``, ``active`` (the episode was still running at that step),
+    ``trajectory``: batch-major per-step arrays (N, max_steps, ...) — the cameras (``env.cameras``: ``image``, and
+    ``wrist_image`` where the suite has one), ``state`` (the observation the action was chosen from), ``action``, ``active`` (the episode was still running at that step),
     and ``done``, ``success`` (after the step). Without ``record``, ``trajectory`` is None."""
 
     success: jax.Array
