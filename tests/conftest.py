@@ -9,6 +9,7 @@
   that needs other settings defines its own fixture of that name, which wins).
 """
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -77,15 +78,32 @@ def _release_compiled_programs():
     gc.collect()
 
 
+@contextlib.contextmanager
+def _without_most_optimisations():
+    previous = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", previous)
+
+
 @pytest.fixture(scope="module")
 def fast_compiles():
     """Compiles the module's programs without most XLA optimisations (much faster compiles, slower programs):
     for modules that check shapes and values of many small models. Use with
     ``pytestmark = pytest.mark.usefixtures("fast_compiles")``."""
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
+    with _without_most_optimisations():
+        yield
+
+
+@pytest.fixture
+def fast_compile():
+    """``fast_compiles`` for one test: for a test whose MJX programs take a minute to compile and run a few
+    control steps (an MJX program compiles about a third faster unoptimised on a small CPU; a long rollout runs
+    slower)."""
+    with _without_most_optimisations():
+        yield
 
 
 def _suite_without_cameras(suite: str, name: str):

@@ -114,6 +114,7 @@ def test_augment_observation_off_or_without_cameras():
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_the_train_step_augments_only_when_asked():
     policy, batch, optimizer, state = tiny_sgd_setup(batch_size=4)
     devices = jax.local_devices()[:1]

@@ -152,6 +152,7 @@ def test_training_images_of_another_size_than_the_run_are_an_error():
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_a_policy_trains_two_steps_on_a_libero_release(libero_dir, tmp_path):
     from mee_jax.training.loop import train
     from mee_jax.training.metrics import read_metrics

@@ -94,6 +94,7 @@ def _random_policy(obs: jax.Array, key: jax.Array) -> tuple[jax.Array, dict]:
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_brax_wrappers_and_generate_unroll_drive_the_spatial_suite(spatial):
     wrapped = training.wrap(spatial, episode_length=EPISODE_LENGTH, action_repeat=1)
 
@@ -166,6 +167,7 @@ def test_typed_keys_batch_like_raw_ones_under_wrap_and_not_under_brax_alone(spat
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_wrap_resets_and_steps_from_typed_keys_as_brax_does_from_raw_ones(spatial):
     """One program: brax's own stack from raw keys (the reference) and `wrap` from the same keys typed, reset
     and one step each; the states agree exactly."""

@@ -113,11 +113,12 @@ def spatial():
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_a_velocity_over_the_bound_ends_the_episode_on_the_last_good_state(spatial):
     """Three envs: an ordinary one, one whose free object moves at 2·MAX_SPEED (a runaway, still finite), one with
     a NaN velocity. The last two are flagged (physics_error, done, max_speed reported) and keep their pre-step
     state; the first is untouched by its batch mates."""
-    start = jax.vmap(spatial.reset)(jax.random.split(jax.random.PRNGKey(0), 3), jnp.zeros(3, jnp.int32))
+    start = jax.jit(jax.vmap(spatial.reset))(jax.random.split(jax.random.PRNGKey(0), 3), jnp.zeros(3, jnp.int32))
     dof = int(spatial.mj_model.jnt_dofadr[spatial.mj_model.body_jntadr[spatial.tables.objects.body[0]]])
     qvel = start.data.qvel.at[1, dof + 2].set(2 * MAX_SPEED).at[2, dof + 2].set(jnp.nan)
     start = start.replace(data=start.data.replace(qvel=qvel))

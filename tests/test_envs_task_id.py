@@ -40,6 +40,7 @@ def test_initial_states_refuse_a_task_id_outside_the_suite(spatial, task_id):
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_a_traced_task_id_outside_the_suite_is_flagged_in_info(spatial):
     task_ids = jnp.array([0, 9, 10, -1, 99], jnp.int32)
     keys = jax.random.split(jax.random.key(0), len(task_ids))

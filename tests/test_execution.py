@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mee_jax.batch import CAMERA_KEYS
 from mee_jax.data.stats import NormalizationStats
 from mee_jax.evaluation.execution import ChunkExecution, binarized_gripper, ensemble_weights
 from mee_jax.evaluation.policy import CheckpointPolicy
@@ -25,7 +26,7 @@ class FakePolicy:
     history step), and every call at run time is recorded in ``calls``."""
 
     history, chunk = 2, K
-    config = types.SimpleNamespace(observation="rgb", object_state_dim=0)
+    config = types.SimpleNamespace(observation="rgb", object_state_dim=0, cameras=CAMERA_KEYS)
 
     def __init__(self):
         self.calls = []

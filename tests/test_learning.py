@@ -106,6 +106,7 @@ def test_low_dim_evaluation_makes_its_env_without_cameras_but_videos_render(monk
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_env_without_rendering_has_no_image_keys_and_never_calls_the_renderer(monkeypatch):
     import jax
 
@@ -114,7 +115,7 @@ def test_env_without_rendering_has_no_image_keys_and_never_calls_the_renderer(mo
 
     monkeypatch.setattr(camera, "render", lambda *args, **kwargs: (_ for _ in ()).throw(AssertionError("rendered")))
     env = envs.make("spatial", image_size=16, render=False)
-    state = env.reset(jax.random.PRNGKey(0), 3)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0), 3)  # compiled: MJX op by op takes minutes on a small CPU
     assert set(state.obs) == {"state", "object_state"}
     assert state.obs["object_state"].shape == (env.object_state_dim,) == (2 * 7 + 5 * 3,)
     layout = dict(env.object_state_layout)

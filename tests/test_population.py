@@ -60,6 +60,7 @@ def members(dataset_dir) -> list[TrainConfig]:
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_members_log_the_losses_of_their_configs_trained_alone(dataset_dir, tmp_path):
     """Every logged step of each member equals its config's trained alone; a third member whose gradient
     overflows at the switch step (α = 3e38) is stopped there without disturbing the others."""
@@ -95,6 +96,7 @@ def test_members_log_the_losses_of_their_configs_trained_alone(dataset_dir, tmp_
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_gradient_scale_members_measure_their_own_ratio_as_alone(dataset_dir, tmp_path):
     """Members of the gradient-scale control (r·MSE after the switch, r measured on the member's own batch)
     log the base weight r and the losses of their configs trained alone."""

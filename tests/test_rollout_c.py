@@ -43,6 +43,7 @@ def _replay(actions: jax.Array) -> ReplayPolicy:
 
 
 @pytest.mark.parametrize("suite", LIBERO_SUITES)
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_mjx_and_c_agree_on_the_same_actions(suite):
     env = envs.make(suite, render=False)
     states = physics.initial_states(env, 1, NUM_ENVS, physics="mjx")

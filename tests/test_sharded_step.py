@@ -66,6 +66,7 @@ def _two_steps(step, state, batch, key, place):
 
 
 @pytest.mark.parametrize("name", ["linear", pytest.param("bc_transformer", marks=pytest.mark.slow)])
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_pmap_shard_map_and_one_device_take_the_same_step(name):
     policy = _policy(name)
     batch = synthetic_batch(0, batch_size=8, history=2, chunk=4, image_size=16)

@@ -58,6 +58,7 @@ def tiny_config(dataset_dir, **changes) -> TrainConfig:
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fast_compile")  # compile-bound
 def test_one_device_and_four_devices_take_the_same_step():
     policy, batch, optimizer, state = tiny_sgd_setup(batch_size=8)  # SGD: reassociation stays at 1e-7
     objective = Objective(loss="tmee", alpha=0.5, warmup_fraction=0.0)
