@@ -63,6 +63,14 @@ def test_fixture_numbers_match_hand_and_scipy():
     np.testing.assert_allclose(by_alpha["standard / tmee"][1.0][0], 3 / 8)
 
 
+def _simulated_power(effect: float, std: float, n: int, draws: int = 200_000) -> float:
+    """The two-sided paired t-test's rejection rate at 0.05 over simulated normal paired differences."""
+    from scipy import stats
+    differences = np.random.default_rng(1).normal(effect, std, size=(draws, n))
+    t = differences.mean(1) / (differences.std(1, ddof=1) / np.sqrt(n))
+    return float(np.mean(np.abs(t) > stats.t.ppf(0.975, n - 1)))
+
+
 def test_holm_sign_test_and_power_by_hand():
     np.testing.assert_allclose(holm([0.01, 0.04, 0.03, 0.005]), [0.03, 0.06, 0.06, 0.02])
     assert np.isnan(holm([0.01, float("nan")])[1]) and holm([0.01, float("nan")])[0] == 0.01
@@ -70,6 +78,10 @@ def test_holm_sign_test_and_power_by_hand():
     assert sign_test([0, 0])["p"] == 1.0
     # G*Power's paired t-test: d_z = 1, n = 10, two-sided 0.05 -> power 0.8031.
     np.testing.assert_allclose(paired_t_power(0.1, 0.1, 10), 0.8031, atol=1e-4)
+    # Far in the tail (noncentrality 8.9, where SciPy's nct.cdf is NaN), and near the null: simulated t-tests.
+    assert np.isfinite(paired_t_power(0.1, 0.0434, 15))
+    np.testing.assert_allclose(paired_t_power(0.1, 0.0434, 15), _simulated_power(0.1, 0.0434, 15), atol=1e-4)
+    np.testing.assert_allclose(paired_t_power(0.02, 0.05, 15), _simulated_power(0.02, 0.05, 15), atol=3e-3)
 
 
 def test_merging_refuses_conflicting_runs_and_other_studies(tmp_path):

@@ -91,4 +91,6 @@ def paired_t_power(effect: float, std: float, n: int, level: float = 0.05) -> fl
     df = n - 1
     critical = stats.t.ppf(1 - level / 2, df)
     noncentrality = effect / (std / math.sqrt(n))
-    return float(stats.nct.sf(critical, df, noncentrality) + stats.nct.cdf(-critical, df, noncentrality))
+    # The lower tail as the upper tail of the mirrored distribution, P(T < -c | δ) = P(T > c | -δ): SciPy's
+    # nct.cdf returns NaN far in the tail (noncentrality ≳ 8), where nct.sf stays finite.
+    return float(stats.nct.sf(critical, df, noncentrality) + stats.nct.sf(critical, df, -noncentrality))
