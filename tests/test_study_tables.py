@@ -160,9 +160,10 @@ def test_counts_list_the_runs_per_regime_and_arm_without_their_outcomes(tmp_path
     assert sorted(path.name for path in tmp_path.iterdir()) == ["study.json"]
 
 
-def test_the_committed_bridge_tables_are_what_its_results_give():
-    """docs/results/bridge/tables.md is generated from its study.json, not typed."""
-    tables.main([str(pathlib.Path(__file__).parents[1] / "docs" / "results" / "bridge"), "--check"])
+@pytest.mark.parametrize("study", ["bridge", "controls"])
+def test_the_committed_tables_are_what_their_results_give(study):
+    """docs/results/<study>/tables.md is generated from its study*.json files, not typed."""
+    tables.main([str(pathlib.Path(__file__).parents[1] / "docs" / "results" / study), "--check"])
 
 
 def test_power_prints_the_stopping_rule_and_no_outcome(tmp_path, capsys):
