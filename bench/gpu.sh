@@ -17,11 +17,7 @@ set -u
 out=${OUT_DIR:-${OUT:?set OUT or OUT_DIR}}
 mkdir -p "$out"
 . bench/gpu_stages.sh
-install_wheels
-export PYTHONPATH=/tmp/site:$PWD MEE_JAX_CACHE=${MEE_JAX_CACHE:-/tmp/mee_jax_cache} PYTHONUNBUFFERED=1
-export XLA_PYTHON_CLIENT_PREALLOCATE=false
-card=$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | head -n 1)
-jaxv=$(python3 -c "import jax; print(jax.__version__)")
+prepare_gpu_run
 echo "card: $card; jax $jaxv"
 budget=${1:?usage: bash bench/gpu.sh BUDGET_S STAGE...}
 shift

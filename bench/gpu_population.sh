@@ -14,15 +14,7 @@ dry=${DRY_RUN:-}
 out=${OUT_DIR:-${OUT:-/tmp/population_gpu}}
 mkdir -p "$out"
 . bench/gpu_stages.sh
-install_wheels
-export PYTHONPATH=/tmp/site:$PWD MEE_JAX_CACHE=${MEE_JAX_CACHE:-/tmp/mee_jax_cache} PYTHONUNBUFFERED=1
-export XLA_PYTHON_CLIENT_PREALLOCATE=false
-if [ -z "$dry" ]; then
-  card=$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | head -n 1)
-  jaxv=$(python3 -c "import jax; print(jax.__version__)")
-else
-  card="(dry run)"; jaxv="(dry run)"
-fi
+prepare_gpu_run
 echo "card: $card; jax $jaxv"
 end=$(( $(date +%s) + budget ))
 
