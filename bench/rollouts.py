@@ -23,6 +23,7 @@ import time
 
 import jax
 import mujoco
+import mujoco.rollout  # a submodule: `import mujoco` alone does not load it
 import numpy as np
 
 import envs
@@ -142,8 +143,12 @@ def main() -> None:
              f"{mujoco.__version__}); load average at start {os.getloadavg()[0]:.1f}."), ""]
 
     def emit(line: str) -> None:
+        """Prints a line and rewrites ``--out`` with every line so far: a row measured is never lost."""
         print(line, flush=True)
         lines.append(line)
+        if args.out:
+            with open(args.out, "w") as f:
+                f.write("\n".join(lines) + "\n")
 
     emit("Episodes per second of wall time and per CPU-second (this process, all threads; on a shared machine the "
          "CPU time is what the work cost). The limit: the C episodes' physics steps at MuJoCo C's single-thread "
@@ -195,9 +200,6 @@ def main() -> None:
          f"environment on our threads {own:.2f} CPU-s; `mujoco.rollout` (one MjData per thread) {library:.2f} CPU-s "
          "before the forward pass it would still need per control step for the kinematics and contacts.")
     emit(f"Load average at the end {os.getloadavg()[0]:.1f}.")
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
