@@ -15,6 +15,7 @@ from mee_jax.study.figures import (
     plot_error_distributions,
     plot_forest,
     plot_gradient_scales,
+    plot_held_out_by_seed,
     plot_paired_seeds,
     plot_sensitivity_grid,
     plot_success_against_alpha,
@@ -151,7 +152,7 @@ def test_training_curve_figure_is_written_with_missing_keys(tmp_path):
     assert_png(plot_training_curves({"mse": [[{"step": 0, "loss": 1.0}]]}, tmp_path / "empty.png"))
 
 
-def test_forest_success_against_alpha_and_gradient_scale_figures_are_written(tmp_path):
+def test_forest_success_against_alpha_gradient_scale_and_held_out_figures_are_written(tmp_path):
     differences = {"standard": {"tmee": (0.05, -0.02, 0.12), "variance": (-0.01, -0.08, 0.06)},
                    "few_shot=0.2": {"tmee": (0.1, float("nan"), float("nan"))}}  # one seed: no interval
     assert_png(plot_forest(differences, tmp_path / "forest.png", title="Δ"))
@@ -159,6 +160,9 @@ def test_forest_success_against_alpha_and_gradient_scale_figures_are_written(tmp
     assert_png(plot_success_against_alpha(series, tmp_path / "alpha.png", title="α"))
     assert_png(plot_gradient_scales({"standard / tmee_scale": {0: 2.1, 1: 2.6}}, tmp_path / "scale.png"))
     assert_png(plot_forest({}, tmp_path / "empty.png"))
+    held_out = {"held-out MSE": {"standard": {"mse": [0.02, 0.03], "tmee": [0.025]}, "few_shot=0.2": {"mse": [0.04]}}}
+    assert_png(plot_held_out_by_seed(held_out, tmp_path / "held_out.png", title="h"))
+    assert_png(plot_held_out_by_seed({}, tmp_path / "empty_held_out.png"))
 
 
 def test_paired_seeds_figure_is_written_and_skips_unpaired_seeds(tmp_path):

@@ -33,9 +33,19 @@ def test_tables_write_the_markdown_and_the_figures(tmp_path):
     (directory / "tables.md").unlink()
     tables.main([str(directory)])
     assert (directory / "tables.md").read_text() == (FIXTURE / "tables.md").read_text()
-    for name in ("forest.png", "success_vs_alpha.png", "gradient_scale.png"):
+    for name in ("forest.png", "success_vs_alpha.png", "gradient_scale.png", "held_out.png"):
         with Image.open(directory / name) as image:
             assert image.format == "PNG" and image.width > 100
+
+
+def test_the_held_out_figure_holds_every_runs_metrics():
+    """The fixture's standard MSE runs (seeds 0, 1 in study.json, 2 in study_gpu.json) hold held-out MSE 0.010,
+    0.011, 0.012 and entropy -3.0, -3.1, -3.2: all three reach the figure, from both files."""
+    results = merge_results(tables.results_files(FIXTURE))
+    plan = {name: data for _, name, _, data, _ in tables.figure_plan(results, tables.analyse(results))}
+    held_out = plan["held_out.png"]
+    assert sorted(held_out["held-out MSE"]["standard"]["mse"]) == [0.01, 0.011, 0.012]
+    assert sorted(held_out["held-out H₂ (σ = 0.5)"]["standard"]["mse"]) == [-3.2, -3.1, -3.0]
 
 
 def test_fixture_numbers_match_hand_and_scipy():

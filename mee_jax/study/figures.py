@@ -8,6 +8,7 @@ against α, gradient scales, a σ×α sensitivity grid.
 * :func:`plot_forest` — paired differences of success against the MSE arm per regime, with intervals.
 * :func:`plot_success_against_alpha` — success against the loss weight α, MSE at α = 0.
 * :func:`plot_gradient_scales` — the gradient-norm ratio each "MSE at T-MEE's scale" run measured, per seed.
+* :func:`plot_held_out_by_seed` — every run's held-out error metrics (MSE, entropy) per regime and arm.
 * :func:`plot_sensitivity_grid` — one number per (σ, α) as an annotated heat map (the hyperparameter sensitivity).
 
 Every plot function writes a PNG (dpi 120), closes its figure and returns the path. Matplotlib is imported only
@@ -367,6 +368,44 @@ def plot_gradient_scales(
     axis.set_xlim(-0.6, len(scales) - 0.4)
     axis.set(ylabel="r (one point per seed)", title=title)
     axis.grid(axis="y", alpha=0.3)
+    return _save(figure, out)
+
+
+def plot_held_out_by_seed(
+    values: dict[str, dict[str, dict[str, list[float]]]], out: str | pathlib.Path, *, title: str = ""
+) -> pathlib.Path:
+    """Held-out error metrics of every run: one row of panels per metric, one panel per regime, one row per arm
+    with a dot per seed and a bar at the arm's mean. It shows the spread over seeds that an arm's mean hides, and
+    whether an objective moves the error it is trained on.
+
+    Args:
+      values: metric label → regime → arm → the per-seed values.
+    """
+    plt = pyplot()
+    if not values:
+        return _no_data(out, title)
+    regimes = list(dict.fromkeys(regime for by_regime in values.values() for regime in by_regime))
+    arms = list(dict.fromkeys(arm for by_regime in values.values() for by_arm in by_regime.values() for arm in by_arm))
+    figure, axes = plt.subplots(len(values), len(regimes), figsize=(1.6 + 3.0 * len(regimes),
+                                                                    0.6 + (0.5 + 0.4 * len(arms)) * len(values)),
+                                sharey=True, layout="constrained", squeeze=False)
+    rows = np.arange(len(arms))[::-1]  # the first arm on top
+    for panels, (metric, by_regime) in zip(axes, values.items()):
+        for axis, regime in zip(panels, regimes):
+            for row, arm in zip(rows, arms):
+                seeds = np.asarray(by_regime.get(regime, {}).get(arm, []), float)
+                if seeds.size == 0:
+                    continue
+                jitter = np.linspace(-0.15, 0.15, seeds.size) if seeds.size > 1 else np.zeros(1)
+                axis.plot(seeds, row + jitter, "o", color="C0", alpha=0.5, markersize=3)
+                axis.plot([seeds.mean()] * 2, [row - 0.3, row + 0.3], color="black", linewidth=1.5)
+            axis.set_title(regime, fontsize=9)
+            axis.set_xlabel(metric, fontsize=8)
+            axis.grid(axis="x", alpha=0.3)
+        panels[0].set_yticks(rows, arms, fontsize=8)
+        panels[0].set_ylim(-0.6, len(arms) - 0.4)
+    if title:
+        figure.suptitle(title, fontsize=10)
     return _save(figure, out)
 
 

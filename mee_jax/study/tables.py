@@ -2,9 +2,9 @@
 
 Reads every ``DIR/study*.json`` (:mod:`mee_jax.study.results`, merged run by run) and writes ``DIR/tables.md``
 and, unless ``--no-figures``, the figures it links (``DIR/forest.png``, ``DIR/success_vs_alpha.png``,
-``DIR/gradient_scale.png``). Every number of the tables is computed here from the per-run records, so the README
-and docs quote this file, never a number typed by hand; ``--check`` fails when the committed ``tables.md`` is not
-what the committed results give.
+``DIR/gradient_scale.png``, ``DIR/held_out.png``). Every number of the tables is computed here from the per-run
+records, so the README and docs quote this file, never a number typed by hand; ``--check`` fails when the
+committed ``tables.md`` is not what the committed results give.
 
 The analysis is the one of docs/study_plan.md: success per run is the share of its fixed initial states solved;
 two arms are compared by the per-seed difference (paired by seed, per regime), with its Student-t 95% interval, the
@@ -222,7 +222,7 @@ def markdown(results: dict, analysis: dict, figures: list[tuple[str, str]]) -> s
 def figure_plan(results: dict, analysis: dict) -> list[tuple[str, str, str, dict, str]]:
     """The figures the results allow, without drawing them: (caption, file name, plot function of
     :mod:`mee_jax.study.figures`, its data, its title) for the forest plot of paired differences against MSE,
-    success against α and the gradient scales."""
+    success against α, the gradient scales and the held-out errors per seed."""
     plan = []
     against_mse: dict[str, dict[str, tuple[float, float, float]]] = {}
     for comparison in analysis["primary"] + analysis["secondary"]:
@@ -243,6 +243,15 @@ def figure_plan(results: dict, analysis: dict) -> list[tuple[str, str, str, dict
     if scales:
         plan.append(("Gradient-norm ratio r at the switch step of each MSE-at-T-MEE's-scale run", "gradient_scale.png",
                      "plot_gradient_scales", scales, "r = ‖∇(MSE + α·T-MEE)‖ / ‖∇MSE‖ at the switch step, per seed"))
+    held_out: dict[str, dict[str, dict[str, list[float]]]] = {}
+    for key, label in (("val_mse", "held-out MSE"), ("val_entropy", "held-out H₂ (σ = 0.5)")):
+        for run in results["runs"]:
+            if key in run["held_out"]:
+                by_arm = held_out.setdefault(label, {}).setdefault(run["regime"], {})
+                by_arm.setdefault(run["arm"], []).append(run["held_out"][key])
+    if held_out:
+        plan.append(("Held-out error of every run (a dot per seed, a bar at the arm's mean)", "held_out.png",
+                     "plot_held_out_by_seed", held_out, "held-out action error per run"))
     return plan
 
 
