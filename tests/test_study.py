@@ -315,6 +315,21 @@ def test_cells_are_packed_into_populations_of_one_kind_with_mse():
     assert all(len(group) == 1 for group in pack_cells(epochs.runs(), population_size=8))
 
 
+def test_imbalanced_cells_pack_only_with_cells_of_their_own_draw():
+    """With --vary-data-seed, imbalance=10 draws other majority tasks per seed, and a population samples all its
+    members with one set: seeds 0 and 1 of the imbalanced regime each get their own programs, apart from the
+    standard regime's cells, which pack together."""
+    from mee_jax.study.runner import pack_cells
+
+    spec = StudySpec(base=PRESETS["demo"], arms=parse_objectives(["mse", "tmee"]),
+                     regimes=parse_regimes(["standard", "imbalance=10"]), seeds=(0, 1), vary_data_seed=True)
+    groups = [sorted(cell.key for cell in group) for group in pack_cells(spec.runs(), population_size=8)]
+    assert sorted(groups) == sorted([
+        sorted(cell.key for cell in spec.runs() if cell.regime.name == "standard"),
+        *(sorted(cell.key for cell in spec.runs() if cell.regime.name != "standard" and cell.seed == seed)
+          for seed in (0, 1))])
+
+
 def test_compact_results_of_hand_made_cells(tmp_path):
     from mee_jax.study.results import SCHEMA, compact_results, default_primary
 

@@ -81,7 +81,9 @@ def pack_cells(cells: list[RunSpec], population_size: int) -> list[list[RunSpec]
     """The cells in groups of at most ``population_size`` that one population program can train, in order of
     first appearance: cells whose configs differ only in what a member may vary
     (:func:`mee_jax.training.population.population_objective`) and that train for a fixed number of steps (an
-    epoch-based run's length depends on its regime's dataset). Every other cell is a group of its own."""
+    epoch-based run's length depends on its regime's dataset). A cell of an imbalanced regime joins only cells
+    of the same data draw (:func:`_imbalance_draw`): a population samples every member's batches with one set of
+    majority tasks. Every other cell is a group of its own."""
     from mee_jax.training.population import population_objective
 
     groups: list[list[RunSpec]] = []
@@ -89,7 +91,8 @@ def pack_cells(cells: list[RunSpec], population_size: int) -> list[list[RunSpec]
         home = None
         if population_size > 1 and cell.config.steps is not None:
             for group in groups:
-                if len(group) < population_size and group[0].config.steps is not None:
+                if (len(group) < population_size and group[0].config.steps is not None
+                        and _imbalance_draw(group[0].config) == _imbalance_draw(cell.config)):
                     try:
                         population_objective([group[0].config, *(member.config for member in group[1:]),
                                               cell.config])
@@ -102,6 +105,12 @@ def pack_cells(cells: list[RunSpec], population_size: int) -> list[list[RunSpec]
         else:
             home.append(cell)
     return groups
+
+
+def _imbalance_draw(config) -> object:
+    """The data config of an imbalanced regime (its majority tasks follow from it, and differ between data seeds
+    when they are drawn at random), or None for a balanced regime."""
+    return config.data if config.data.imbalance_minority_demos is not None else None
 
 
 def run_population_cells(cells: list[RunSpec], run_dirs: list[pathlib.Path], *, trials: int,
