@@ -1,7 +1,8 @@
-# Sourced from the repository root by bench/gpu.sh, bench/gpu_population.sh and bench/gpu_vla.sh: the carried wheels'
-# install (once per machine), the environment the stages run in (`prepare_gpu_run`) and `run_stage`. The sourcing script sets out (the results folder), end (when its budget runs out, in
-# epoch seconds), card and jaxv (named in every timing line), dry (non-empty: print the commands, run nothing) and
-# defines show_stage_log LOG (what of a finished stage's log to print).
+# Sourced from the repository root by bench/gpu.sh, bench/gpu_population.sh and bench/gpu_vla.sh: the carried
+# wheels' install (once per machine), `prepare_gpu_run` (the stages' environment; it sets card and jaxv, named in
+# every timing line) and `run_stage`. The sourcing script sets out (the results folder), end (when its budget runs
+# out, in epoch seconds) and dry (non-empty: print the commands, run nothing), and defines show_stage_log LOG
+# (what of a finished stage's log to print).
 
 install_wheels() {  # the project's packages from .whl/ into /tmp/site, skipped once done on this machine
   [ -n "${dry:-}" ] || [ -d /tmp/site/mee_jax_ok ] && return
